@@ -1,0 +1,1 @@
+"""Leader-follower formation control (DIT-SMC with NDOB) of unicycle robots for ROS 2."""

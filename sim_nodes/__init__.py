@@ -1,0 +1,1 @@
+"""Unicycle robot dynamics and the simulator node."""
