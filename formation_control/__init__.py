@@ -1,1 +1,1 @@
-"""Leader-follower formation control (DIT-SMC with NDOB) of unicycle robots for ROS 2."""
+"""formation_control: leader–follower formations of unicycle robots (DIT-SMC + NDOB)."""

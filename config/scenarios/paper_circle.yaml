@@ -1,0 +1,38 @@
+# The seed paper's Section 4 scenario: a leader on a circle (v = 0.5 m/s, ω = 1 rad/s) and two
+# followers that converge to l = 0.13 m / 0.26 m at ψ = π/2, under parameter fluctuations
+# (35) and sinusoidal disturbances (36). Values the paper leaves out are ours (DERIVATION §8,
+# §10 item 18): NDOB gain c = 50 rad/s, leader loop gains 5, robots start at rest with the
+# leader's heading, Δ drawn once per robot from the seed, eq. (2) literally (slip allowed).
+name: paper_circle
+description: Seed paper Section 4, three robots on a circle
+duration: 30.0
+control_period: 0.01
+integration_step: 0.001
+time_mode: lockstep
+seed: 2018
+fluctuation_range: 0.15
+robot_radius: 0.05
+slip: true
+world_frame: world
+controllers:
+  dit_smc_ndob: {gamma: [4, 4], lam: [1, 1], p1: [9, 9], q1: [7, 7], p2: [5, 9], q2: [3, 7],
+                 k_e: 20, epsilon: 4, K: [2, 2], eta: [0.2, 0.2], c: [50, 50]}
+robots:
+  robot1:
+    pose: {x: 0.0, y: 0.0, theta: 0.0}
+    trajectory: {type: circle, v: 0.5, omega: 1.0}
+    tracking_gains: {k_v: 5.0, k_omega: 5.0}
+    disturbance: {amplitude: [0.5, 0.5, 0.5], frequency: 1.0}
+  robot2:
+    leader: robot1
+    initial: {l: 0.5, psi: 3.2*pi/4, theta: 0.0}
+    desired: {l: 0.13, psi: pi/2}
+    controller: dit_smc_ndob
+    disturbance: {amplitude: [0.2, 0.2, 0.2], frequency: 0.5}
+  robot3:
+    leader: robot1
+    initial: {l: 0.707, psi: 3*pi/4, theta: 0.0}
+    desired: {l: 0.26, psi: pi/2}
+    controller: dit_smc_ndob
+    disturbance: {amplitude: [0.2, 0.2, 0.2], frequency: 0.5}
+record: {topics: []}

@@ -1,0 +1,151 @@
+"""Derivative-and-integral terminal sliding mode control (DIT-SMC), with and without the NDOB.
+
+The corrected law of DERIVATION §5–6 (the paper's (25)/(31) have the sign of K sign(s) + η s
+reversed, which diverges). Per channel K ∈ {l, ψ}, a1 = p1/q1 ∈ (1, 2), a2 = q2/p2 ∈ (0, 1):
+
+    e0 = y − y_d (ψ wrapped),   e1 = sig^{a1}(ė0) + Γ e0,
+    ė_I = sig^{a2}(e1),  e_I(0) = −Λ⁻¹ e1(0),   s = e1 + Λ e_I      (so s(0) = 0),
+    φ = Γ ė0 + Λ sig^{a2}(e1),  A_K = max(|ė0_K|^{a1−1}, ε),
+    v = ÿ_d − F_ff − d̂ − K sign(s) − η s − k_e ‖φ‖₂ D⁻¹ A⁻¹ s / ‖s‖₁,    u = G(l, γ)⁻¹ v,
+
+D = diag(a1). e_I is integrated with forward Euler over the control period. On s ≡ 0 the
+error reaches zero in finite time: stage 1 (e1 → 0) lasts t1 = |e1(0)|^{1−a2} / (λ(1 − a2)),
+stage 2 |e0(t1)|^{1−1/a1} / (γ^{1/a1}(1 − 1/a1)) (corrected eq. (18)).
+
+``dit_smc_ndob`` takes d̂ from the sampled NDOB (formation_control.observer); ``dit_smc`` uses
+d̂ = 0 and needs K above the disturbance bound.
+"""
+
+import math
+
+from formation_control.controllers.base import (FormationController, ParameterError, sig,
+                                                sign)
+from formation_control.observer import SampledNDOB
+
+
+def settling_estimate(e0, gamma, lam, a2, level=0.02):
+    """Return the time for |e0| to reach ``level``·|e0(0)| from rest on the DIT surface.
+
+    During stage 1, e1 follows ė1 = −λ^{a2} sig^{a2}(e1) down to zero and e0 tracks e1/γ, so
+    the error reaches the level near t1 (1 − level^{1−a2}), with
+    t1 = |e1(0)|^{1−a2} / (λ (1 − a2)) and e1(0) = γ e0(0) (DERIVATION §5; ė0(0) = 0).
+    """
+    e1 = abs(gamma * e0)
+    t1 = e1 ** (1.0 - a2) / (lam * (1.0 - a2))
+    return t1 * (1.0 - level ** (1.0 - a2))
+
+
+class DitSmc(FormationController):
+    """DIT-SMC without an observer (d̂ = 0); see the module docstring for the law."""
+
+    name = 'dit_smc'
+    uses_observer = False
+    # name: (kind, default, minimum); defaults are the paper's §4 values.
+    spec = {
+        'gamma': ('pair', (4.0, 4.0), 0.0),
+        'lam': ('pair', (1.0, 1.0), 0.0),
+        'p1': ('odd_pair', (9, 9), None),
+        'q1': ('odd_pair', (7, 7), None),
+        'p2': ('odd_pair', (5, 9), None),
+        'q2': ('odd_pair', (3, 7), None),
+        'k_e': ('float', 20.0, 0.0),
+        'epsilon': ('float', 4.0, 0.0),
+        'K': ('pair', (2.0, 2.0), 0.0),
+        'eta': ('pair', (0.2, 0.2), 0.0),
+        'feedforward': ('bool', False, None),
+    }
+
+    @classmethod
+    def _check_relations(cls, p):
+        for ch in (0, 1):
+            if not p['p1'][ch] > p['q1'][ch]:
+                raise ParameterError('p1', f'must be > q1 (a1 = p1/q1 > 1), got p1={p["p1"]} '
+                                           f'q1={p["q1"]}')
+            if not p['p1'][ch] < 2 * p['q1'][ch]:
+                raise ParameterError('p1', f'must be < 2 q1 (a1 = p1/q1 < 2), got '
+                                           f'p1={p["p1"]} q1={p["q1"]}')
+            if not p['p2'][ch] > p['q2'][ch]:
+                raise ParameterError('p2', f'must be > q2 (a2 = q2/p2 < 1), got p2={p["p2"]} '
+                                           f'q2={p["q2"]}')
+
+    def _configure(self):
+        p = self.params
+        self._a1 = (p['p1'][0] / p['q1'][0], p['p1'][1] / p['q1'][1])
+        self._a2 = (p['q2'][0] / p['p2'][0], p['q2'][1] / p['p2'][1])
+
+    def _reset_state(self):
+        self.e_integral = None   # e_I, initialised at the first step so that s(0) = 0
+        self.phi = (0.0, 0.0)
+
+    def restart_surface(self):
+        """Re-initialise e_I at the next step (s = 0 again), e.g. after a reference change."""
+        self.e_integral = None
+
+    def _disturbance_estimate(self, fs):
+        return 0.0, 0.0
+
+    def _virtual_input(self, fs, ref):
+        p = self.params
+        g1, g2 = p['gamma']
+        lam1, lam2 = p['lam']
+        a11, a12 = self._a1
+        a21, a22 = self._a2
+        e01, e02, de1, de2 = self.errors(fs, ref)
+        e11 = sig(de1, a11) + g1 * e01
+        e12 = sig(de2, a12) + g2 * e02
+        if self.e_integral is None:
+            self.e_integral = (-e11 / lam1, -e12 / lam2)
+        ei1, ei2 = self.e_integral
+        s1 = e11 + lam1 * ei1
+        s2 = e12 + lam2 * ei2
+        sg1 = sig(e11, a21)
+        sg2 = sig(e12, a22)
+        # ė_I = sig^{a2}(e1), forward Euler over the control period
+        self.e_integral = (ei1 + self.period * sg1, ei2 + self.period * sg2)
+        phi1 = g1 * de1 + lam1 * sg1
+        phi2 = g2 * de2 + lam2 * sg2
+        eps = p['epsilon']
+        big_a1 = max(abs(de1) ** (a11 - 1.0), eps)
+        big_a2 = max(abs(de2) ** (a12 - 1.0), eps)
+        s_norm1 = abs(s1) + abs(s2)
+        comp = p['k_e'] * math.hypot(phi1, phi2) / s_norm1 if s_norm1 > 0.0 else 0.0
+        d1, d2 = self._disturbance_estimate(fs)
+        if p['feedforward']:
+            f1, f2 = fs.velocity_products()
+        else:
+            f1 = f2 = 0.0
+        self._ff = (f1, f2)
+        k1, k2 = p['K']
+        eta1, eta2 = p['eta']
+        v1 = ref[4] - f1 - d1 - k1 * sign(s1) - eta1 * s1 - comp * s1 / (a11 * big_a1)
+        v2 = ref[5] - f2 - d2 - k2 * sign(s2) - eta2 * s2 - comp * s2 / (a12 * big_a2)
+        self.e = (e01, e02)
+        self.s = (s1, s2)
+        self.dhat = (d1, d2)
+        self.phi = (phi1, phi2)
+        return v1, v2
+
+
+class DitSmcNdob(DitSmc):
+    """DIT-SMC with the sampled NDOB (the seed paper's controller, corrected)."""
+
+    name = 'dit_smc_ndob'
+    uses_observer = True
+    spec = dict(DitSmc.spec, c=('pair', (50.0, 50.0), 0.0))
+
+    def _configure(self):
+        super()._configure()
+        observer = getattr(self, 'observer', None)
+        if observer is None or observer.c != self.params['c']:
+            self.observer = SampledNDOB(self.params['c'], self.period)
+
+    def _reset_state(self):
+        super()._reset_state()
+        self.observer.reset()
+
+    def _disturbance_estimate(self, fs):
+        return self.observer.estimate(fs.l_dot, fs.psi_dot)
+
+    def _applied(self, fs, a, b):
+        gu1, gu2 = fs.apply_decoupling(a, b)
+        self.observer.update(gu1, gu2, *self._ff)

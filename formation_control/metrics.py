@@ -1,0 +1,61 @@
+"""Formation metrics: one definition for the offline loop, the DDS runs and the bag analysis.
+
+For one follower with errors e_l(t), e_ψ(t) (m, rad), inputs a(t), β(t) and, when it has an
+observer, the estimation error e_d(t) = d_ℓ − d̂ (two channels):
+
+* settling_time_2pct / _5pct: the last sample time at which |e_l| or |e_ψ| is outside 2 % (5 %)
+  of its initial magnitude (a channel that starts at zero error is ignored); None when the
+  error is outside at the end of the run (it never settles);
+* rms_l, rms_psi, max_l, max_psi: RMS and max |error| over the last third of the run;
+* tv_a, tv_beta: total variation Σ|u_{n+1} − u_n| per second of run (chattering);
+* peak_a, peak_beta: max |input|;
+* ndob_error_0: max_K |e_dK(0)|; ndob_error_rms: √mean(e_dl² + e_dψ²) over the last third
+  (None without an observer).
+"""
+
+import numpy as np
+
+METRIC_KEYS = ('settling_time_2pct', 'settling_time_5pct', 'rms_l', 'rms_psi', 'max_l',
+               'max_psi', 'tv_a', 'tv_beta', 'peak_a', 'peak_beta', 'ndob_error_0',
+               'ndob_error_rms')
+
+
+def settling_time(t, e_l, e_psi, fraction):
+    """Return the last time |e| is outside ``fraction``·|e(0)| on either channel, or None."""
+    outside = np.zeros(len(t), dtype=bool)
+    for e in (e_l, e_psi):
+        band = fraction * abs(e[0])
+        if band > 0.0:
+            outside |= np.abs(e) > band
+    if outside[-1]:
+        return None
+    idx = np.flatnonzero(outside)
+    return float(t[idx[-1]]) if len(idx) else float(t[0])
+
+
+def follower_metrics(t, e_l, e_psi, a, beta, ed_l=None, ed_psi=None):
+    """Return the metric dict (METRIC_KEYS) of one follower's time series."""
+    t = np.asarray(t, dtype=float)
+    e_l, e_psi = np.asarray(e_l, dtype=float), np.asarray(e_psi, dtype=float)
+    a, beta = np.asarray(a, dtype=float), np.asarray(beta, dtype=float)
+    span = float(t[-1] - t[0])
+    tail = t >= t[0] + 2.0 * span / 3.0
+    out = {
+        'settling_time_2pct': settling_time(t, e_l, e_psi, 0.02),
+        'settling_time_5pct': settling_time(t, e_l, e_psi, 0.05),
+        'rms_l': float(np.sqrt(np.mean(e_l[tail] ** 2))),
+        'rms_psi': float(np.sqrt(np.mean(e_psi[tail] ** 2))),
+        'max_l': float(np.max(np.abs(e_l[tail]))),
+        'max_psi': float(np.max(np.abs(e_psi[tail]))),
+        'tv_a': float(np.sum(np.abs(np.diff(a))) / span) if span > 0 else 0.0,
+        'tv_beta': float(np.sum(np.abs(np.diff(beta))) / span) if span > 0 else 0.0,
+        'peak_a': float(np.max(np.abs(a))),
+        'peak_beta': float(np.max(np.abs(beta))),
+        'ndob_error_0': None,
+        'ndob_error_rms': None,
+    }
+    if ed_l is not None:
+        ed_l, ed_psi = np.asarray(ed_l, dtype=float), np.asarray(ed_psi, dtype=float)
+        out['ndob_error_0'] = float(max(abs(ed_l[0]), abs(ed_psi[0])))
+        out['ndob_error_rms'] = float(np.sqrt(np.mean(ed_l[tail] ** 2 + ed_psi[tail] ** 2)))
+    return out

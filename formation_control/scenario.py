@@ -1,0 +1,481 @@
+"""Scenario files: one YAML file drives a whole formation run (DESIGN §5).
+
+``load_scenario(path)`` reads and validates a file and returns a ``Scenario``; any problem
+raises ``ScenarioError`` naming the key (e.g. ``robots.robot2.desired.l``) and the reason,
+before anything starts. Angles may be written as numbers or as simple expressions of ``pi``
+(``3.2*pi/4``). Layout (SI units, radians)::
+
+    name: paper_circle
+    duration: 30.0              # s
+    control_period: 0.01        # s
+    integration_step: 0.001     # s, RK4 step (control_period is a multiple of it)
+    time_mode: lockstep         # lockstep | realtime
+    seed: 1                     # parameter fluctuations Δ are drawn from it
+    fluctuation_range: 0.15     # Δ ~ U(−range, range), drawn once per robot (eq. (35))
+    robot_radius: 0.05          # r, reference-point offset (m)
+    slip: true                  # eq. (2) literally (lateral slip) or the no-slip model
+    world_frame: world
+    controllers:                # gains per controller type (defaults: the paper's values)
+      dit_smc_ndob: {K: [2.0, 2.0]}
+    robots:
+      robot1:                   # a leader: has a trajectory
+        pose: {x: 0.0, y: 0.0, theta: 0.0}
+        trajectory: {type: circle, v: 0.5, omega: 1.0}
+        disturbance: {amplitude: [0.5, 0.5, 0.5], frequency: 1.0}
+      robot2:                   # a follower: has a leader
+        leader: robot1
+        initial: {l: 0.5, psi: 3.2*pi/4, theta: 0.0}   # or pose: {x, y, theta}
+        desired: {l: 0.13, psi: pi/2}
+        controller: dit_smc_ndob
+        disturbance: {amplitude: [0.2, 0.2, 0.2], frequency: 0.5}
+    record: {topics: []}        # empty: every topic
+"""
+
+import ast
+import math
+import operator
+
+import yaml
+
+from formation_control.controllers import CONTROLLERS, ParameterError
+from formation_control.trajectories import TRAJECTORIES
+
+
+class ScenarioError(ValueError):
+    """A scenario file is invalid; ``key`` is the dotted path of the offending entry."""
+
+    def __init__(self, key, reason, source=None):
+        where = f'{source}: ' if source else ''
+        super().__init__(f'{where}{key}: {reason}' if key else f'{where}{reason}')
+        self.key = key
+        self.reason = reason
+
+
+_OPS = {ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul,
+        ast.Div: operator.truediv, ast.USub: operator.neg, ast.UAdd: operator.pos}
+
+
+def _eval_expr(node):
+    if isinstance(node, ast.Expression):
+        return _eval_expr(node.body)
+    if isinstance(node, ast.Constant) and isinstance(node.value, (int, float)) \
+            and not isinstance(node.value, bool):
+        return float(node.value)
+    if isinstance(node, ast.Name) and node.id == 'pi':
+        return math.pi
+    if isinstance(node, ast.BinOp) and type(node.op) in _OPS:
+        return _OPS[type(node.op)](_eval_expr(node.left), _eval_expr(node.right))
+    if isinstance(node, ast.UnaryOp) and type(node.op) in _OPS:
+        return _OPS[type(node.op)](_eval_expr(node.operand))
+    raise ValueError('not an arithmetic expression of numbers and pi')
+
+
+def number(value, key, minimum=None, allow_equal=False, expression=False):
+    """Return ``value`` as a finite float or raise ScenarioError for ``key``."""
+    if isinstance(value, str) and expression:
+        try:
+            value = _eval_expr(ast.parse(value, mode='eval'))
+        except (SyntaxError, ValueError, ZeroDivisionError) as exc:
+            raise ScenarioError(key, f'cannot read {value!r} as a number ({exc})') from None
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ScenarioError(key, f'must be a number, got {value!r}')
+    value = float(value)
+    if not math.isfinite(value):
+        raise ScenarioError(key, f'must be finite, got {value!r}')
+    if minimum is not None:
+        if allow_equal and value < minimum:
+            raise ScenarioError(key, f'must be >= {minimum:g}, got {value:g}')
+        if not allow_equal and not value > minimum:
+            raise ScenarioError(key, f'must be > {minimum:g}, got {value:g}')
+    return value
+
+
+def _mapping(value, key):
+    if not isinstance(value, dict):
+        raise ScenarioError(key, f'must be a mapping, got {type(value).__name__}')
+    return value
+
+
+def _only(d, allowed, key):
+    for k in d:
+        if k not in allowed:
+            raise ScenarioError(f'{key}.{k}' if key else str(k),
+                                f'unknown key (allowed: {", ".join(sorted(allowed))})')
+
+
+def _triple(value, key):
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        value = [value] * 3
+    if not isinstance(value, list) or len(value) != 3:
+        raise ScenarioError(key, f'must be a number or a list [x, y, theta], got {value!r}')
+    return tuple(number(v, f'{key}[{i}]') for i, v in enumerate(value))
+
+
+class RobotSpec:
+    """One robot of a scenario (validated). ``leader`` is None for a trajectory leader."""
+
+    def __init__(self, name):
+        self.name = name
+        self.leader = None
+        self.trajectory = None        # (type, {params}) for leaders
+        self.tracking_gains = {}
+        self.pose = None              # (x, y, theta) once placed
+        self.initial_relative = None  # (l, psi, theta) for followers given relative
+        self.velocity = (0.0, 0.0)
+        self.desired = None           # (l_d, psi_d) for followers
+        self.controller = None
+        self.gains = {}
+        self.limits = (math.inf, math.inf)
+        self.disturbance = {'amplitude': (0.0, 0.0, 0.0), 'frequency': 0.0,
+                            'offset': (0.0, 0.0, 0.0), 'phase': 0.0}
+        self.fluctuation = None       # explicit (eps_a, eps_b) or None to draw from the seed
+        self.odom_timeout = 0.5
+        self.respawn = False
+
+
+class Scenario:
+    """A validated scenario: global settings and robots in leader-before-follower order."""
+
+    def __init__(self):
+        self.name = ''
+        self.duration = 30.0
+        self.control_period = 0.01
+        self.integration_step = 0.001
+        self.time_mode = 'lockstep'
+        self.seed = 0
+        self.fluctuation_range = 0.15
+        self.robot_radius = 0.05
+        self.slip = True
+        self.world_frame = 'world'
+        self.controllers = {}
+        self.robots = {}
+        self.record_topics = []
+        self.source = None
+
+    @property
+    def period_ns(self):
+        """Control period in integer nanoseconds (the lockstep clock's tick)."""
+        return int(round(self.control_period * 1e9))
+
+    @property
+    def substeps(self):
+        """RK4 steps per control period."""
+        return max(1, int(round(self.control_period / self.integration_step)))
+
+    @property
+    def steps(self):
+        """Number of control periods in the run."""
+        return int(round(self.duration / self.control_period))
+
+    @property
+    def leaders(self):
+        """Names of the trajectory-driven robots."""
+        return [n for n, r in self.robots.items() if r.leader is None]
+
+    @property
+    def followers(self):
+        """Names of the controlled followers, leaders before their followers."""
+        return [n for n, r in self.robots.items() if r.leader is not None]
+
+    def gains_for(self, robot):
+        """Return the controller gains of a follower: type defaults < scenario table < robot."""
+        spec = self.robots[robot]
+        merged = dict(self.controllers.get(spec.controller, {}))
+        merged.update(spec.gains)
+        return merged
+
+    def with_controller(self, controller, period=None):
+        """Return a copy with every follower on ``controller`` (and optionally a new period)."""
+        import copy
+        other = copy.deepcopy(self)
+        if controller not in CONTROLLERS:
+            raise ScenarioError('controller', f'unknown controller {controller!r}')
+        for spec in other.robots.values():
+            if spec.leader is not None:
+                spec.controller = controller
+                spec.gains = {}
+        if period is not None:
+            other.control_period = float(period)
+            if other.integration_step > other.control_period:
+                other.integration_step = other.control_period
+        return other
+
+
+_TOP = {'name', 'description', 'duration', 'control_period', 'integration_step', 'time_mode',
+        'seed', 'fluctuation_range', 'robot_radius', 'slip', 'world_frame', 'controllers',
+        'robots', 'record'}
+_ROBOT = {'leader', 'trajectory', 'tracking_gains', 'pose', 'initial', 'velocity', 'desired',
+          'controller', 'gains', 'limits', 'disturbance', 'fluctuation', 'odom_timeout',
+          'respawn'}
+
+
+def load_scenario(path):
+    """Read and validate a scenario file; raise ScenarioError with the key and reason."""
+    try:
+        with open(path, encoding='utf-8') as f:
+            text = f.read()
+    except OSError as exc:
+        raise ScenarioError('', f'cannot read scenario file: {exc.strerror}', path) from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, 'problem_mark', None)
+        where = f' at line {mark.line + 1}' if mark else ''
+        raise ScenarioError('', f'not valid YAML{where}: {getattr(exc, "problem", exc)}',
+                            path) from None
+    try:
+        scenario = parse_scenario(data)
+    except ScenarioError as exc:
+        raise ScenarioError(exc.key, exc.reason, path) from None
+    scenario.source = str(path)
+    return scenario
+
+
+def parse_scenario(data):
+    """Validate scenario data (already parsed YAML) and return a Scenario."""
+    if not isinstance(data, dict):
+        raise ScenarioError('', 'a scenario must be a YAML mapping at the top level')
+    _only(data, _TOP, '')
+    sc = Scenario()
+    sc.name = str(data.get('name', 'scenario'))
+    sc.duration = number(data.get('duration', sc.duration), 'duration', 0.0)
+    sc.control_period = number(data.get('control_period', sc.control_period),
+                               'control_period', 0.0)
+    sc.integration_step = number(data.get('integration_step', min(sc.integration_step,
+                                                                   sc.control_period)),
+                                 'integration_step', 0.0)
+    if sc.integration_step > sc.control_period * (1 + 1e-9):
+        raise ScenarioError('integration_step', 'must not exceed control_period')
+    ratio = sc.control_period / sc.integration_step
+    if abs(ratio - round(ratio)) > 1e-6:
+        raise ScenarioError('integration_step', 'control_period must be a whole multiple of it')
+    if sc.duration < sc.control_period:
+        raise ScenarioError('duration', 'must be at least one control_period')
+    sc.time_mode = data.get('time_mode', sc.time_mode)
+    if sc.time_mode not in ('lockstep', 'realtime'):
+        raise ScenarioError('time_mode', f"must be 'lockstep' or 'realtime', got "
+                                         f'{sc.time_mode!r}')
+    seed = data.get('seed', 0)
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise ScenarioError('seed', f'must be an integer, got {seed!r}')
+    sc.seed = seed
+    sc.fluctuation_range = number(data.get('fluctuation_range', sc.fluctuation_range),
+                                  'fluctuation_range', 0.0, allow_equal=True)
+    if sc.fluctuation_range >= 1.0:
+        raise ScenarioError('fluctuation_range', 'must be < 1 (1 + ε must stay positive)')
+    sc.robot_radius = number(data.get('robot_radius', sc.robot_radius), 'robot_radius', 0.0)
+    slip = data.get('slip', True)
+    if not isinstance(slip, bool):
+        raise ScenarioError('slip', f'must be true or false, got {slip!r}')
+    sc.slip = slip
+    sc.world_frame = data.get('world_frame', 'world')
+    if not isinstance(sc.world_frame, str) or not sc.world_frame:
+        raise ScenarioError('world_frame', 'must be a non-empty string')
+    _parse_controllers(sc, data.get('controllers', {}) or {})
+    robots = data.get('robots')
+    if robots is None:
+        raise ScenarioError('robots', 'missing: a scenario needs at least one robot')
+    _mapping(robots, 'robots')
+    if not robots:
+        raise ScenarioError('robots', 'must name at least one robot')
+    specs = {}
+    for name, rdata in robots.items():
+        if not isinstance(name, str) or not name.isidentifier():
+            raise ScenarioError(f'robots.{name}', 'robot names must be identifiers like robot1 '
+                                                  '(they become ROS namespaces)')
+        specs[name] = _parse_robot(sc, name, _mapping(rdata, f'robots.{name}'))
+    sc.robots = _order_and_place(sc, specs)
+    if not sc.leaders:
+        raise ScenarioError('robots', 'no robot has a trajectory: one leader is needed')
+    record = _mapping(data.get('record', {}) or {}, 'record')
+    _only(record, {'topics'}, 'record')
+    topics = record.get('topics', []) or []
+    if not isinstance(topics, list) or not all(isinstance(t, str) and t.startswith('/')
+                                               for t in topics):
+        raise ScenarioError('record.topics', 'must be a list of absolute topic names')
+    sc.record_topics = topics
+    return sc
+
+
+def _parse_controllers(sc, table):
+    _mapping(table, 'controllers')
+    for kind, gains in table.items():
+        if kind not in CONTROLLERS:
+            raise ScenarioError(f'controllers.{kind}', f'unknown controller (known: '
+                                                       f'{", ".join(CONTROLLERS)})')
+        gains = _mapping(gains or {}, f'controllers.{kind}')
+        try:
+            CONTROLLERS[kind].validate(gains)
+        except ParameterError as exc:
+            raise ScenarioError(f'controllers.{kind}.{exc.name}', exc.reason) from None
+        sc.controllers[kind] = dict(gains)
+
+
+def _parse_robot(sc, name, d):
+    key = f'robots.{name}'
+    _only(d, _ROBOT, key)
+    spec = RobotSpec(name)
+    has_leader, has_traj = 'leader' in d, 'trajectory' in d
+    if has_leader == has_traj:
+        raise ScenarioError(key, 'give exactly one of leader (a follower) or trajectory '
+                                 '(a leader)')
+    if 'disturbance' in d:
+        dist = _mapping(d['disturbance'], f'{key}.disturbance')
+        _only(dist, {'amplitude', 'frequency', 'offset', 'phase'}, f'{key}.disturbance')
+        spec.disturbance = {
+            'amplitude': _triple(dist.get('amplitude', 0.0), f'{key}.disturbance.amplitude'),
+            'frequency': number(dist.get('frequency', 0.0), f'{key}.disturbance.frequency',
+                                0.0, allow_equal=True),
+            'offset': _triple(dist.get('offset', 0.0), f'{key}.disturbance.offset'),
+            'phase': number(dist.get('phase', 0.0), f'{key}.disturbance.phase',
+                            expression=True)}
+    if 'fluctuation' in d:
+        fl = d['fluctuation']
+        if not isinstance(fl, list) or len(fl) != 2:
+            raise ScenarioError(f'{key}.fluctuation', 'must be [eps_a, eps_beta]')
+        spec.fluctuation = tuple(number(v, f'{key}.fluctuation[{i}]') for i, v in enumerate(fl))
+        if any(abs(v) >= 1.0 for v in spec.fluctuation):
+            raise ScenarioError(f'{key}.fluctuation', 'entries must be within (-1, 1)')
+    if 'velocity' in d:
+        vel = _mapping(d['velocity'], f'{key}.velocity')
+        _only(vel, {'v', 'omega'}, f'{key}.velocity')
+        spec.velocity = (number(vel.get('v', 0.0), f'{key}.velocity.v'),
+                         number(vel.get('omega', 0.0), f'{key}.velocity.omega'))
+    if 'pose' in d and 'initial' in d:
+        raise ScenarioError(key, 'give the initial state as pose or as initial (l, psi), '
+                                 'not both')
+    if 'pose' in d:
+        pose = _mapping(d['pose'], f'{key}.pose')
+        _only(pose, {'x', 'y', 'theta'}, f'{key}.pose')
+        spec.pose = tuple(number(pose.get(k, 0.0), f'{key}.pose.{k}', expression=(k == 'theta'))
+                          for k in ('x', 'y', 'theta'))
+    if 'respawn' in d:
+        if not isinstance(d['respawn'], bool):
+            raise ScenarioError(f'{key}.respawn', 'must be true or false')
+        spec.respawn = d['respawn']
+    if has_traj:
+        _parse_leader(spec, d, key)
+    else:
+        _parse_follower(sc, spec, d, key)
+    return spec
+
+
+def _parse_leader(spec, d, key):
+    traj = _mapping(d['trajectory'], f'{key}.trajectory')
+    kind = traj.get('type')
+    if kind not in TRAJECTORIES:
+        raise ScenarioError(f'{key}.trajectory.type', f'must be one of '
+                                                      f'{", ".join(TRAJECTORIES)}, got {kind!r}')
+    allowed = {'circle': {'v', 'omega'}, 'line': {'v'}, 'figure_eight': {'size', 'period'},
+               'waypoints': {'points', 'v'}}[kind]
+    params = {}
+    for k, v in traj.items():
+        if k == 'type':
+            continue
+        if k not in allowed:
+            raise ScenarioError(f'{key}.trajectory.{k}', f'unknown key for a {kind} '
+                                                         f'(allowed: {", ".join(sorted(allowed))})')
+        if k == 'points':
+            if not isinstance(v, list) or len(v) < 2:
+                raise ScenarioError(f'{key}.trajectory.points', 'needs at least two [x, y]')
+            pts = []
+            for i, p in enumerate(v):
+                if not isinstance(p, list) or len(p) != 2:
+                    raise ScenarioError(f'{key}.trajectory.points[{i}]', 'must be [x, y]')
+                pts.append([number(c, f'{key}.trajectory.points[{i}]') for c in p])
+            params[k] = pts
+        else:
+            minimum = 0.0 if k in ('size', 'period') else None
+            params[k] = number(v, f'{key}.trajectory.{k}', minimum)
+    spec.trajectory = (kind, params)
+    gains = _mapping(d.get('tracking_gains', {}) or {}, f'{key}.tracking_gains')
+    _only(gains, {'k_v', 'k_omega', 'k_x', 'k_y', 'k_theta'}, f'{key}.tracking_gains')
+    spec.tracking_gains = {k: number(v, f'{key}.tracking_gains.{k}', 0.0)
+                           for k, v in gains.items()}
+    if spec.pose is None:
+        spec.pose = (0.0, 0.0, 0.0)
+    for bad in ('desired', 'controller', 'gains', 'initial'):
+        if bad in d:
+            raise ScenarioError(f'{key}.{bad}', 'only followers (robots with a leader) take it')
+
+
+def _parse_follower(sc, spec, d, key):
+    leader = d['leader']
+    if not isinstance(leader, str):
+        raise ScenarioError(f'{key}.leader', f'must be a robot name, got {leader!r}')
+    spec.leader = leader
+    if 'tracking_gains' in d:
+        raise ScenarioError(f'{key}.tracking_gains', 'only leaders take it')
+    if 'initial' in d:
+        ini = _mapping(d['initial'], f'{key}.initial')
+        _only(ini, {'l', 'psi', 'theta'}, f'{key}.initial')
+        for k in ('l', 'psi'):
+            if k not in ini:
+                raise ScenarioError(f'{key}.initial.{k}', 'missing')
+        spec.initial_relative = (number(ini['l'], f'{key}.initial.l', 0.0),
+                                 number(ini['psi'], f'{key}.initial.psi', expression=True),
+                                 number(ini.get('theta', 0.0), f'{key}.initial.theta',
+                                        expression=True))
+    elif spec.pose is None:
+        raise ScenarioError(key, 'a follower needs its initial state: pose or initial (l, psi)')
+    if 'desired' not in d:
+        raise ScenarioError(f'{key}.desired', 'missing: the desired (l, psi) of the follower')
+    des = _mapping(d['desired'], f'{key}.desired')
+    _only(des, {'l', 'psi'}, f'{key}.desired')
+    for k in ('l', 'psi'):
+        if k not in des:
+            raise ScenarioError(f'{key}.desired.{k}', 'missing')
+    spec.desired = (number(des['l'], f'{key}.desired.l', 0.0),
+                    number(des['psi'], f'{key}.desired.psi', expression=True))
+    spec.controller = d.get('controller', 'dit_smc_ndob')
+    if spec.controller not in CONTROLLERS:
+        raise ScenarioError(f'{key}.controller', f'unknown controller {spec.controller!r} '
+                                                 f'(known: {", ".join(CONTROLLERS)})')
+    spec.gains = dict(_mapping(d.get('gains', {}) or {}, f'{key}.gains'))
+    try:
+        CONTROLLERS[spec.controller].validate(dict(sc.controllers.get(spec.controller, {}),
+                                                   **spec.gains))
+    except ParameterError as exc:
+        raise ScenarioError(f'{key}.gains.{exc.name}', exc.reason) from None
+    if 'limits' in d:
+        lim = _mapping(d['limits'], f'{key}.limits')
+        _only(lim, {'a_max', 'beta_max'}, f'{key}.limits')
+        spec.limits = tuple(_limit(lim.get(k, math.inf), f'{key}.limits.{k}')
+                            for k in ('a_max', 'beta_max'))
+    if 'odom_timeout' in d:
+        spec.odom_timeout = number(d['odom_timeout'], f'{key}.odom_timeout', 0.0)
+
+
+def _limit(value, key):
+    if isinstance(value, str) and value.lower() in ('inf', '.inf'):
+        return math.inf
+    if isinstance(value, float) and math.isinf(value) and value > 0:
+        return math.inf
+    return number(value, key, 0.0)
+
+
+def _order_and_place(sc, specs):
+    """Order robots leaders-first, reject unknown leaders and cycles, place relative starts."""
+    for name, spec in specs.items():
+        if spec.leader is not None and spec.leader not in specs:
+            raise ScenarioError(f'robots.{name}.leader', f'unknown robot {spec.leader!r}')
+        if spec.leader == name:
+            raise ScenarioError(f'robots.{name}.leader', 'a robot cannot follow itself')
+    ordered = {}
+    remaining = dict(specs)
+    while remaining:
+        ready = [n for n, s in remaining.items() if s.leader is None or s.leader in ordered]
+        if not ready:
+            cycle = ' -> '.join(sorted(remaining))
+            raise ScenarioError(f'robots.{sorted(remaining)[0]}.leader',
+                                f'the leader graph has a cycle among {cycle}')
+        for n in ready:
+            ordered[n] = remaining.pop(n)
+    from formation_control.geometry import place_follower
+    for spec in ordered.values():
+        if spec.initial_relative is not None:
+            lx, ly, lth = ordered[spec.leader].pose
+            l0, psi0, th0 = spec.initial_relative
+            x, y = place_follower(lx, ly, lth, l0, psi0, th0, sc.robot_radius)
+            spec.pose = (x, y, th0)
+    return ordered

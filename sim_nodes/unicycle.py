@@ -1,0 +1,169 @@
+"""Unicycle robot dynamics of the seed paper's eq. (2), integrated with fixed-step RK4.
+
+Pure Python (no rclpy): the simulator node and the offline closed loop both step robots
+through this module, which is what makes a lockstep run reproduce the offline loop exactly.
+
+Model (DERIVATION.md §1), for one robot with effective input ũ = (I + Δ)u, u = [a, β]
+(m/s², rad/s²) and disturbance π = [π_x, π_y, π_θ]:
+
+    p̈ = ã e(θ) + ω J ṗ + π_xy,        θ̈ = β̃ + π_θ,
+
+with e(θ) = (cos θ, sin θ) and J the rotation by +90°. A planar disturbance with a lateral
+component makes the robot slip sideways (``slip=True``, eq. (2) literally, six states
+x, y, θ, ẋ, ẏ, ω). With ``slip=False`` the planar disturbance is projected on the heading and
+the robot keeps the rolling constraint (five states x, y, θ, v, ω with v̇ = ã + π_xy·e(θ)).
+
+The kinematic model (``model='kinematic'``) takes velocity commands (v, ω) directly.
+"""
+
+import math
+import random
+
+TWO_PI = 2.0 * math.pi
+
+
+class Disturbance:
+    """π(t) = offset + amplitude · sin(2π f t + phase), per axis (x, y, θ).
+
+    The paper's eq. (36): leader amplitude 0.5 and f = 1 Hz, followers 0.2 and f = 0.5 Hz,
+    equal on all three axes. Units: m/s² (x, y) and rad/s² (θ).
+    """
+
+    __slots__ = ('amplitude', 'frequency', 'phase', 'offset')
+
+    def __init__(self, amplitude=(0.0, 0.0, 0.0), frequency=0.0, phase=0.0,
+                 offset=(0.0, 0.0, 0.0)):
+        self.amplitude = tuple(float(a) for a in amplitude)
+        self.frequency = float(frequency)
+        self.phase = float(phase)
+        self.offset = tuple(float(o) for o in offset)
+
+    def __call__(self, t):
+        """Return (π_x, π_y, π_θ) at time t (s)."""
+        s = math.sin(TWO_PI * self.frequency * t + self.phase)
+        ax, ay, at = self.amplitude
+        ox, oy, ot = self.offset
+        return ox + ax * s, oy + ay * s, ot + at * s
+
+
+def draw_fluctuation(seed, robot_name, half_range=0.15):
+    """Draw Δ = diag(ε, ε') once per robot, uniform in [-half_range, half_range] (eq. (35)).
+
+    The paper's 0.3·rand() − 0.15 is half_range = 0.15. Seeded per (seed, robot_name), so the
+    simulator node and the offline loop draw the same values.
+    """
+    rng = random.Random(f'{seed}:{robot_name}')
+    return (2.0 * half_range * rng.random() - half_range,
+            2.0 * half_range * rng.random() - half_range)
+
+
+class UnicycleRobot:
+    """One robot: state, parameter fluctuation, disturbance; stepped with RK4.
+
+    ``state`` is always reported as (x, y, θ, ẋ, ẏ, ω): world-frame position, heading, world-frame
+    velocity and yaw rate. θ is not wrapped (it is the integral of ω).
+    """
+
+    def __init__(self, x=0.0, y=0.0, theta=0.0, v=0.0, omega=0.0, v_lat=0.0,
+                 fluctuation=(0.0, 0.0), disturbance=None, slip=True, model='dynamic'):
+        if model not in ('dynamic', 'kinematic'):
+            raise ValueError(f"model must be 'dynamic' or 'kinematic', got {model!r}")
+        self.model = model
+        self.slip = bool(slip)
+        self.fluctuation = (float(fluctuation[0]), float(fluctuation[1]))
+        self.disturbance = disturbance if disturbance is not None else Disturbance()
+        c, s = math.cos(theta), math.sin(theta)
+        if not self.slip:
+            v_lat = 0.0
+        self._initial = (float(x), float(y), float(theta),
+                         v * c - v_lat * s, v * s + v_lat * c, float(omega))
+        self.reset()
+
+    def reset(self):
+        """Return to the initial state."""
+        self.state = self._initial
+
+    # --- derivatives ---------------------------------------------------------------------------
+    def _deriv_slip(self, st, t, a, b):
+        # eq. (2) literally: ẍ = ã cos θ − ω ẏ + π_x, ÿ = ã sin θ + ω ẋ + π_y, θ̈ = β̃ + π_θ
+        _, _, th, vx, vy, w = st
+        px, py, pt = self.disturbance(t)
+        return (vx, vy, w,
+                a * math.cos(th) - w * vy + px,
+                a * math.sin(th) + w * vx + py,
+                b + pt)
+
+    def _deriv_noslip(self, st, t, a, b):
+        # (x, y, θ, v, ω): ẋ = v cos θ, ẏ = v sin θ, v̇ = ã + π_xy·e(θ), ω̇ = β̃ + π_θ
+        _, _, th, v, w = st
+        c, s = math.cos(th), math.sin(th)
+        px, py, pt = self.disturbance(t)
+        return (v * c, v * s, w, a + px * c + py * s, b + pt)
+
+    def step(self, command, t0, duration, substeps=1):
+        """Advance by ``duration`` seconds from time ``t0`` holding ``command`` constant.
+
+        ``command`` is (a, β) for the dynamic model, (v, ω) for the kinematic one. Fixed-step
+        RK4 with ``substeps`` equal steps (zero-order hold of the input over the period).
+        """
+        h = duration / substeps
+        if self.model == 'kinematic':
+            self._step_kinematic(command, h, substeps)
+            return
+        eps_a, eps_b = self.fluctuation
+        a = (1.0 + eps_a) * command[0]
+        b = (1.0 + eps_b) * command[1]
+        if self.slip:
+            f = self._deriv_slip
+            y = self.state
+        else:
+            f = self._deriv_noslip
+            x, yy, th, vx, vy, w = self.state
+            y = (x, yy, th, vx * math.cos(th) + vy * math.sin(th), w)
+        n = len(y)
+        half = 0.5 * h
+        sixth = h / 6.0
+        for j in range(substeps):
+            t = t0 + j * h
+            k1 = f(y, t, a, b)
+            k2 = f(tuple(y[i] + half * k1[i] for i in range(n)), t + half, a, b)
+            k3 = f(tuple(y[i] + half * k2[i] for i in range(n)), t + half, a, b)
+            k4 = f(tuple(y[i] + h * k3[i] for i in range(n)), t + h, a, b)
+            y = tuple(y[i] + sixth * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+                      for i in range(n))
+        if self.slip:
+            self.state = y
+        else:
+            x, yy, th, v, w = y
+            self.state = (x, yy, th, v * math.cos(th), v * math.sin(th), w)
+
+    def _step_kinematic(self, command, h, substeps):
+        # Unicycle kinematics (eq. (1)) with the commanded (v, ω), exact arc integration.
+        v, w = float(command[0]), float(command[1])
+        x, y, th = self.state[0], self.state[1], self.state[2]
+        for _ in range(substeps):
+            if abs(w) > 1e-12:
+                x += v / w * (math.sin(th + w * h) - math.sin(th))
+                y -= v / w * (math.cos(th + w * h) - math.cos(th))
+            else:
+                x += v * h * math.cos(th)
+                y += v * h * math.sin(th)
+            th += w * h
+        self.state = (x, y, th, v * math.cos(th), v * math.sin(th), w)
+
+    def effective_input(self, command):
+        """Return ũ = (I + Δ)u, the acceleration the robot actually gets."""
+        return ((1.0 + self.fluctuation[0]) * command[0],
+                (1.0 + self.fluctuation[1]) * command[1])
+
+
+def odom_fields(state):
+    """Express a state as the Odometry fields the simulator publishes (REP 105).
+
+    Returns (x, y, q_z, q_w, v, v_lat, ω): pose in the world frame as a yaw-only quaternion,
+    twist in the body frame (v = ṗ·e(θ) forward, v_lat = ṗ·e⊥(θ) lateral slip speed).
+    """
+    x, y, th, vx, vy, w = state
+    c, s = math.cos(th), math.sin(th)
+    return (x, y, math.sin(0.5 * th), math.cos(0.5 * th),
+            vx * c + vy * s, -vx * s + vy * c, w)
