@@ -125,6 +125,10 @@ setup(
             'pytest==9.2.0',
             'flake8==7.5.0',
             'flake8-docstrings==1.7.0',
+            # test_install_layout.py also checks a real `colcon build` (colcon-core needs
+            # setuptools < 80, hence setuptools 79 in config/constraints.txt)
+            'colcon-core==0.21.3',
+            'colcon-ros==0.5.0',
         ],
     },
     zip_safe=False,

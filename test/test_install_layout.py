@@ -1,12 +1,12 @@
 """The installed package has the ROS 2 layout that ``ros2 run`` and the ament index rely on.
 
-Checked for the installation that this Python sees (``pip install .`` into the venv running
-the tests, or a colcon install prefix on ``PYTHONPATH``):
+Checked for the installation that this Python sees (``pip install .`` into the venv running the
+tests), and for a ``colcon build`` of the source tree into a temporary workspace:
 
 * ``share/ament_index/resource_index/packages/formation_control`` (the package marker),
 * ``share/formation_control/package.xml`` and ``share/formation_control/config/``,
-* an executable ``lib/formation_control/<name>`` for every console script, and for pip installs
-  a launcher there whose target ``bin/<name>`` exists.
+* an executable ``lib/formation_control/<name>`` for every console script: under pip a launcher
+  whose target ``bin/<name>`` exists, under colcon the console script itself (no launcher).
 
 Also checks that README.md's two commands share one set-up.
 """
@@ -15,6 +15,8 @@ from importlib import metadata
 import os
 from pathlib import Path
 import re
+import shutil
+import subprocess
 import sys
 
 import pytest
@@ -27,6 +29,13 @@ CONSOLE_SCRIPTS = NODES + ('formation-run', 'formation-paper', 'formation-analyz
 LAUNCHER_MARKER = 'formation_control ros2-run launcher'
 
 
+def _skip_or_fail(message):
+    """Skip when run by hand; fail under CI, where everything must be there."""
+    if os.environ.get('CI'):
+        pytest.fail(message)
+    pytest.skip(message)
+
+
 def _installed_distribution():
     """Return the installed distribution, ignoring build metadata in the source tree.
 
@@ -34,37 +43,73 @@ def _installed_distribution():
     leaves ``formation_control.egg-info``: that one is not an installation.
     """
     for dist in metadata.distributions(name=PACKAGE):
-        location = Path(dist.locate_file('')).resolve()
-        if location != ROOT and ROOT not in location.parents:
+        if Path(dist.locate_file('')).resolve() != ROOT:
             return dist
     return None
 
 
+class Installation:
+    """An install prefix of the package and its distribution metadata."""
+
+    def __init__(self, kind, prefix, dist):
+        self.kind, self.prefix, self.dist = kind, Path(prefix), dist
+
+    def console_scripts(self):
+        return {ep.name: ep for ep in self.dist.entry_points if ep.group == 'console_scripts'}
+
+
 @pytest.fixture(scope='module')
-def distribution():
+def pip_install():
     dist = _installed_distribution()
     if dist is None:
-        pytest.skip(f'{PACKAGE} is not installed (run the README test command)')
-    return dist
+        _skip_or_fail(f'{PACKAGE} is not installed (run the README test command)')
+    # <prefix>/lib/pythonX.Y/site-packages holds the distribution's metadata
+    prefix = Path(dist.locate_file('')).resolve().parents[2]
+    if (dist.read_text('INSTALLER') or '').strip() == 'pip':
+        assert prefix == Path(sys.prefix).resolve(), (prefix, sys.prefix)
+    return Installation('pip', prefix, dist)
 
 
 @pytest.fixture(scope='module')
-def prefix(distribution):
-    """Install prefix: <prefix>/lib/pythonX.Y/site-packages holds the distribution."""
-    site_packages = Path(distribution.locate_file('')).resolve()
-    found = site_packages.parents[2]
-    if (distribution.read_text('INSTALLER') or '').strip() == 'pip':
-        assert found == Path(sys.prefix).resolve(), (found, sys.prefix)
-    return found
+def colcon_install(tmp_path_factory):
+    """``colcon build`` of the source tree into a temporary workspace (about 2 s)."""
+    colcon = shutil.which('colcon', path=str(Path(sys.executable).parent)) \
+        or shutil.which('colcon')
+    if colcon is None:
+        _skip_or_fail('colcon is not installed (install the test extra: pip install ".[test]")')
+    work = tmp_path_factory.mktemp('colcon')
+    env = dict(os.environ, COLCON_HOME=str(work / 'colcon_home'))
+    built = subprocess.run([colcon, '--log-base', str(work / 'log'), 'build',
+                            '--base-paths', str(ROOT), '--build-base', str(work / 'build'),
+                            '--install-base', str(work / 'install'),
+                            '--event-handlers', 'console_direct-'],
+                           cwd=work, env=env, capture_output=True, text=True, timeout=300)
+    assert built.returncode == 0, built.stdout + built.stderr
+    prefix = work / 'install' / PACKAGE
+    # colcon builds an ament_python package (which registers itself in AMENT_PREFIX_PATH) only
+    # when it accepts package.xml (a valid maintainer e-mail...); else a plain Python package
+    hook = prefix / 'share' / PACKAGE / 'hook' / 'ament_prefix_path.dsv'
+    assert hook.is_file(), f'colcon did not build {PACKAGE} as ros.ament_python'
+    site_packages = list(prefix.glob('lib/python*/site-packages'))
+    assert len(site_packages) == 1, site_packages
+    dists = [d for d in metadata.distributions(path=[str(site_packages[0])])
+             if d.metadata['Name'].replace('-', '_') == PACKAGE]
+    assert len(dists) == 1, dists
+    return Installation('colcon', prefix, dists[0])
 
 
-def test_ament_index_marker(prefix):
-    marker = prefix / 'share' / 'ament_index' / 'resource_index' / 'packages' / PACKAGE
+@pytest.fixture(scope='module', params=['pip', 'colcon'])
+def installation(request):
+    return request.getfixturevalue(request.param + '_install')
+
+
+def test_ament_index_marker(installation):
+    marker = installation.prefix / 'share/ament_index/resource_index/packages' / PACKAGE
     assert marker.is_file(), marker
 
 
-def test_share_package_xml_and_config(prefix):
-    share = prefix / 'share' / PACKAGE
+def test_share_package_xml_and_config(installation):
+    share = installation.prefix / 'share' / PACKAGE
     assert (share / 'package.xml').is_file()
     assert f'<name>{PACKAGE}</name>' in (share / 'package.xml').read_text()
     assert (share / 'config').is_dir()
@@ -75,32 +120,24 @@ def test_share_package_xml_and_config(prefix):
     assert not missing, f'config files not installed (reinstall the package?): {missing}'
 
 
-def test_console_scripts_declared(distribution):
-    declared = {ep.name for ep in distribution.entry_points if ep.group == 'console_scripts'}
-    assert declared == set(CONSOLE_SCRIPTS)
+def test_console_scripts_declared(installation):
+    assert set(installation.console_scripts()) == set(CONSOLE_SCRIPTS)
 
 
 @pytest.mark.parametrize('name', CONSOLE_SCRIPTS)
-def test_ros2_run_executable(prefix, name):
-    executable = prefix / 'lib' / PACKAGE / name
+def test_ros2_run_executable(installation, name):
+    executable = installation.prefix / 'lib' / PACKAGE / name
     assert executable.is_file(), f'{executable} missing: `ros2 run {PACKAGE} {name}` fails'
     assert os.access(executable, os.X_OK), f'{executable} is not executable'
     text = executable.read_text(errors='replace')
-    if LAUNCHER_MARKER in text:  # pip install: the launcher execs <prefix>/bin/<name>
-        target = prefix / 'bin' / name
-        assert f'/../../bin/{name}"' in text
+    if installation.kind == 'pip':  # a launcher that execs <prefix>/bin/<name>
+        assert LAUNCHER_MARKER in text, text
+        assert f'"$(dirname "$0")/../../bin/{name}" "$@"' in text, text
+        target = installation.prefix / 'bin' / name
         assert target.is_file() and os.access(target, os.X_OK), target
-    else:  # colcon install: the console script itself
-        assert f'from {ep_module(name)} import' in text or 'load_entry_point' in text \
-            or 'entry_points' in text, text
-
-
-def ep_module(name):
-    """Return the module that console script ``name`` runs, from the installed metadata."""
-    for ep in _installed_distribution().entry_points:
-        if ep.group == 'console_scripts' and ep.name == name:
-            return ep.module
-    raise LookupError(name)
+    else:  # colcon: the console script itself, never overwritten by a launcher
+        assert LAUNCHER_MARKER not in text, text
+        assert text.startswith('#!') and name in text, text
 
 
 def _readme_command(marker):
@@ -108,9 +145,9 @@ def _readme_command(marker):
     match = re.search(r'<!-- ' + re.escape(marker) + r' -->\s*```[a-z]*\n(.*?)\n```',
                       (ROOT / 'README.md').read_text(), re.S)
     assert match, f'README.md has no fenced block after <!-- {marker} -->'
-    command = match.group(1)
-    assert '\n' not in command.strip(), f'the {marker} must be a single line'
-    return command.strip()
+    command = match.group(1).strip()
+    assert '\n' not in command, f'the {marker} must be a single line'
+    return command
 
 
 def test_readme_commands_share_the_set_up():
