@@ -125,11 +125,10 @@ def simulate(scenario, steps=None):
             a, b, problem = fol.command(meas[lead_of[name]], meas[name], t)
             u[name] = (a, b)
             log = logs[name]
-            fs = fol.state
             ctrl = fol.controller
             log['braking'].append(problem is not None)
-            log['l'].append(fs.l)
-            log['psi'].append(fs.psi)
+            log['l'].append(fol.state.l if fol.state is not None else math.nan)
+            log['psi'].append(fol.state.psi if fol.state is not None else math.nan)
             log['e_l'].append(ctrl.e[0])
             log['e_psi'].append(ctrl.e[1])
             log['s_l'].append(ctrl.s[0])
@@ -137,6 +136,8 @@ def simulate(scenario, steps=None):
             log['dhat_l'].append(ctrl.dhat[0])
             log['dhat_psi'].append(ctrl.dhat[1])
         for name, fol in followers.items():
+            if not fol.controller.uses_observer:
+                continue
             lead = lead_of[name]
             d1, d2 = lumped_disturbance(fol.state, u[name], u[lead], robots[name],
                                         robots[lead], t)
@@ -150,6 +151,8 @@ def simulate(scenario, steps=None):
     fol_arrays = {}
     for name, log in logs.items():
         arr = {k: np.asarray(v, dtype=float) for k, v in log.items()}
+        if not followers[name].controller.uses_observer:
+            arr['ed_l'] = arr['ed_psi'] = np.full(len(t_log), np.nan)
         arr['has_observer'] = followers[name].controller.uses_observer
         arr['saturation_count'] = followers[name].controller.saturation_count
         fol_arrays[name] = arr

@@ -60,8 +60,9 @@ class RobotMeasurement:
 
     def is_finite(self):
         """Return True when every field is a finite number."""
-        return all(math.isfinite(f) for f in (self.x, self.y, self.theta, self.v,
-                                               self.v_lat, self.omega))
+        isfinite = math.isfinite
+        return (isfinite(self.x) and isfinite(self.y) and isfinite(self.theta)
+                and isfinite(self.v) and isfinite(self.v_lat) and isfinite(self.omega))
 
 
 class FormationState:

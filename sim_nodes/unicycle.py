@@ -84,15 +84,6 @@ class UnicycleRobot:
         self.state = self._initial
 
     # --- derivatives ---------------------------------------------------------------------------
-    def _deriv_slip(self, st, t, a, b):
-        # eq. (2) literally: ẍ = ã cos θ − ω ẏ + π_x, ÿ = ã sin θ + ω ẋ + π_y, θ̈ = β̃ + π_θ
-        _, _, th, vx, vy, w = st
-        px, py, pt = self.disturbance(t)
-        return (vx, vy, w,
-                a * math.cos(th) - w * vy + px,
-                a * math.sin(th) + w * vx + py,
-                b + pt)
-
     def _deriv_noslip(self, st, t, a, b):
         # (x, y, θ, v, ω): ẋ = v cos θ, ẏ = v sin θ, v̇ = ã + π_xy·e(θ), ω̇ = β̃ + π_θ
         _, _, th, v, w = st
@@ -114,28 +105,63 @@ class UnicycleRobot:
         a = (1.0 + eps_a) * command[0]
         b = (1.0 + eps_b) * command[1]
         if self.slip:
-            f = self._deriv_slip
-            y = self.state
-        else:
-            f = self._deriv_noslip
-            x, yy, th, vx, vy, w = self.state
-            y = (x, yy, th, vx * math.cos(th) + vy * math.sin(th), w)
-        n = len(y)
+            self.state = self._rk4_slip(self.state, a, b, t0, h, substeps)
+            return
+        x, yy, th, vx, vy, w = self.state
+        y = (x, yy, th, vx * math.cos(th) + vy * math.sin(th), w)
+        f = self._deriv_noslip
         half = 0.5 * h
         sixth = h / 6.0
         for j in range(substeps):
             t = t0 + j * h
             k1 = f(y, t, a, b)
-            k2 = f(tuple(y[i] + half * k1[i] for i in range(n)), t + half, a, b)
-            k3 = f(tuple(y[i] + half * k2[i] for i in range(n)), t + half, a, b)
-            k4 = f(tuple(y[i] + h * k3[i] for i in range(n)), t + h, a, b)
+            k2 = f(tuple(y[i] + half * k1[i] for i in range(5)), t + half, a, b)
+            k3 = f(tuple(y[i] + half * k2[i] for i in range(5)), t + half, a, b)
+            k4 = f(tuple(y[i] + h * k3[i] for i in range(5)), t + h, a, b)
             y = tuple(y[i] + sixth * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
-                      for i in range(n))
-        if self.slip:
-            self.state = y
-        else:
-            x, yy, th, v, w = y
-            self.state = (x, yy, th, v * math.cos(th), v * math.sin(th), w)
+                      for i in range(5))
+        x, yy, th, v, w = y
+        self.state = (x, yy, th, v * math.cos(th), v * math.sin(th), w)
+
+    def _rk4_slip(self, state, a, b, t0, h, substeps):
+        """RK4 of the literal eq. (2), unrolled (this is the simulator's hot loop).
+
+        Positions and heading integrate the velocities; the velocity derivatives are
+        ẍ = ã cos θ − ω ẏ + π_x, ÿ = ã sin θ + ω ẋ + π_y, ω̇ = β̃ + π_θ.
+        """
+        x, y, th, vx, vy, w = state
+        dist = self.disturbance
+        cos, sin = math.cos, math.sin
+        half = 0.5 * h
+        sixth = h / 6.0
+        for j in range(substeps):
+            t = t0 + j * h
+            px, py, pt = dist(t)
+            ax1 = a * cos(th) - w * vy + px
+            ay1 = a * sin(th) + w * vx + py
+            aw1 = b + pt
+            # stage 2 at t + h/2 with state + h/2 k1
+            th2, vx2, vy2, w2 = th + half * w, vx + half * ax1, vy + half * ay1, w + half * aw1
+            px, py, pt = dist(t + half)
+            ax2 = a * cos(th2) - w2 * vy2 + px
+            ay2 = a * sin(th2) + w2 * vx2 + py
+            aw2 = b + pt
+            th3, vx3, vy3, w3 = th + half * w2, vx + half * ax2, vy + half * ay2, w + half * aw2
+            ax3 = a * cos(th3) - w3 * vy3 + px
+            ay3 = a * sin(th3) + w3 * vx3 + py
+            aw3 = b + pt
+            th4, vx4, vy4, w4 = th + h * w3, vx + h * ax3, vy + h * ay3, w + h * aw3
+            px, py, pt = dist(t + h)
+            ax4 = a * cos(th4) - w4 * vy4 + px
+            ay4 = a * sin(th4) + w4 * vx4 + py
+            aw4 = b + pt
+            x += sixth * (vx + 2.0 * vx2 + 2.0 * vx3 + vx4)
+            y += sixth * (vy + 2.0 * vy2 + 2.0 * vy3 + vy4)
+            th += sixth * (w + 2.0 * w2 + 2.0 * w3 + w4)
+            vx += sixth * (ax1 + 2.0 * ax2 + 2.0 * ax3 + ax4)
+            vy += sixth * (ay1 + 2.0 * ay2 + 2.0 * ay3 + ay4)
+            w += sixth * (aw1 + 2.0 * aw2 + 2.0 * aw3 + aw4)
+        return x, y, th, vx, vy, w
 
     def _step_kinematic(self, command, h, substeps):
         # Unicycle kinematics (eq. (1)) with the commanded (v, ω), exact arc integration.
