@@ -1,0 +1,207 @@
+"""Controllers and the NDOB against DERIVATION §5–7: closed forms, an independent numpy
+implementation of the law, the paper's sign error, and parameter validation."""
+
+import math
+
+import numpy as np
+import pytest
+
+from formation_control.closed_loop import simulate
+from formation_control.controllers import CONTROLLERS, make_controller, ParameterError
+from formation_control.controllers.base import sig
+from formation_control.controllers.dit_smc import DitSmcNdob, settling_estimate
+from formation_control.geometry import FormationState, RobotMeasurement
+from formation_control.observer import SampledNDOB
+from formation_control.scenario import load_scenario
+
+PAPER = 'config/scenarios/paper_circle.yaml'
+
+
+@pytest.fixture(scope='module')
+def paper():
+    import os
+    return load_scenario(os.path.join(os.path.dirname(__file__), '..', PAPER))
+
+
+def test_signed_powers_of_negative_numbers():
+    assert sig(-8.0, 1.0 / 3.0) == pytest.approx(-2.0)          # real odd root
+    assert sig(-2.0, 9.0 / 7.0) == pytest.approx(-(2.0 ** (9.0 / 7.0)))
+    assert sig(2.0, 9.0 / 7.0) == pytest.approx(2.0 ** (9.0 / 7.0))
+    assert sig(0.0, 3.0 / 5.0) == 0.0
+    assert not isinstance(sig(-0.5, 3.0 / 5.0), complex)
+    assert sig(-0.5, 3.0 / 5.0) == pytest.approx(-(0.5 ** 0.6))
+
+
+def measurement_pair(rng):
+    leader = RobotMeasurement(0.0, 0.0, rng.uniform(-3, 3), rng.uniform(0, 1),
+                              rng.uniform(-0.1, 0.1), rng.uniform(-1, 1))
+    follower = RobotMeasurement(rng.uniform(-1, -0.2), rng.uniform(-0.5, 0.5),
+                                rng.uniform(-3, 3), rng.uniform(0, 1), rng.uniform(-0.1, 0.1),
+                                rng.uniform(-1, 1))
+    return FormationState(leader, follower, 0.05)
+
+
+def reference_dit_law(fs, ref, e_integral, dhat, p):
+    """DERIVATION §5–6 written with numpy arrays, independently of the controller code."""
+    y = np.array([fs.l, fs.psi])
+    yd = np.array([fs.l_dot, fs.psi_dot])
+    e0 = y - np.array(ref[:2])
+    e0[1] = (e0[1] + np.pi) % (2 * np.pi) - np.pi
+    de0 = yd - np.array(ref[2:4])
+    a1 = np.array(p['p1']) / np.array(p['q1'])
+    a2 = np.array(p['q2']) / np.array(p['p2'])
+    gam, lam = np.array(p['gamma']), np.array(p['lam'])
+    e1 = np.sign(de0) * np.abs(de0) ** a1 + gam * e0
+    e_i = -e1 / lam if e_integral is None else np.array(e_integral)
+    s = e1 + lam * e_i
+    phi = gam * de0 + lam * np.sign(e1) * np.abs(e1) ** a2
+    big_a = np.maximum(np.abs(de0) ** (a1 - 1), p['epsilon'])
+    term = p['k_e'] * np.linalg.norm(phi) / np.sum(np.abs(s)) * s / (a1 * big_a) \
+        if np.any(s != 0) else np.zeros(2)
+    v = np.array(ref[4:]) - dhat - np.array(p['K']) * np.sign(s) - np.array(p['eta']) * s - term
+    g = np.array(fs.decoupling())
+    return np.linalg.solve(g, v), s
+
+
+def test_dit_smc_step_matches_an_independent_implementation():
+    rng = np.random.default_rng(11)
+    ctrl = make_controller('dit_smc', 0.01, 0.05)
+    p = ctrl.params
+    ref = (0.13, math.pi / 2, 0.0, 0.0, 0.1, -0.2)
+    for k in range(50):
+        fs = measurement_pair(rng)
+        e_int = ctrl.e_integral
+        expected_u, expected_s = reference_dit_law(fs, ref, e_int, np.zeros(2), p)
+        u = ctrl.step(fs, ref)
+        np.testing.assert_allclose(u, expected_u, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(ctrl.s, expected_s, rtol=1e-10, atol=1e-12)
+        if k == 0:
+            assert ctrl.s == (0.0, 0.0)   # DIT starts on the surface: s(0) = 0
+
+
+def test_sliding_variable_starts_at_zero_in_the_paper_scenario(paper):
+    run = simulate(paper, steps=2)
+    for name in paper.followers:
+        assert run.followers[name]['s_l'][0] == 0.0
+        assert run.followers[name]['s_psi'][0] == 0.0
+        assert run.followers[name]['s_l'][1] != 0.0 or run.followers[name]['s_psi'][1] != 0.0
+
+
+class PrintedSignDitSmcNdob(DitSmcNdob):
+    """The paper's (31) as printed: −H⁻¹(d̂ − k sign(s) − η s) puts +K sign(s) + η s in v."""
+
+    name = 'printed_sign'
+
+    def _virtual_input(self, fs, ref):
+        v1, v2 = super()._virtual_input(fs, ref)
+        k1, k2 = self.params['K']
+        e1, e2 = self.params['eta']
+        s1, s2 = self.s
+        sg = (lambda x: (x > 0) - (x < 0))
+        return v1 + 2 * (k1 * sg(s1) + e1 * s1), v2 + 2 * (k2 * sg(s2) + e2 * s2)
+
+
+def test_printed_sign_diverges_where_the_corrected_law_converges(paper, monkeypatch):
+    corrected = simulate(paper)
+    monkeypatch.setitem(CONTROLLERS, 'printed_sign', PrintedSignDitSmcNdob)
+    printed = simulate(paper.with_controller('printed_sign'))
+    for name in paper.followers:
+        desired_l = paper.robots[name].desired[0]
+        good = corrected.followers[name]
+        bad = printed.followers[name]
+        assert abs(good['e_l'][-1]) < 2e-3
+        assert abs(good['e_psi'][-1]) < 5e-3
+        # as printed, the follower leaves the formation (DERIVATION §6: l ≈ 2.2–2.4 m)
+        assert np.nanmax(np.abs(bad['e_l'])) > 5 * desired_l
+
+
+def test_settling_time_matches_the_analytic_estimate(paper):
+    """2 % settling of dit_smc_ndob within 10 % of t1 (1 − 0.02^{1−a2}) (DERIVATION §5)."""
+    run = simulate(paper)
+    metrics = run.metrics()
+    ctrl = CONTROLLERS['dit_smc_ndob']
+    p = ctrl.validate(paper.gains_for('robot2'))
+    for name in paper.followers:
+        f = run.followers[name]
+        estimate = max(
+            settling_estimate(f['e_l'][0], p['gamma'][0], p['lam'][0], p['q2'][0] / p['p2'][0]),
+            settling_estimate(f['e_psi'][0], p['gamma'][1], p['lam'][1],
+                              p['q2'][1] / p['p2'][1]))
+        measured = metrics[name]['settling_time_2pct']
+        assert measured is not None
+        assert abs(measured - estimate) <= 0.1 * estimate, (name, measured, estimate)
+    # the paper scenario's own numbers (DERIVATION §5): 3.51 s (f2) and 3.37 s (f3)
+    assert settling_estimate(0.3 * math.pi, 4.0, 1.0, 7 / 9) == pytest.approx(3.51, abs=0.01)
+
+
+def test_ndob_error_decays_with_time_constant_one_over_c():
+    """Plant ÿ = G u + d with constant d: e_d(t) = e_d(0) exp(−c t) exactly at the samples."""
+    c, period = 20.0, 0.005
+    obs = SampledNDOB((c, 2 * c), period)
+    d = (1.5, -0.7)
+    yd = [0.3, -0.1]
+    rng = np.random.default_rng(5)
+    errors = []
+    for n in range(200):
+        dhat = obs.estimate(*yd)
+        errors.append((d[0] - dhat[0], d[1] - dhat[1]))
+        gu = tuple(rng.uniform(-1, 1, 2))
+        obs.update(*gu)
+        yd = [yd[k] + period * (gu[k] + d[k]) for k in range(2)]   # exact for constant input
+    errors = np.array(errors)
+    t = np.arange(200) * period
+    np.testing.assert_allclose(errors[:, 0], d[0] * np.exp(-c * t), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(errors[:, 1], d[1] * np.exp(-2 * c * t), rtol=1e-9, atol=1e-12)
+
+
+def test_ndob_closed_loop_error_starts_at_the_disturbance_and_decays(paper):
+    run = simulate(paper)
+    metrics = run.metrics()
+    for name in paper.followers:
+        f = run.followers[name]
+        # d̂(0) = 0, so e_d(0) = d(0)
+        assert f['dhat_l'][0] == 0.0 and f['dhat_psi'][0] == 0.0
+        assert metrics[name]['ndob_error_0'] > 1.0
+        # after 5/c = 0.1 s the initial error has decayed into the ripple floor
+        assert metrics[name]['ndob_error_rms'] < metrics[name]['ndob_error_0']
+
+
+@pytest.mark.parametrize('kind,params,name', [
+    ('dit_smc', {'p1': [8, 9]}, 'p1'),            # even
+    ('dit_smc', {'p1': [7, 9], 'q1': [7, 7]}, 'p1'),   # p1 == q1: a1 = 1
+    ('dit_smc', {'p2': [3, 9], 'q2': [5, 7]}, 'p2'),   # p2 < q2
+    ('dit_smc', {'p1': [15, 9], 'q1': [7, 7]}, 'p1'),  # a1 > 2
+    ('dit_smc', {'K': [-1, 2]}, 'K'),
+    ('dit_smc', {'gamma': 0}, 'gamma'),
+    ('dit_smc', {'k_e': float('nan')}, 'k_e'),
+    ('dit_smc_ndob', {'c': [50, -1]}, 'c'),
+    ('smc', {'typo': 1}, 'typo'),
+    ('super_twisting', {'k1': 'big'}, 'k1'),
+    ('nonsense', {}, 'controller'),
+])
+def test_bad_parameters_are_refused_with_their_name(kind, params, name):
+    with pytest.raises(ParameterError) as info:
+        make_controller(kind, 0.01, 0.05, params)
+    assert info.value.name == name
+    assert name in str(info.value)
+
+
+def test_runtime_parameter_change_is_all_or_nothing():
+    ctrl = make_controller('dit_smc_ndob', 0.01, 0.05)
+    with pytest.raises(ParameterError):
+        ctrl.set_params({'K': [3.0, 3.0], 'p1': [8, 8]})
+    assert ctrl.params['K'] == (2.0, 2.0)
+    ctrl.set_params({'K': [3.0, 3.0]})
+    assert ctrl.params['K'] == (3.0, 3.0)
+    for bad in ({'a_max': 0.0}, {'beta_max': -1.0}):
+        with pytest.raises(ParameterError):
+            make_controller('smc', 0.01, 0.05, **bad)
+
+
+def test_saturation_clips_and_counts():
+    rng = np.random.default_rng(2)
+    ctrl = make_controller('dit_smc', 0.01, 0.05, a_max=0.5, beta_max=3.0)
+    for _ in range(20):
+        a, b = ctrl.step(measurement_pair(rng), (0.13, 1.57, 0, 0, 0, 0))
+        assert abs(a) <= 0.5 and abs(b) <= 3.0
+    assert ctrl.saturation_count > 0
