@@ -201,6 +201,20 @@ class Scenario:
         return other
 
 
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """A SafeLoader that refuses duplicate keys (PyYAML silently keeps the last one)."""
+
+    def construct_mapping(self, node, deep=False):
+        seen = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            if key in seen:
+                line = key_node.start_mark.line + 1
+                raise ScenarioError(str(key), f'duplicate key at line {line}')
+            seen.add(key)
+        return super().construct_mapping(node, deep)
+
+
 _TOP = {'name', 'description', 'duration', 'control_period', 'integration_step', 'time_mode',
         'seed', 'fluctuation_range', 'robot_radius', 'slip', 'world_frame', 'controllers',
         'robots', 'record'}
@@ -217,7 +231,9 @@ def load_scenario(path):
     except OSError as exc:
         raise ScenarioError('', f'cannot read scenario file: {exc.strerror}', path) from None
     try:
-        data = yaml.safe_load(text)
+        data = yaml.load(text, Loader=_UniqueKeyLoader)
+    except ScenarioError as exc:
+        raise ScenarioError(exc.key, exc.reason, path) from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, 'problem_mark', None)
         where = f' at line {mark.line + 1}' if mark else ''
@@ -241,8 +257,8 @@ def parse_scenario(data):
     sc.duration = number(data.get('duration', sc.duration), 'duration', 0.0)
     sc.control_period = number(data.get('control_period', sc.control_period),
                                'control_period', 0.0)
-    sc.integration_step = number(data.get('integration_step', min(sc.integration_step,
-                                                                   sc.control_period)),
+    default_step = min(sc.integration_step, sc.control_period)
+    sc.integration_step = number(data.get('integration_step', default_step),
                                  'integration_step', 0.0)
     if sc.integration_step > sc.control_period * (1 + 1e-9):
         raise ScenarioError('integration_step', 'must not exceed control_period')
@@ -373,8 +389,9 @@ def _parse_leader(spec, d, key):
         if k == 'type':
             continue
         if k not in allowed:
-            raise ScenarioError(f'{key}.trajectory.{k}', f'unknown key for a {kind} '
-                                                         f'(allowed: {", ".join(sorted(allowed))})')
+            names = ', '.join(sorted(allowed))
+            raise ScenarioError(f'{key}.trajectory.{k}',
+                                f'unknown key for a {kind} (allowed: {names})')
         if k == 'points':
             if not isinstance(v, list) or len(v) < 2:
                 raise ScenarioError(f'{key}.trajectory.points', 'needs at least two [x, y]')

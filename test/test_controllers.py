@@ -1,5 +1,8 @@
-"""Controllers and the NDOB against DERIVATION §5–7: closed forms, an independent numpy
-implementation of the law, the paper's sign error, and parameter validation."""
+"""Controllers and the NDOB against DERIVATION §5–7.
+
+Closed forms, an independent numpy implementation of the law, the paper's sign error, and
+parameter validation.
+"""
 
 import math
 
@@ -88,7 +91,7 @@ def test_sliding_variable_starts_at_zero_in_the_paper_scenario(paper):
 
 
 class PrintedSignDitSmcNdob(DitSmcNdob):
-    """The paper's (31) as printed: −H⁻¹(d̂ − k sign(s) − η s) puts +K sign(s) + η s in v."""
+    """Apply the paper's (31) as printed: −H⁻¹(d̂ − k sign(s) − η s) puts +K sign(s) + η s in v."""
 
     name = 'printed_sign'
 

@@ -17,7 +17,7 @@ R = 0.05
 
 
 def truth(state):
-    """RobotMeasurement of a true state without the Odometry round trip."""
+    """Return the RobotMeasurement of a true state without the Odometry round trip."""
     x, y, th, vx, vy, w = state
     c, s = math.cos(th), math.sin(th)
     return RobotMeasurement(x, y, th, vx * c + vy * s, -vx * s + vy * c, w)
@@ -40,7 +40,7 @@ def pair(slip, dist_l=(0.3, -0.2, 0.4), dist_f=(-0.25, 0.15, 0.35)):
 
 
 def planar(robot, t):
-    """The disturbance the model actually feels: projected on the heading without slip."""
+    """Return the disturbance the model actually feels: projected on the heading without slip."""
     px, py, pt = robot.disturbance(t)
     if robot.slip:
         return px, py, pt
@@ -169,7 +169,7 @@ def test_psi_matches_the_paper_convention():
 
 
 def test_rk4_is_exact_on_a_circle_and_fourth_order():
-    """a = 0, β = 0 from v, ω: the robot drives the circle of radius v/ω (no disturbance)."""
+    """With a = 0, β = 0 from v, ω the robot drives the circle of radius v/ω (no disturbance)."""
     v, w = 0.5, 1.0
     for slip in (True, False):
         robot = UnicycleRobot(0.0, 0.0, 0.0, v=v, omega=w, slip=slip)

@@ -68,7 +68,7 @@ def check_value(name, kind, value, minimum=None):
 
 
 def sign(x):
-    """Return sign(x) with sign(0) = 0."""
+    """Return the sign of x as -1, 0 or 1 (sign(0) = 0)."""
     return (x > 0.0) - (x < 0.0)
 
 
