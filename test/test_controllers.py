@@ -45,7 +45,7 @@ def measurement_pair(rng):
 
 
 def reference_dit_law(fs, ref, e_integral, dhat, p):
-    """DERIVATION §5–6 written with numpy arrays, independently of the controller code."""
+    """Compute DERIVATION §5–6 with numpy arrays, independently of the controller code."""
     y = np.array([fs.l, fs.psi])
     yd = np.array([fs.l_dot, fs.psi_dot])
     e0 = y - np.array(ref[:2])

@@ -68,7 +68,7 @@ def check_value(name, kind, value, minimum=None):
 
 
 def sign(x):
-    """Return the sign of x as -1, 0 or 1 (sign(0) = 0)."""
+    """Return -1, 0 or 1 as x is negative, zero or positive (so the sign of 0 is 0)."""
     return (x > 0.0) - (x < 0.0)
 
 
