@@ -14,9 +14,17 @@ fluctuation_range: 0.15
 robot_radius: 0.05
 slip: true
 world_frame: world
+# Gains per controller type. dit_smc_ndob: the paper's values. The baselines' K (k1, k2) were
+# picked by `python -m formation_control.tuning` (the rule is in its docstring); c_s = 1 fixes
+# their convergence (2 % after ln 50 ≈ 3.9 s) beside the DIT-SMC's 3.5 s.
 controllers:
   dit_smc_ndob: {gamma: [4, 4], lam: [1, 1], p1: [9, 9], q1: [7, 7], p2: [5, 9], q2: [3, 7],
                  k_e: 20, epsilon: 4, K: [2, 2], eta: [0.2, 0.2], c: [50, 50]}
+  dit_smc: {gamma: [4, 4], lam: [1, 1], p1: [9, 9], q1: [7, 7], p2: [5, 9], q2: [3, 7],
+            k_e: 20, epsilon: 4, K: [2, 10], eta: [0.2, 0.2]}
+  smc: {c_s: [1, 1], K: [2, 8], eta: [0.2, 0.2]}
+  smc_ndob: {c_s: [1, 1], K: [0.5, 1], eta: [0.2, 0.2], c: [50, 50]}
+  super_twisting: {c_s: [1, 1], k1: [2, 10], k2: [10, 50]}
 robots:
   robot1:
     pose: {x: 0.0, y: 0.0, theta: 0.0}

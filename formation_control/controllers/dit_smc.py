@@ -50,7 +50,7 @@ class DitSmc(FormationController):
         'q2': ('odd_pair', (3, 7), None),
         'k_e': ('float', 20.0, 0.0),
         'epsilon': ('float', 4.0, 0.0),
-        'K': ('pair', (2.0, 2.0), 0.0),
+        'K': ('pair', (2.0, 10.0), 0.0),    # tuned (formation_control.tuning)
         'eta': ('pair', (0.2, 0.2), 0.0),
         'feedforward': ('bool', False, None),
     }
@@ -131,7 +131,8 @@ class DitSmcNdob(DitSmc):
 
     name = 'dit_smc_ndob'
     uses_observer = True
-    spec = dict(DitSmc.spec, c=('pair', (50.0, 50.0), 0.0))
+    # the paper's K = 2 on both channels; NDOB gain c = 50 rad/s (DERIVATION §7)
+    spec = dict(DitSmc.spec, K=('pair', (2.0, 2.0), 0.0), c=('pair', (50.0, 50.0), 0.0))
 
     def _configure(self):
         super()._configure()

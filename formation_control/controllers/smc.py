@@ -20,7 +20,7 @@ class Smc(FormationController):
     uses_observer = False
     spec = {
         'c_s': ('pair', (1.0, 1.0), 0.0),
-        'K': ('pair', (2.0, 8.0), 0.0),
+        'K': ('pair', (2.0, 8.0), 0.0),      # tuned (formation_control.tuning)
         'eta': ('pair', (0.2, 0.2), 0.0),
         'feedforward': ('bool', False, None),
     }
@@ -54,7 +54,7 @@ class SmcNdob(Smc):
 
     name = 'smc_ndob'
     uses_observer = True
-    spec = dict(Smc.spec, K=('pair', (2.0, 2.0), 0.0), c=('pair', (50.0, 50.0), 0.0))
+    spec = dict(Smc.spec, K=('pair', (0.5, 1.0), 0.0), c=('pair', (50.0, 50.0), 0.0))
 
     def _configure(self):
         observer = getattr(self, 'observer', None)

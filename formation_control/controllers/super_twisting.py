@@ -22,8 +22,8 @@ class SuperTwisting(FormationController):
     uses_observer = False
     spec = {
         'c_s': ('pair', (1.0, 1.0), 0.0),
-        'k1': ('pair', (3.0, 15.0), 0.0),
-        'k2': ('pair', (20.0, 110.0), 0.0),
+        'k1': ('pair', (2.0, 10.0), 0.0),    # tuned (formation_control.tuning)
+        'k2': ('pair', (10.0, 50.0), 0.0),
         'feedforward': ('bool', False, None),
     }
 
