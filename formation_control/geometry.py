@@ -73,7 +73,7 @@ class FormationState:
     """
 
     __slots__ = ('l', 'psi', 'gamma', 'l_dot', 'psi_dot', 'alpha', 'alpha_dot',
-                 'leader', 'follower', 'r')
+                 'cos_alpha', 'sin_alpha', 'cos_gamma', 'sin_gamma', 'leader', 'follower', 'r')
 
     def __init__(self, leader, follower, r):
         ck, sk = math.cos(follower.theta), math.sin(follower.theta)
@@ -81,14 +81,18 @@ class FormationState:
         wy = follower.y + r * sk - leader.y
         length = math.hypot(wx, wy)
         alpha = math.atan2(wy, wx)
-        ca, sa = math.cos(alpha), math.sin(alpha)
+        # e(α) = w / l; cos γ, sin γ of γ = α − θ_k by the angle-difference identities
+        ca, sa = (wx / length, wy / length) if length > 0.0 else (1.0, 0.0)
         # ẇ = ṗ_k + r ω_k e⊥(θ_k) − ṗ_i ;  l̇ = ẇ·e(α) ;  α̇ = ẇ·e⊥(α) / l
         wdx = follower.vx - r * follower.omega * sk - leader.vx
         wdy = follower.vy + r * follower.omega * ck - leader.vy
         self.l = length
         self.alpha = alpha
+        self.cos_alpha, self.sin_alpha = ca, sa
         self.psi = wrap_angle(alpha - leader.theta)
         self.gamma = alpha - follower.theta
+        self.cos_gamma = ca * ck + sa * sk
+        self.sin_gamma = sa * ck - ca * sk
         self.l_dot = wdx * ca + wdy * sa
         self.alpha_dot = (-wdx * sa + wdy * ca) / length if length > 0.0 else 0.0
         self.psi_dot = self.alpha_dot - leader.omega
@@ -98,21 +102,19 @@ class FormationState:
 
     def decoupling(self):
         """Return G as ((g11, g12), (g21, g22))."""
-        cg, sg = math.cos(self.gamma), math.sin(self.gamma)
+        cg, sg = self.cos_gamma, self.sin_gamma
         r, length = self.r, self.l
         return ((cg, r * sg), (-sg / length, r * cg / length))
 
     def apply_inverse(self, v1, v2):
         """Return u = G⁻¹ v for the virtual input v = (v1, v2) (the ÿ command)."""
-        cg, sg = math.cos(self.gamma), math.sin(self.gamma)
-        r, length = self.r, self.l
-        return (cg * v1 - length * sg * v2, (sg * v1 + length * cg * v2) / r)
+        cg, sg, length = self.cos_gamma, self.sin_gamma, self.l
+        return (cg * v1 - length * sg * v2, (sg * v1 + length * cg * v2) / self.r)
 
     def apply_decoupling(self, u1, u2):
         """Return G u, the part of ÿ the follower's nominal input produces."""
-        cg, sg = math.cos(self.gamma), math.sin(self.gamma)
-        r, length = self.r, self.l
-        return (cg * u1 + r * sg * u2, (-sg * u1 + r * cg * u2) / length)
+        cg, sg, r = self.cos_gamma, self.sin_gamma, self.r
+        return (cg * u1 + r * sg * u2, (-sg * u1 + r * cg * u2) / self.l)
 
     def leader_matrix(self):
         """Return L̃ as ((−cos ψ, 0), (sin ψ / l, −1))."""
@@ -128,11 +130,11 @@ class FormationState:
         lead, fol, r = self.leader, self.follower, self.r
         dcx = -fol.omega * fol.vy + lead.omega * lead.vy
         dcy = fol.omega * fol.vx - lead.omega * lead.vx
-        ca, sa = math.cos(self.alpha), math.sin(self.alpha)
+        ca, sa = self.cos_alpha, self.sin_alpha
         wk2 = fol.omega * fol.omega
         ad = self.alpha_dot
-        f1 = self.l * ad * ad + dcx * ca + dcy * sa - r * wk2 * math.cos(self.gamma)
-        f2 = (-dcx * sa + dcy * ca + r * wk2 * math.sin(self.gamma)
+        f1 = self.l * ad * ad + dcx * ca + dcy * sa - r * wk2 * self.cos_gamma
+        f2 = (-dcx * sa + dcy * ca + r * wk2 * self.sin_gamma
               - 2.0 * self.l_dot * ad) / self.l
         return f1, f2
 
@@ -144,10 +146,10 @@ class FormationState:
         """
         dx = pi_follower[0] - pi_leader[0]
         dy = pi_follower[1] - pi_leader[1]
-        ca, sa = math.cos(self.alpha), math.sin(self.alpha)
+        ca, sa = self.cos_alpha, self.sin_alpha
         r = self.r
-        p1 = dx * ca + dy * sa + r * pi_follower[2] * math.sin(self.gamma)
-        p2 = (-dx * sa + dy * ca + r * pi_follower[2] * math.cos(self.gamma)) / self.l \
+        p1 = dx * ca + dy * sa + r * pi_follower[2] * self.sin_gamma
+        p2 = (-dx * sa + dy * ca + r * pi_follower[2] * self.cos_gamma) / self.l \
             - pi_leader[2]
         return p1, p2
 

@@ -18,8 +18,8 @@ d̂ = 0 and needs K above the disturbance bound.
 
 import math
 
-from formation_control.controllers.base import (FormationController, ParameterError, sig,
-                                                sign)
+from formation_control.controllers.base import FormationController, ParameterError, sign
+from formation_control.geometry import wrap_angle
 from formation_control.observer import SampledNDOB
 
 
@@ -70,12 +70,16 @@ class DitSmc(FormationController):
 
     def _configure(self):
         p = self.params
-        self._a1 = (p['p1'][0] / p['q1'][0], p['p1'][1] / p['q1'][1])
-        self._a2 = (p['q2'][0] / p['p2'][0], p['q2'][1] / p['p2'][1])
+        a1 = (p['p1'][0] / p['q1'][0], p['p1'][1] / p['q1'][1])
+        a2 = (p['q2'][0] / p['p2'][0], p['q2'][1] / p['p2'][1])
+        # the constants of one step, unpacked once (the step runs in plain floats)
+        self._k = (p['gamma'] + p['lam'] + a1 + a2 + p['K'] + p['eta']
+                   + (p['epsilon'], p['k_e'], p['feedforward']))
 
     def _reset_state(self):
         self.e_integral = None   # e_I, initialised at the first step so that s(0) = 0
         self.phi = (0.0, 0.0)
+        self._ff = (0.0, 0.0)
 
     def restart_surface(self):
         """Re-initialise e_I at the next step (s = 0 again), e.g. after a reference change."""
@@ -85,38 +89,37 @@ class DitSmc(FormationController):
         return 0.0, 0.0
 
     def _virtual_input(self, fs, ref):
-        p = self.params
-        g1, g2 = p['gamma']
-        lam1, lam2 = p['lam']
-        a11, a12 = self._a1
-        a21, a22 = self._a2
-        e01, e02, de1, de2 = self.errors(fs, ref)
-        e11 = sig(de1, a11) + g1 * e01
-        e12 = sig(de2, a12) + g2 * e02
+        (g1, g2, lam1, lam2, a11, a12, a21, a22, k1, k2, eta1, eta2, eps, k_e,
+         feedforward) = self._k
+        copysign = math.copysign
+        e01 = fs.l - ref[0]
+        e02 = wrap_angle(fs.psi - ref[1])
+        de1 = fs.l_dot - ref[2]
+        de2 = fs.psi_dot - ref[3]
+        # e1 = sig^{a1}(ė0) + Γ e0
+        e11 = copysign(abs(de1) ** a11, de1) + g1 * e01
+        e12 = copysign(abs(de2) ** a12, de2) + g2 * e02
         if self.e_integral is None:
             self.e_integral = (-e11 / lam1, -e12 / lam2)
         ei1, ei2 = self.e_integral
         s1 = e11 + lam1 * ei1
         s2 = e12 + lam2 * ei2
-        sg1 = sig(e11, a21)
-        sg2 = sig(e12, a22)
+        sg1 = copysign(abs(e11) ** a21, e11)
+        sg2 = copysign(abs(e12) ** a22, e12)
         # ė_I = sig^{a2}(e1), forward Euler over the control period
         self.e_integral = (ei1 + self.period * sg1, ei2 + self.period * sg2)
         phi1 = g1 * de1 + lam1 * sg1
         phi2 = g2 * de2 + lam2 * sg2
-        eps = p['epsilon']
+        # A_K = max(|ė0_K|^{a1−1}, ε) (paper (26))
         big_a1 = max(abs(de1) ** (a11 - 1.0), eps)
         big_a2 = max(abs(de2) ** (a12 - 1.0), eps)
         s_norm1 = abs(s1) + abs(s2)
-        comp = p['k_e'] * math.hypot(phi1, phi2) / s_norm1 if s_norm1 > 0.0 else 0.0
+        comp = k_e * math.hypot(phi1, phi2) / s_norm1 if s_norm1 > 0.0 else 0.0
         d1, d2 = self._disturbance_estimate(fs)
-        if p['feedforward']:
-            f1, f2 = fs.velocity_products()
+        if feedforward:
+            f1, f2 = self._ff = fs.velocity_products()
         else:
             f1 = f2 = 0.0
-        self._ff = (f1, f2)
-        k1, k2 = p['K']
-        eta1, eta2 = p['eta']
         v1 = ref[4] - f1 - d1 - k1 * sign(s1) - eta1 * s1 - comp * s1 / (a11 * big_a1)
         v2 = ref[5] - f2 - d2 - k2 * sign(s2) - eta2 * s2 - comp * s2 / (a12 * big_a2)
         self.e = (e01, e02)
