@@ -208,3 +208,19 @@ def test_saturation_clips_and_counts():
         a, b = ctrl.step(measurement_pair(rng), (0.13, 1.57, 0, 0, 0, 0))
         assert abs(a) <= 0.5 and abs(b) <= 3.0
     assert ctrl.saturation_count > 0
+
+
+def test_smooth_dit_smc_meets_its_target(paper):
+    """Meet issue 8's target at 10 ms.
+
+    β's total variation ≥ 100× lower than dit_smc_ndob's, settling within 10 %, steady errors
+    no worse than 2×.
+    """
+    base = simulate(paper.with_controller('dit_smc_ndob')).metrics()
+    smooth = simulate(paper.with_controller('smooth_dit_smc_ndob')).metrics()
+    for name in paper.followers:
+        b, s = base[name], smooth[name]
+        assert s['tv_beta'] * 100 <= b['tv_beta'], (name, s['tv_beta'], b['tv_beta'])
+        assert abs(s['settling_time_2pct'] - b['settling_time_2pct']) <= \
+            0.1 * b['settling_time_2pct']
+        assert s['rms_l'] <= 2 * b['rms_l'] and s['rms_psi'] <= 2 * b['rms_psi']

@@ -25,6 +25,10 @@ controllers:
   smc: {c_s: [1, 1], K: [2, 8], eta: [0.2, 0.2]}
   smc_ndob: {c_s: [1, 1], K: [0.5, 1], eta: [0.2, 0.2], c: [50, 50]}
   super_twisting: {c_s: [1, 1], k1: [2, 10], k2: [10, 50]}
+  # beyond the paper: the DIT surface and NDOB with a boundary layer instead of sign(s)
+  smooth_dit_smc_ndob: {gamma: [4, 4], lam: [1, 1], p1: [9, 9], q1: [7, 7], p2: [5, 9],
+                        q2: [3, 7], k_e: 20, epsilon: 4, K: [2, 12], eta: [0.2, 0.2],
+                        c: [100, 100], phi_width: [0.05, 0.08]}
 robots:
   robot1:
     pose: {x: 0.0, y: 0.0, theta: 0.0}

@@ -1,11 +1,12 @@
 """Formation controllers behind one interface (see controllers.base), and their registry."""
 
 from formation_control.controllers.base import FormationController, ParameterError
-from formation_control.controllers.dit_smc import DitSmc, DitSmcNdob
+from formation_control.controllers.dit_smc import DitSmc, DitSmcNdob, SmoothDitSmcNdob
 from formation_control.controllers.smc import Smc, SmcNdob
 from formation_control.controllers.super_twisting import SuperTwisting
 
-CONTROLLERS = {cls.name: cls for cls in (DitSmcNdob, DitSmc, Smc, SmcNdob, SuperTwisting)}
+CONTROLLERS = {cls.name: cls for cls in (DitSmcNdob, DitSmc, Smc, SmcNdob, SuperTwisting,
+                                         SmoothDitSmcNdob)}
 
 __all__ = ['CONTROLLERS', 'FormationController', 'ParameterError', 'make_controller']
 

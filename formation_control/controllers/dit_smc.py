@@ -88,6 +88,14 @@ class DitSmc(FormationController):
     def _disturbance_estimate(self, fs):
         return 0.0, 0.0
 
+    @staticmethod
+    def _switching(s1, s2):
+        """Return sign(s) and s / ‖s‖₁ (both 0 at s = 0), the law's discontinuous terms."""
+        norm = abs(s1) + abs(s2)
+        if norm == 0.0:
+            return 0.0, 0.0, 0.0, 0.0
+        return sign(s1), sign(s2), s1 / norm, s2 / norm
+
     def _virtual_input(self, fs, ref):
         (g1, g2, lam1, lam2, a11, a12, a21, a22, k1, k2, eta1, eta2, eps, k_e,
          feedforward) = self._k
@@ -113,15 +121,15 @@ class DitSmc(FormationController):
         # A_K = max(|ė0_K|^{a1−1}, ε) (paper (26))
         big_a1 = max(abs(de1) ** (a11 - 1.0), eps)
         big_a2 = max(abs(de2) ** (a12 - 1.0), eps)
-        s_norm1 = abs(s1) + abs(s2)
-        comp = k_e * math.hypot(phi1, phi2) / s_norm1 if s_norm1 > 0.0 else 0.0
+        sw1, sw2, n1, n2 = self._switching(s1, s2)
+        comp = k_e * math.hypot(phi1, phi2)
         d1, d2 = self._disturbance_estimate(fs)
         if feedforward:
             f1, f2 = self._ff = fs.velocity_products()
         else:
             f1 = f2 = 0.0
-        v1 = ref[4] - f1 - d1 - k1 * sign(s1) - eta1 * s1 - comp * s1 / (a11 * big_a1)
-        v2 = ref[5] - f2 - d2 - k2 * sign(s2) - eta2 * s2 - comp * s2 / (a12 * big_a2)
+        v1 = ref[4] - f1 - d1 - k1 * sw1 - eta1 * s1 - comp * n1 / (a11 * big_a1)
+        v2 = ref[5] - f2 - d2 - k2 * sw2 - eta2 * s2 - comp * n2 / (a12 * big_a2)
         self.e = (e01, e02)
         self.s = (s1, s2)
         self.dhat = (d1, d2)
@@ -153,3 +161,37 @@ class DitSmcNdob(DitSmc):
     def _applied(self, fs, a, b):
         gu1, gu2 = fs.apply_decoupling(a, b)
         self.observer.update(gu1, gu2, *self._ff)
+
+
+class SmoothDitSmcNdob(DitSmcNdob):
+    """DIT-SMC + NDOB with its discontinuities replaced by a boundary layer of width Φ.
+
+    Same surface, observer and terms as ``dit_smc_ndob``, but sign(s_K) → sat(s_K / Φ_K) and
+    s / ‖s‖₁ → s / max(‖s‖₁, Φ₁ + Φ₂): inside the layer the law is linear in s with gain K/Φ
+    (plus η), outside it is the paper's law. The command is then continuous in the state, so
+    G⁻¹ no longer maps a ±K switching into ±K sin γ / r yaw accelerations (DERIVATION §6).
+
+    Why a boundary layer and not super-twisting on the DIT surface: s enters ṡ through
+    D J(ė0) with J = |ė0|^{a1−1}, which vanishes at ė0 = 0, so a second-order sliding law on s
+    loses its input gain exactly where the error settles; the boundary layer keeps the
+    surface, the finite-time reaching phase and the observer as they are. The defaults (Φ,
+    K = (2, 12), c = 100 rad/s) were chosen on the paper scenario at 10 ms: the ψ channel's
+    layer gain K/Φ = 150 s⁻¹ keeps its steady error within 2× of ``dit_smc_ndob``; a
+    faster observer (c T_c = 1, stable with the exact sampled NDOB) lowers the ripple it
+    leaves. See the README's controller table for the measured figures.
+    """
+
+    name = 'smooth_dit_smc_ndob'
+    spec = dict(DitSmcNdob.spec, K=('pair', (2.0, 12.0), 0.0), c=('pair', (100.0, 100.0), 0.0),
+                phi_width=('pair', (0.05, 0.08), 0.0))
+
+    def _configure(self):
+        super()._configure()
+        self._width = self.params['phi_width']
+
+    def _switching(self, s1, s2):
+        w1, w2 = self._width
+        sw1 = max(-1.0, min(1.0, s1 / w1))
+        sw2 = max(-1.0, min(1.0, s2 / w2))
+        norm = max(abs(s1) + abs(s2), w1 + w2)
+        return sw1, sw2, s1 / norm, s2 / norm
