@@ -13,6 +13,7 @@ from formation_control.closed_loop import simulate
 from formation_control.controllers import CONTROLLERS, make_controller, ParameterError
 from formation_control.controllers.base import sig
 from formation_control.controllers.dit_smc import DitSmcNdob, settling_estimate
+from formation_control.controllers.numpy_reference import NumpyDitSmcNdob
 from formation_control.geometry import FormationState, RobotMeasurement
 from formation_control.observer import SampledNDOB
 from formation_control.scenario import load_scenario
@@ -44,42 +45,42 @@ def measurement_pair(rng):
     return FormationState(leader, follower, 0.05)
 
 
-def reference_dit_law(fs, ref, e_integral, dhat, p):
-    """Compute DERIVATION §5–6 with numpy arrays, independently of the controller code."""
-    y = np.array([fs.l, fs.psi])
-    yd = np.array([fs.l_dot, fs.psi_dot])
-    e0 = y - np.array(ref[:2])
-    e0[1] = (e0[1] + np.pi) % (2 * np.pi) - np.pi
-    de0 = yd - np.array(ref[2:4])
-    a1 = np.array(p['p1']) / np.array(p['q1'])
-    a2 = np.array(p['q2']) / np.array(p['p2'])
-    gam, lam = np.array(p['gamma']), np.array(p['lam'])
-    e1 = np.sign(de0) * np.abs(de0) ** a1 + gam * e0
-    e_i = -e1 / lam if e_integral is None else np.array(e_integral)
-    s = e1 + lam * e_i
-    phi = gam * de0 + lam * np.sign(e1) * np.abs(e1) ** a2
-    big_a = np.maximum(np.abs(de0) ** (a1 - 1), p['epsilon'])
-    term = p['k_e'] * np.linalg.norm(phi) / np.sum(np.abs(s)) * s / (a1 * big_a) \
-        if np.any(s != 0) else np.zeros(2)
-    v = np.array(ref[4:]) - dhat - np.array(p['K']) * np.sign(s) - np.array(p['eta']) * s - term
-    g = np.array(fs.decoupling())
-    return np.linalg.solve(g, v), s
+def test_dit_smc_ndob_matches_the_numpy_reference_along_a_run(paper):
+    """Step the float law and the numpy reference on the same states of a closed-loop run."""
+    from formation_control.closed_loop import build_follower, build_leader, build_robot, measure
+    fol = build_follower(paper, 'robot2')
+    ref_ctrl = NumpyDitSmcNdob(fol.controller.period, fol.controller.params)
+    leader_law = build_leader(paper, 'robot1')
+    robots = {n: build_robot(paper, n) for n in ('robot1', 'robot2')}
+    period = paper.control_period
+    worst = 0.0
+    for n in range(400):
+        t = n * paper.period_ns / 1e9
+        m1, m2 = measure(robots['robot1'].state), measure(robots['robot2'].state)
+        fs = FormationState(m1, m2, paper.robot_radius)
+        expected = ref_ctrl.step(fs, fol.reference(t))
+        a, b, problem = fol.command(m1, m2, t)
+        assert problem is None
+        if n == 0:
+            assert fol.controller.s == (0.0, 0.0)   # DIT starts on the surface: s(0) = 0
+        worst = max(worst, abs(a - expected[0]) / (1 + abs(a)),
+                    abs(b - expected[1]) / (1 + abs(b)))
+        np.testing.assert_allclose(fol.controller.dhat, ref_ctrl.dhat, rtol=1e-9, atol=1e-9)
+        robots['robot1'].step(leader_law.step(m1, t), t, period, paper.substeps)
+        robots['robot2'].step((a, b), t, period, paper.substeps)
+    assert worst < 1e-9
 
 
-def test_dit_smc_step_matches_an_independent_implementation():
+def test_dit_smc_step_matches_the_numpy_reference_on_random_states():
     rng = np.random.default_rng(11)
-    ctrl = make_controller('dit_smc', 0.01, 0.05)
-    p = ctrl.params
+    ctrl = make_controller('dit_smc_ndob', 0.01, 0.05)
+    ref_ctrl = NumpyDitSmcNdob(0.01, ctrl.params)
     ref = (0.13, math.pi / 2, 0.0, 0.0, 0.1, -0.2)
-    for k in range(50):
+    for _ in range(50):
         fs = measurement_pair(rng)
-        e_int = ctrl.e_integral
-        expected_u, expected_s = reference_dit_law(fs, ref, e_int, np.zeros(2), p)
-        u = ctrl.step(fs, ref)
-        np.testing.assert_allclose(u, expected_u, rtol=1e-10, atol=1e-12)
-        np.testing.assert_allclose(ctrl.s, expected_s, rtol=1e-10, atol=1e-12)
-        if k == 0:
-            assert ctrl.s == (0.0, 0.0)   # DIT starts on the surface: s(0) = 0
+        np.testing.assert_allclose(ctrl.step(fs, ref), ref_ctrl.step(fs, ref), rtol=1e-9,
+                                   atol=1e-12)
+        np.testing.assert_allclose(ctrl.s, ref_ctrl.s, rtol=1e-9, atol=1e-12)
 
 
 def test_sliding_variable_starts_at_zero_in_the_paper_scenario(paper):
