@@ -1,0 +1,145 @@
+"""formation-bench: measured speed of each part, beside its limit or baseline from the same run.
+
+Every row names what it measures, the figure, the baseline it is compared with (measured in the
+same run, on the same machine, seconds apart) and their ratio. Figures are medians over
+repeats; this shared machine pauses, so only same-run ratios mean anything.
+
+Rows:
+1. controller step (µs) of every law in plain floats, against the same DIT-SMC + NDOB law
+   written with small numpy arrays (controllers.numpy_reference);
+2. offline closed loop (control steps/s) of the paper scenario at 1 ms, against the bare cost
+   of the calls it is made of (3 RK4 robot steps + 2 controller steps + 3 odometry round trips
+   per control step) timed alone.
+Further rows (DDS lockstep and realtime loops, recorder, analysis) are added by the modules
+that own those parts through ``ROWS``.
+"""
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+import timeit
+
+from formation_control.closed_loop import build_follower, build_leader, build_robot, measure
+from formation_control.closed_loop import simulate
+from formation_control.controllers import CONTROLLERS, make_controller
+from formation_control.controllers.numpy_reference import NumpyDitSmcNdob
+from formation_control.geometry import FormationState, RobotMeasurement
+from formation_control.scenario import load_scenario
+
+
+def default_scenario():
+    """Return the paper scenario's path (installed share/ first, then the source tree)."""
+    for base in (os.path.join(sys.prefix, 'share', 'formation_control'),
+                 os.path.join(os.path.dirname(os.path.abspath(__file__)), '..')):
+        path = os.path.join(base, 'config', 'scenarios', 'paper_circle.yaml')
+        if os.path.exists(path):
+            return path
+    raise FileNotFoundError('config/scenarios/paper_circle.yaml not found')
+
+
+def _median_time(fn, number, repeat):
+    return statistics.median(timeit.repeat(fn, number=number, repeat=repeat)) / number
+
+
+def row(name, value, unit, baseline_name, baseline, target=None, higher_is_better=True):
+    """Return one table row; ratio = value / baseline."""
+    ratio = value / baseline if baseline else None
+    return {'row': name, 'value': value, 'unit': unit, 'baseline': baseline_name,
+            'baseline_value': baseline, 'ratio': ratio, 'target': target,
+            'higher_is_better': higher_is_better}
+
+
+def controller_rows(repeat=7, number=20000):
+    """Row 1: µs per control step, floats vs the numpy reference of dit_smc_ndob."""
+    leader = RobotMeasurement(0.0, 0.0, 0.2, 0.5, 0.01, 1.0)
+    follower = RobotMeasurement(-0.3, 0.2, 0.1, 0.4, 0.0, 0.9)
+    fs = FormationState(leader, follower, 0.05)
+    ref = (0.13, 1.57, 0.0, 0.0, 0.0, 0.0)
+    ctrl = make_controller('dit_smc_ndob', 0.01, 0.05)
+    numpy_ctrl = NumpyDitSmcNdob(0.01, ctrl.params)
+    numpy_ctrl.step(fs, ref)
+    numpy_us = _median_time(lambda: numpy_ctrl.step(fs, ref), number // 10, repeat) * 1e6
+    rows = []
+    for kind in CONTROLLERS:
+        c = make_controller(kind, 0.01, 0.05)
+        c.step(fs, ref)
+        us = _median_time(lambda: c.step(fs, ref), number, repeat) * 1e6
+        rows.append(row(f'controller step: {kind}', us, 'µs', 'dit_smc_ndob in numpy arrays',
+                        numpy_us, target='≤ 5 µs' if kind == 'dit_smc_ndob' else None,
+                        higher_is_better=False))
+    return rows
+
+
+def offline_rows(scenario_path, steps=5000, repeat=3):
+    """Row 2: offline closed-loop control steps/s of the paper scenario at 1 ms."""
+    sc = load_scenario(scenario_path).with_controller('dit_smc_ndob', 0.001)
+    times = []
+    for _ in range(repeat):
+        start = time.perf_counter()
+        simulate(sc, steps=steps)
+        times.append(time.perf_counter() - start)
+    loop_rate = steps / statistics.median(times)
+    # the bare calls of one control step, timed alone
+    robots = [build_robot(sc, n) for n in sc.robots]
+    leader_law = build_leader(sc, sc.leaders[0])
+    fols = [build_follower(sc, n) for n in sc.followers]
+    meas = [measure(r.state) for r in robots]
+
+    def parts():
+        for r in robots:
+            measure(r.state)
+        leader_law.step(meas[0], 0.0)
+        for f, m in zip(fols, meas[1:]):
+            f.command(meas[0], m, 0.0)
+        for r in robots:
+            r.step((0.0, 0.0), 0.0, 0.001, 1)
+    for r in robots:
+        r.reset()
+    bare = 1.0 / _median_time(parts, 2000, repeat)
+    return [row('offline closed loop, paper scenario at 1 ms', loop_rate, 'steps/s',
+                'its parts alone (RK4 + controllers + odometry round trips)', bare,
+                target='≥ 20,000 steps/s')]
+
+
+ROWS = [('controller', controller_rows), ('offline', offline_rows)]
+
+
+def format_table(rows):
+    """Return the rows as a Markdown table."""
+    lines = ['| row | value | baseline (same run) | baseline value | ratio | target |',
+             '|---|---|---|---|---|---|']
+    for r in rows:
+        ratio = f'{r["ratio"]:.2f}' if r['ratio'] is not None else '–'
+        lines.append(f'| {r["row"]} | {r["value"]:,.2f} {r["unit"]} | {r["baseline"]} | '
+                     f'{r["baseline_value"]:,.2f} {r["unit"]} | {ratio} | {r["target"] or ""} |')
+    return '\n'.join(lines)
+
+
+def main(argv=None):
+    """Run the benchmarks, print the table and write the JSON."""
+    parser = argparse.ArgumentParser(prog='formation-bench', description=__doc__.splitlines()[0])
+    parser.add_argument('--scenario', default=None, help='scenario file (default: paper_circle)')
+    parser.add_argument('--json', default='out/bench/bench.json', help='JSON output file')
+    parser.add_argument('--only', nargs='*', default=None,
+                        help=f'run only these groups ({", ".join(n for n, _ in ROWS)})')
+    args = parser.parse_args(argv)
+    scenario = args.scenario or default_scenario()
+    rows = []
+    for name, fn in ROWS:
+        if args.only and name not in args.only:
+            continue
+        print(f'[formation-bench] {name} ...', file=sys.stderr, flush=True)
+        rows.extend(fn(scenario) if name != 'controller' else fn())
+    print(format_table(rows))
+    os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+    with open(args.json, 'w') as f:
+        json.dump({'rows': rows, 'python': sys.version.split()[0],
+                   'time': time.strftime('%Y-%m-%dT%H:%M:%S')}, f, indent=1)
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
