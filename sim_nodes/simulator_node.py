@@ -1,0 +1,812 @@
+"""The ``unicycle_sim`` node: N unicycle robots stepped in lockstep with their controllers.
+
+A thin rclpy wrapper around ``sim_nodes.unicycle``: the robots are built from ROS parameters
+exactly as ``formation_control.closed_loop.build_robot`` builds them from a scenario, and in
+lockstep mode they are stepped with the very call the offline loop makes,
+``robot.step(command, n * period_ns / 1e9, period_ns / 1e9, substeps)``, so a lockstep run
+reproduces the offline closed loop bit for bit.
+
+Topics (robot names come from the ``robots`` parameter):
+
+* sub ``/<robot>/cmd_accel`` (geometry_msgs/AccelStamped, dynamic model): a = accel.linear.x,
+  β = accel.angular.z, header.stamp = the stamp of the odometry it answers;
+* sub ``/<robot>/cmd_vel`` (geometry_msgs/Twist, kinematic model): v = linear.x, ω = angular.z;
+* pub ``/<robot>/odom`` (nav_msgs/Odometry): the fields of ``unicycle.odom_fields``;
+* pub ``/clock`` (rosgraph_msgs/Clock, lockstep mode) and ``/unicycle_sim/min_distance``
+  (std_msgs/Float64, running minimum distance between robot centres, 1 Hz and at exit);
+* services ``/unicycle_sim/start`` and ``/unicycle_sim/reset`` (std_srvs/Trigger).
+
+Time modes:
+
+* ``lockstep``: step n publishes /clock = t_n and every robot's odometry stamped t_n, then waits
+  for a command stamped exactly t_n from every controlled robot; the step runs inside the
+  callback of the last awaited command. After ``step_timeout`` wall seconds without all answers
+  the same odometry is published again (a missed step), up to ``max_resends`` times; then the
+  robots that did not answer hold their last command and the step runs anyway.
+* ``realtime``: a wall-clock timer at ``control_period`` integrates over the elapsed wall time;
+  commands apply on arrival (zero-order hold), odometry is stamped with the wall clock, and a
+  robot without commands for ``cmd_timeout`` brakes (a = -2 v, β = -2 ω; kinematic: stops).
+
+Bad parameters stop the node before it starts: one error line naming the parameter, exit code 2.
+"""
+
+import math
+import signal
+import struct
+import sys
+import time
+
+from geometry_msgs.msg import AccelStamped, Twist
+from nav_msgs.msg import Odometry
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rcl_interfaces.msg import ParameterType
+import rclpy
+from rclpy.clock import Clock, ClockType
+from rclpy.duration import Duration
+from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message, serialize_message
+from rclpy.signals import SignalHandlerOptions
+from rosgraph_msgs.msg import Clock as ClockMsg
+from std_msgs.msg import Float64
+from std_srvs.srv import Trigger
+
+from sim_nodes.unicycle import Disturbance, draw_fluctuation, odom_fields, UnicycleRobot
+
+NODE_NAME = 'unicycle_sim'
+MODES = ('lockstep', 'realtime')
+MODELS = ('dynamic', 'kinematic')
+NS_PER_S = 1_000_000_000
+
+# Per-robot parameters ``<robot>.<field>``: (default, description). ``None`` = no default.
+ROBOT_FIELDS = {
+    'pose': ([0.0, 0.0, 0.0], 'initial pose [x (m), y (m), theta (rad)] in the world frame'),
+    'velocity': ([0.0, 0.0], 'initial velocity [v (m/s) forward, omega (rad/s)]'),
+    'disturbance_amplitude': ([0.0, 0.0, 0.0],
+                              'amplitude of the sinusoidal disturbance pi(t) on x, y, theta '
+                              '(m/s^2, m/s^2, rad/s^2)'),
+    'disturbance_frequency': (0.0, 'frequency of the disturbance (Hz)'),
+    'disturbance_phase': (0.0, 'phase of the disturbance (rad)'),
+    'disturbance_offset': ([0.0, 0.0, 0.0], 'constant part of the disturbance on x, y, theta'),
+    'fluctuation': (None, 'parameter fluctuation [eps_a, eps_beta], each in (-1, 1); empty or '
+                          'absent: drawn from seed and fluctuation_range'),
+    'controlled': (True, 'a controller answers this robot: lockstep waits for its commands'),
+}
+ARRAY_LENGTHS = {'pose': 3, 'velocity': 2, 'disturbance_amplitude': 3, 'disturbance_offset': 3}
+
+_TYPE_NAMES = {ParameterType.PARAMETER_BOOL: 'a bool', ParameterType.PARAMETER_INTEGER:
+               'an integer', ParameterType.PARAMETER_DOUBLE: 'a number',
+               ParameterType.PARAMETER_STRING: 'a string',
+               ParameterType.PARAMETER_DOUBLE_ARRAY: 'a list of numbers',
+               ParameterType.PARAMETER_STRING_ARRAY: 'a list of strings'}
+
+
+class ConfigError(ValueError):
+    """A parameter has a bad value; ``name`` is the parameter, ``reason`` says why."""
+
+    def __init__(self, name, reason):
+        super().__init__(f"parameter '{name}': {reason}")
+        self.name = name
+        self.reason = reason
+
+
+class RawTemplate:
+    """A message serialized once by rclpy, with the offsets of the fields a step changes.
+
+    Publishing ``bytes`` skips rclpy's Python-to-C message conversion (about 40 µs for an
+    Odometry with its covariance arrays): a step only packs the changing fields into the
+    buffer. The offsets are found by serializing sentinel values, so the layout is rclpy's own.
+    """
+
+    def __init__(self, msg, fields):
+        # fields: [(setter(msg, value), kind 'i' | 'I' | 'd')]; sentinels are distinct values.
+        sentinels = []
+        for k, (setter, kind) in enumerate(fields):
+            value = (0x3A5C0000 + k) if kind in 'iI' else 1.2345678901234567e-300 * (k + 1)
+            setter(msg, value)
+            sentinels.append((kind, value))
+        data = serialize_message(msg)
+        self.endian = '<' if data[1] & 1 else '>'
+        self.buffer = bytearray(data)
+        self.packers = []
+        for kind, value in sentinels:
+            packed = struct.pack(self.endian + kind, value)
+            offset = data.find(packed)
+            if offset < 0 or data.find(packed, offset + 1) >= 0:
+                raise RuntimeError('cannot locate a field in the serialized message')
+            self.packers.append((struct.Struct(self.endian + kind).pack_into, offset))
+            self.buffer[offset:offset + len(packed)] = bytes(len(packed))
+
+
+def _set(path):
+    """Return setter(msg, value) assigning the dotted attribute ``path`` of a message."""
+    *parents, leaf = path.split('.')
+
+    def setter(msg, value):
+        for name in parents:
+            msg = getattr(msg, name)
+        setattr(msg, leaf, value)
+    return setter
+
+
+ODOM_FIELDS = [(_set('header.stamp.sec'), 'i'), (_set('header.stamp.nanosec'), 'I'),
+               (_set('pose.pose.position.x'), 'd'), (_set('pose.pose.position.y'), 'd'),
+               (_set('pose.pose.orientation.z'), 'd'), (_set('pose.pose.orientation.w'), 'd'),
+               (_set('twist.twist.linear.x'), 'd'), (_set('twist.twist.linear.y'), 'd'),
+               (_set('twist.twist.angular.z'), 'd')]
+CLOCK_FIELDS = [(_set('clock.sec'), 'i'), (_set('clock.nanosec'), 'I')]
+
+_LE_STAMP = struct.Struct('<iII').unpack_from
+_LE_DOUBLE = struct.Struct('<d').unpack_from
+
+
+def parse_accel(data):
+    """Return (stamp_ns, a, beta) of a serialized geometry_msgs/AccelStamped.
+
+    Reads only the stamp, accel.linear.x and accel.angular.z of little-endian classic CDR (what
+    Fast DDS sends here, ~1 µs against ~12 µs for a full conversion); anything else goes
+    through rclpy's deserializer.
+    """
+    if data[0] == 0 and data[1] == 1 and len(data) >= 16:
+        sec, nanosec, length = _LE_STAMP(data, 4)
+        offset = 16 + length
+        offset += -(offset - 4) % 8       # doubles are 8-aligned from the end of the header
+        if offset + 48 <= len(data):
+            return (sec * NS_PER_S + nanosec, _LE_DOUBLE(data, offset)[0],
+                    _LE_DOUBLE(data, offset + 40)[0])
+    msg = deserialize_message(data, AccelStamped)
+    stamp = msg.header.stamp
+    return stamp.sec * NS_PER_S + stamp.nanosec, msg.accel.linear.x, msg.accel.angular.z
+
+
+class SimRobot:
+    """One simulated robot: dynamics, held command, its odometry buffer and publisher."""
+
+    __slots__ = ('name', 'robot', 'controlled', 'initial_cmd', 'cmd', 'answered_ns',
+                 'last_cmd_wall', 'odom', 'packers', 'pub', 'sub')
+
+    def __init__(self, name, robot, controlled, initial_cmd, world_frame):
+        self.name = name
+        self.robot = robot
+        self.controlled = controlled
+        self.initial_cmd = initial_cmd
+        self.cmd = initial_cmd
+        self.answered_ns = -1
+        self.last_cmd_wall = 0.0
+        msg = Odometry()
+        msg.header.frame_id = world_frame
+        msg.child_frame_id = f'{name}/base_link'
+        template = RawTemplate(msg, ODOM_FIELDS)
+        self.odom = template.buffer
+        self.packers = template.packers
+        self.pub = None
+        self.sub = None
+
+    def fill(self, sec, nanosec):
+        """Write the stamp and the current state's odom_fields into the odometry buffer."""
+        buf = self.odom
+        values = (sec, nanosec) + odom_fields(self.robot.state)
+        for (pack, offset), value in zip(self.packers, values):
+            pack(buf, offset, value)
+
+    def publish(self):
+        """Publish the odometry buffer (serialized nav_msgs/Odometry)."""
+        self.pub.publish(bytes(self.odom))
+
+
+def _descriptor(description, ptype, read_only=True, fp_range=None, int_range=None,
+                constraints=''):
+    desc = ParameterDescriptor(description=description, type=ptype, read_only=read_only,
+                               additional_constraints=constraints)
+    if fp_range is not None:
+        desc.floating_point_range = [FloatingPointRange(from_value=float(fp_range[0]),
+                                                        to_value=float(fp_range[1]))]
+    if int_range is not None:
+        desc.integer_range = [IntegerRange(from_value=int(int_range[0]),
+                                           to_value=int(int_range[1]))]
+    return desc
+
+
+def _ptype_of(default):
+    if isinstance(default, bool):
+        return ParameterType.PARAMETER_BOOL
+    if isinstance(default, int):
+        return ParameterType.PARAMETER_INTEGER
+    if isinstance(default, float):
+        return ParameterType.PARAMETER_DOUBLE
+    if isinstance(default, str):
+        return ParameterType.PARAMETER_STRING
+    if isinstance(default, list) and default and isinstance(default[0], str):
+        return ParameterType.PARAMETER_STRING_ARRAY
+    return ParameterType.PARAMETER_DOUBLE_ARRAY
+
+
+class SimulatorNode(Node):
+    """Simulate N unicycle robots; lockstep (sim owns time) or realtime (wall clock)."""
+
+    def __init__(self, **kwargs):
+        super().__init__(NODE_NAME, **kwargs)
+        self._declared = set()
+        self._read_parameters()
+        self._steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._build_robots()
+        self._setup_interfaces()
+        self._log_configuration()
+
+    # --- parameters -------------------------------------------------------------------------
+    def _declare(self, name, default, description, ptype=None, **desc_kwargs):
+        """Declare one parameter and return its value; raise ConfigError if it is bad."""
+        ptype = _ptype_of(default) if ptype is None else ptype
+        overrides = getattr(self, '_parameter_overrides', {})
+        given = overrides.get(name)
+        # Be lenient with YAML integers where a float is meant (`pose: [1, 2, 0]`).
+        if given is not None:
+            if ptype == ParameterType.PARAMETER_DOUBLE and \
+                    given.type_ == Parameter.Type.INTEGER:
+                overrides[name] = Parameter(name, Parameter.Type.DOUBLE, float(given.value))
+            elif ptype == ParameterType.PARAMETER_DOUBLE_ARRAY and \
+                    given.type_ == Parameter.Type.INTEGER_ARRAY:
+                overrides[name] = Parameter(name, Parameter.Type.DOUBLE_ARRAY,
+                                            [float(v) for v in given.value])
+        desc = _descriptor(description, ptype, **desc_kwargs)
+        self._declared.add(name)
+        try:
+            if default is None:
+                param = self.declare_parameter(name, Parameter.Type(ptype), desc)
+            else:
+                param = self.declare_parameter(name, default, desc)
+        except InvalidParameterTypeException:
+            value = overrides[name].value if name in overrides else None
+            raise ConfigError(name, f'must be {_TYPE_NAMES.get(ptype, "another type")}, '
+                                    f'got {value!r}') from None
+        except InvalidParameterValueException:
+            value = overrides[name].value if name in overrides else default
+            if desc.floating_point_range:
+                r = desc.floating_point_range[0]
+                reason = f'{value!r} is out of range [{r.from_value:g}, {r.to_value:g}]'
+            elif desc.integer_range:
+                r = desc.integer_range[0]
+                reason = f'{value!r} is out of range [{r.from_value}, {r.to_value}]'
+            else:
+                reason = f'invalid value {value!r}'
+            raise ConfigError(name, reason) from None
+        value = param.value
+        if isinstance(value, (list, tuple)) or type(value).__name__ == 'array':
+            value = list(value)
+        return value
+
+    def _read_parameters(self):
+        d = self._declare
+        robots = d('robots', ['robot1'], 'names of the simulated robots (their namespaces)',
+                   ParameterType.PARAMETER_STRING_ARRAY)
+        if not robots:
+            raise ConfigError('robots', 'must name at least one robot')
+        for name in robots:
+            if not isinstance(name, str) or not name.isidentifier():
+                raise ConfigError('robots', f'robot names must be identifiers like robot1 '
+                                            f'(they become namespaces), got {name!r}')
+        if len(set(robots)) != len(robots):
+            raise ConfigError('robots', f'names must be unique, got {robots!r}')
+        self.robot_names = robots
+        self.mode = d('mode', 'lockstep', "time mode: 'lockstep' (the simulator owns time, "
+                      "steps when every controlled robot answered) or 'realtime' (wall clock)",
+                      constraints="'lockstep' or 'realtime'")
+        if self.mode not in MODES:
+            raise ConfigError('mode', f"must be 'lockstep' or 'realtime', got {self.mode!r}")
+        self.model = d('model', 'dynamic', "'dynamic' (cmd_accel: a, beta) or 'kinematic' "
+                       '(cmd_vel: v, omega)', constraints="'dynamic' or 'kinematic'")
+        if self.model not in MODELS:
+            raise ConfigError('model', f"must be 'dynamic' or 'kinematic', got {self.model!r}")
+        self.control_period = d('control_period', 0.01, 'control period T (s): one lockstep '
+                                'step, the realtime integration timer', fp_range=(1e-6, 3600.0))
+        self.integration_step = d('integration_step', 0.001, 'RK4 step (s); substeps per '
+                                  'period = round(control_period / integration_step)',
+                                  fp_range=(1e-9, 3600.0))
+        if self.integration_step > self.control_period * (1.0 + 1e-9):
+            raise ConfigError('integration_step', f'must not exceed control_period '
+                                                  f'({self.control_period:g} s), got '
+                                                  f'{self.integration_step:g}')
+        self.duration = d('duration', 0.0, 'length of the run (s): after it the simulator '
+                          'stops stepping and stays alive; 0 = no end', fp_range=(0.0, 1e9))
+        if 0.0 < self.duration < self.control_period:
+            raise ConfigError('duration', 'must be 0 (no end) or at least one control_period')
+        self.seed = d('seed', 0, 'seed of the parameter fluctuations drawn per robot',
+                      int_range=(-(2 ** 63), 2 ** 63 - 1))
+        self.fluctuation_range = d('fluctuation_range', 0.15, 'half range of the drawn '
+                                   'parameter fluctuations, eps ~ U(-range, range)',
+                                   fp_range=(0.0, 0.99))
+        self.slip = d('slip', True, 'model lateral slip (eq. (2) literally); false: rolling '
+                      'constraint, planar disturbance projected on the heading')
+        self.world_frame = d('world_frame', 'world', 'frame_id of the odometry (world frame)')
+        if not self.world_frame:
+            raise ConfigError('world_frame', 'must be a non-empty string')
+        self.step_timeout = d('step_timeout', 2.0, 'lockstep: wall seconds to wait for the '
+                              'commands of a step before publishing its odometry again',
+                              read_only=False, fp_range=(1e-3, 1e6))
+        self.max_resends = d('max_resends', 5, 'lockstep: odometry re-publications of a step '
+                             'before the missing robots hold their last command',
+                             read_only=False, int_range=(0, 1_000_000))
+        self.cmd_timeout = d('cmd_timeout', 0.5, 'realtime: a robot without commands for this '
+                             'long (s) brakes', read_only=False, fp_range=(1e-3, 1e6))
+        self.autostart = d('autostart', True, 'start once every controlled robot has a command '
+                           'publisher and an odometry subscriber; false: wait for ~/start')
+        self.period_ns = int(round(self.control_period * 1e9))
+        if self.period_ns <= 0:
+            raise ConfigError('control_period', 'must be at least 1 ns')
+        self.period = self.period_ns / 1e9
+        self.substeps = max(1, int(round(self.control_period / self.integration_step)))
+        self.total_steps = int(round(self.duration / self.control_period)) \
+            if self.duration > 0.0 else None
+        self.robot_params = {name: self._read_robot(name) for name in robots}
+        self._check_unknown()
+        self.add_post_set_parameters_callback(self._on_parameters_set)
+
+    def _read_robot(self, name):
+        values = {}
+        for field, (default, description) in ROBOT_FIELDS.items():
+            pname = f'{name}.{field}'
+            ptype = ParameterType.PARAMETER_DOUBLE_ARRAY if default is None else None
+            fp_range = (0.0, 1e6) if field == 'disturbance_frequency' else None
+            value = self._declare(pname, default, f'{name}: {description}', ptype,
+                                  fp_range=fp_range)
+            if field in ARRAY_LENGTHS:
+                if len(value) != ARRAY_LENGTHS[field]:
+                    raise ConfigError(pname, f'must have {ARRAY_LENGTHS[field]} entries, got '
+                                             f'{value!r}')
+            if field == 'fluctuation' and value:
+                if len(value) != 2 or any(not abs(v) < 1.0 for v in value):
+                    raise ConfigError(pname, f'must be empty or [eps_a, eps_beta] with entries '
+                                             f'in (-1, 1), got {value!r}')
+            for v in (value if isinstance(value, list) else [value]):
+                if isinstance(v, float) and not math.isfinite(v):
+                    raise ConfigError(pname, f'must be finite, got {value!r}')
+            values[field] = value
+        return values
+
+    def _check_unknown(self):
+        """Refuse unknown fields of a listed robot; warn about other unknown parameters."""
+        known_fields = ', '.join(sorted(ROBOT_FIELDS))
+        for pname in getattr(self, '_parameter_overrides', {}):
+            if pname in self._declared or pname == 'use_sim_time' or \
+                    pname.startswith('qos_overrides.'):
+                continue
+            head = pname.split('.', 1)[0]
+            if head in self.robot_names:
+                raise ConfigError(pname, f'unknown robot field (known: {known_fields})')
+            self.get_logger().warning(f"ignoring unknown parameter '{pname}'")
+
+    def _on_parameters_set(self, params):
+        for p in params:
+            if p.name in ('step_timeout', 'max_resends', 'cmd_timeout'):
+                setattr(self, p.name, p.value)
+
+    # --- construction -----------------------------------------------------------------------
+    def _build_robots(self):
+        """Build every UnicycleRobot exactly as closed_loop.build_robot does."""
+        self.robots = []
+        for name in self.robot_names:
+            p = self.robot_params[name]
+            fluct = p['fluctuation']
+            if not fluct:
+                fluct = draw_fluctuation(self.seed, name, self.fluctuation_range)
+            x, y, th = p['pose']
+            robot = UnicycleRobot(x, y, th, v=p['velocity'][0], omega=p['velocity'][1],
+                                  fluctuation=fluct,
+                                  disturbance=Disturbance(p['disturbance_amplitude'],
+                                                          p['disturbance_frequency'],
+                                                          p['disturbance_phase'],
+                                                          p['disturbance_offset']),
+                                  slip=self.slip, model=self.model)
+            # Kinematic robots keep their initial velocity until commanded; dynamic ones coast.
+            initial_cmd = (float(p['velocity'][0]), float(p['velocity'][1])) \
+                if self.model == 'kinematic' else (0.0, 0.0)
+            self.robots.append(SimRobot(name, robot, bool(p['controlled']), initial_cmd,
+                                        self.world_frame))
+        self.controlled = [r for r in self.robots if r.controlled]
+
+    def _setup_interfaces(self):
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                         reliability=ReliabilityPolicy.RELIABLE)
+        lockstep = self.mode == 'lockstep'
+        for r in self.robots:
+            r.pub = self.create_publisher(Odometry, f'/{r.name}/odom', qos)
+            if self.model == 'dynamic':
+                cb = self._accel_callback_lockstep if lockstep else self._accel_callback_realtime
+                r.sub = self.create_subscription(AccelStamped, f'/{r.name}/cmd_accel',
+                                                 self._bind(cb, r), qos, raw=True)
+            else:
+                cb = self._twist_callback_lockstep if lockstep else self._twist_callback_realtime
+                r.sub = self.create_subscription(Twist, f'/{r.name}/cmd_vel',
+                                                 self._bind(cb, r), qos)
+        self._clock_pub = self.create_publisher(ClockMsg, '/clock', qos) if lockstep else None
+        clock = RawTemplate(ClockMsg(), CLOCK_FIELDS)
+        self._clock_buf = clock.buffer
+        (self._pack_sec, _), (self._pack_nanosec, _) = clock.packers
+        self._clock_offsets = (clock.packers[0][1], clock.packers[1][1])
+        self._min_pub = self.create_publisher(Float64, '~/min_distance', qos)
+        self._min_msg = Float64()
+        self.create_service(Trigger, '~/start', self._start_service)
+        self.create_service(Trigger, '~/reset', self._reset_service)
+        # Run state.
+        self.running = False
+        self.finished = False
+        self.n = 0                  # lockstep: index of the step being awaited
+        self.t_ns = 0               # lockstep: its stamp (ns)
+        self.sim_time = 0.0         # realtime: integrated time (s)
+        self.pending = 0            # lockstep: controlled robots still to answer step n
+        self.resends = 0
+        self.published_at = 0.0
+        self.missed_steps = 0
+        self.ignored_commands = 0
+        self.rejected_commands = 0
+        self.steps_done = 0
+        self.wall_start = None
+        self.wall_end = None
+        self.min_distance = math.inf
+        self._update_min_distance()
+        # Timers run on the steady clock: with use_sim_time the node's clock is our own /clock.
+        if self.autostart:
+            self._autostart_timer = self.create_timer(0.05, self._check_autostart,
+                                                      clock=self._steady)
+        else:
+            self._autostart_timer = None
+        self.create_timer(1.0, self._publish_min_distance, clock=self._steady)
+        if lockstep:
+            check = min(0.1, self.step_timeout / 5.0)
+            self.create_timer(check, self._check_step_timeout, clock=self._steady)
+            if not self.controlled:   # nobody to wait for: pace the steps at real time
+                self.create_timer(self.period, self._free_step, clock=self._steady)
+        else:
+            self.last_tick = 0.0
+            self.create_timer(self.period, self._realtime_tick, clock=self._steady)
+
+    @staticmethod
+    def _bind(callback, robot):
+        return lambda msg: callback(robot, msg)
+
+    def _log_configuration(self):
+        steps = 'no end' if self.total_steps is None else \
+            f'{self.duration:g} s = {self.total_steps} steps'
+        names = ', '.join(r.name + ('' if r.controlled else ' (uncontrolled)')
+                          for r in self.robots)
+        self.get_logger().info(
+            f'{self.mode}, {self.model} model: {len(self.robots)} robots ({names}), period '
+            f'{self.control_period:g} s, {self.substeps} RK4 substeps, {steps}; '
+            + ('waiting for controllers' if self.autostart else 'waiting for ~/start'))
+
+    # --- starting ---------------------------------------------------------------------------
+    def _ready(self):
+        for r in self.controlled:
+            if r.sub.get_publisher_count() == 0 or r.pub.get_subscription_count() == 0:
+                return False
+        return True
+
+    def _check_autostart(self):
+        if self.running or self.finished:
+            self._cancel_autostart()
+        elif self._ready():
+            self.start()
+
+    def _cancel_autostart(self):
+        if self._autostart_timer is not None:
+            self._autostart_timer.cancel()
+            self.destroy_timer(self._autostart_timer)
+            self._autostart_timer = None
+
+    def start(self):
+        """Start stepping: publish step 0 (lockstep) or start the wall-clock integration."""
+        if self.running or self.finished:
+            return False
+        self._cancel_autostart()
+        self.running = True
+        now = time.monotonic()
+        self.wall_start = now
+        self.get_logger().info('starting')
+        if self.mode == 'lockstep':
+            self._publish_step()
+            if self.total_steps == 0:
+                self._finish()
+        else:
+            self.last_tick = now
+            for r in self.robots:
+                r.last_cmd_wall = now
+            self._publish_realtime()
+        return True
+
+    def _start_service(self, request, response):
+        if self.running:
+            response.success, response.message = True, 'already running'
+        elif self.finished:
+            response.success, response.message = False, 'the run has finished'
+        else:
+            self.start()
+            response.success, response.message = True, 'started'
+        return response
+
+    # --- lockstep ---------------------------------------------------------------------------
+    def _publish_step(self):
+        """Publish /clock and every odometry for step n and await the commands."""
+        sec, nanosec = divmod(self.t_ns, NS_PER_S)
+        self._publish_clock(sec, nanosec)
+        for r in self.robots:
+            r.fill(sec, nanosec)
+            r.publish()
+        self.pending = len(self.controlled)
+        self.resends = 0
+        self.published_at = time.monotonic()
+
+    def _publish_clock(self, sec, nanosec):
+        buf = self._clock_buf
+        off_sec, off_nanosec = self._clock_offsets
+        self._pack_sec(buf, off_sec, sec)
+        self._pack_nanosec(buf, off_nanosec, nanosec)
+        self._clock_pub.publish(bytes(buf))
+
+    def _advance(self):
+        """Step every robot over [t_n, t_n + T] and publish step n + 1."""
+        n = self.n
+        t0 = n * self.period_ns / 1e9
+        period = self.period
+        substeps = self.substeps
+        self.n = n + 1
+        self.t_ns = t_ns = self.n * self.period_ns
+        sec, nanosec = divmod(t_ns, NS_PER_S)
+        self._publish_clock(sec, nanosec)
+        # Each robot is published as soon as it is stepped, so its controller starts early.
+        for r in self.robots:
+            r.robot.step(r.cmd, t0, period, substeps)
+            r.fill(sec, nanosec)
+            r.publish()
+        self.pending = len(self.controlled)
+        self.resends = 0
+        self.published_at = time.monotonic()
+        self.steps_done += 1
+        self._update_min_distance()
+        if self.total_steps is not None and self.n >= self.total_steps:
+            self._finish()
+
+    def _finish(self):
+        self.running = False
+        self.finished = True
+        self.wall_end = time.monotonic()
+        self.get_logger().info(f'run complete: {self._summary()}')
+
+    def _accel_callback_lockstep(self, r, data):
+        stamp_ns, a, b = parse_accel(data)
+        if not r.controlled:
+            self._accept_zoh(r, a, b)
+            return
+        if stamp_ns != self.t_ns or not self.running:
+            if self.running:
+                self.ignored_commands += 1
+            return
+        if r.answered_ns == stamp_ns:     # a re-sent answer to a re-published odometry
+            return
+        r.answered_ns = stamp_ns
+        if math.isfinite(a) and math.isfinite(b):
+            r.cmd = (a, b)
+        else:
+            self._reject(r, a, b)
+        self.pending -= 1
+        if self.pending == 0:
+            self._advance()
+
+    def _twist_callback_lockstep(self, r, msg):
+        if not r.controlled:
+            self._accept_zoh(r, msg.linear.x, msg.angular.z)
+            return
+        # A Twist has no stamp: the first one after step n was published answers step n.
+        if not self.running or r.answered_ns == self.t_ns:
+            return
+        r.answered_ns = self.t_ns
+        v = msg.linear.x
+        w = msg.angular.z
+        if math.isfinite(v) and math.isfinite(w):
+            r.cmd = (v, w)
+        else:
+            self._reject(r, v, w)
+        self.pending -= 1
+        if self.pending == 0:
+            self._advance()
+
+    def _accept_zoh(self, r, u0, u1):
+        if math.isfinite(u0) and math.isfinite(u1):
+            r.cmd = (u0, u1)
+            r.last_cmd_wall = time.monotonic()
+        else:
+            self._reject(r, u0, u1)
+
+    def _reject(self, r, u0, u1):
+        self.rejected_commands += 1
+        self.get_logger().warning(
+            f'{r.name}: ignoring non-finite command ({u0}, {u1}); holding {r.cmd}',
+            throttle_duration_sec=2.0)
+
+    def _check_step_timeout(self):
+        if not self.running or self.mode != 'lockstep' or not self.controlled:
+            return
+        now = time.monotonic()
+        if now - self.published_at < self.step_timeout:
+            return
+        self.missed_steps += 1
+        self.resends += 1
+        missing = ', '.join(r.name for r in self.controlled if r.answered_ns != self.t_ns)
+        t = self.t_ns / 1e9
+        if self.resends <= self.max_resends:
+            self.get_logger().warning(
+                f't = {t:.9g} s: no command from {missing} within {self.step_timeout:g} s; '
+                f'publishing the odometry again ({self.resends}/{self.max_resends})')
+            for r in self.robots:
+                r.publish()
+            self.published_at = now
+        else:
+            self.get_logger().warning(f't = {t:.9g} s: {missing} still silent; holding the '
+                                      f'last command and stepping')
+            self._advance()
+
+    def _free_step(self):
+        if self.running:
+            self._advance()
+
+    # --- realtime ---------------------------------------------------------------------------
+    def _accel_callback_realtime(self, r, data):
+        _, a, b = parse_accel(data)
+        self._accept_zoh(r, a, b)
+
+    def _twist_callback_realtime(self, r, msg):
+        self._accept_zoh(r, msg.linear.x, msg.angular.z)
+
+    def _realtime_tick(self):
+        if not self.running:
+            return
+        now = time.monotonic()
+        dt = now - self.last_tick
+        if dt <= 0.0:
+            return
+        self.last_tick = now
+        limit = 10.0 * self.period
+        if dt > limit:
+            self.get_logger().warning(f'the simulation fell {dt:.3f} s behind; integrating '
+                                      f'{limit:g} s only', throttle_duration_sec=5.0)
+            dt = limit
+        if self.total_steps is not None:
+            dt = min(dt, self.duration - self.sim_time)
+        substeps = max(1, int(round(dt / self.integration_step)))
+        kinematic = self.model == 'kinematic'
+        timeout = self.cmd_timeout
+        for r in self.robots:
+            cmd = r.cmd
+            if now - r.last_cmd_wall > timeout:
+                if kinematic:
+                    cmd = (0.0, 0.0)
+                else:       # brake: a = -2 v, beta = -2 omega
+                    x, y, th, vx, vy, w = r.robot.state
+                    cmd = (-2.0 * (vx * math.cos(th) + vy * math.sin(th)), -2.0 * w)
+            r.robot.step(cmd, self.sim_time, dt, substeps)
+        self.sim_time += dt
+        self.steps_done += 1
+        self._update_min_distance()
+        self._publish_realtime()
+        if self.total_steps is not None and self.sim_time >= self.duration - 1e-12:
+            self._finish()
+
+    def _publish_realtime(self):
+        sec, nanosec = divmod(self.get_clock().now().nanoseconds, NS_PER_S)
+        for r in self.robots:
+            r.fill(sec, nanosec)
+            r.publish()
+
+    # --- reset, distance, summary -----------------------------------------------------------
+    def _reset_service(self, request, response):
+        for r in self.robots:
+            r.robot.reset()
+            r.cmd = r.initial_cmd
+        if self.mode == 'lockstep' and self.running:
+            # Time keeps running: the reset state is published as a new step (not integrated),
+            # so controllers see it with a fresh stamp; answers to the old stamp are stale.
+            self.n += 1
+            self.t_ns = self.n * self.period_ns
+            self._publish_step()
+            if self.total_steps is not None and self.n >= self.total_steps:
+                self._finish()
+        elif self.mode == 'lockstep' and self.finished:
+            sec, nanosec = divmod(self.t_ns, NS_PER_S)
+            for r in self.robots:
+                r.fill(sec, nanosec)
+                r.publish()
+        elif self.running:
+            self._publish_realtime()
+        self._update_min_distance()
+        response.success = True
+        response.message = f'{len(self.robots)} robots back at their initial state'
+        self.get_logger().info('reset: ' + response.message)
+        return response
+
+    def _update_min_distance(self):
+        robots = self.robots
+        best = self.min_distance
+        for i in range(len(robots) - 1):
+            si = robots[i].robot.state
+            for j in range(i + 1, len(robots)):
+                sj = robots[j].robot.state
+                dist = math.hypot(si[0] - sj[0], si[1] - sj[1])
+                if dist < best:
+                    best = dist
+        self.min_distance = best
+
+    def _publish_min_distance(self):
+        self._min_msg.data = self.min_distance
+        self._min_pub.publish(self._min_msg)
+
+    def _summary(self):
+        if self.mode == 'lockstep':
+            sim_time = self.n * self.period_ns / 1e9
+        else:
+            sim_time = self.sim_time
+        text = (f'{self.steps_done} steps done (t = {sim_time:.9g} s), '
+                f'{self.missed_steps} missed steps, min distance {self.min_distance:.6g} m')
+        if self.mode == 'lockstep':
+            text += (f', {self.ignored_commands} commands with a stale stamp ignored, '
+                     f'{self.rejected_commands} non-finite commands rejected')
+        if self.wall_start is not None:
+            wall = (self.wall_end or time.monotonic()) - self.wall_start
+            if wall > 0.0:
+                text += f', real-time factor {sim_time / wall:.3g}'
+        return text
+
+    def shutdown(self):
+        """Publish the final minimum distance and log the run's summary."""
+        if rclpy.ok(context=self.context):
+            self._publish_min_distance()
+            self._min_pub.wait_for_all_acked(Duration(seconds=1.0))
+        self.get_logger().info(f'exiting: {self._summary()}')
+
+
+def main(args=None):
+    """Run the unicycle_sim node until SIGINT/SIGTERM; return the exit code."""
+    stop = []
+
+    def on_signal(signum, frame):
+        stop.append(signum)
+
+    try:
+        # Our own signal handlers: the context must still be up at exit to publish the final
+        # minimum distance (rclpy's handlers shut it down first).
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    except Exception as exc:    # bad --ros-args (e.g. an unreadable params file)
+        print(f'{NODE_NAME}: error: {exc}', file=sys.stderr)
+        return 2
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    node = None
+    try:
+        try:
+            node = SimulatorNode()
+        except ConfigError as exc:
+            print(f'{NODE_NAME}: error: {exc}', file=sys.stderr)
+            return 2
+        from rclpy.experimental import EventsExecutor
+        executor = EventsExecutor()
+        executor.add_node(node)
+        try:
+            # EventsExecutor.spin() and spin_once() without a timeout never run callbacks in
+            # these wheels: drive it with a timeout.
+            while not stop and rclpy.ok():
+                executor.spin_once(timeout_sec=0.1)
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+        node.shutdown()
+        executor.remove_node(node)
+        return 0
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+
+
+if __name__ == '__main__':
+    sys.exit(main())
