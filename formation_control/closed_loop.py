@@ -61,7 +61,8 @@ def build_follower(scenario, name):
     ctrl = make_controller(spec.controller, scenario.period_ns / 1e9, scenario.robot_radius,
                            scenario.gains_for(name), a_max=spec.limits[0],
                            beta_max=spec.limits[1])
-    return Follower(ctrl, spec.desired)
+    return Follower(ctrl, spec.desired, transition_time=spec.transition_time,
+                    schedule=spec.schedule)
 
 
 def measure(state):

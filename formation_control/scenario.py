@@ -26,6 +26,8 @@ before anything starts. Angles may be written as numbers or as simple expression
         leader: robot1
         initial: {l: 0.5, psi: 3.2*pi/4, theta: 0.0}   # or pose: {x, y, theta}
         desired: {l: 0.13, psi: pi/2}
+        schedule: [{t: 15.0, l: 0.2, psi: 2*pi/3}]     # optional formation changes
+        transition_time: 3.0                           # s, minimum-jerk to each new target
         controller: dit_smc_ndob
         disturbance: {amplitude: [0.2, 0.2, 0.2], frequency: 0.5}
     record: {topics: []}        # empty: every topic
@@ -131,6 +133,8 @@ class RobotSpec:
         self.fluctuation = None       # explicit (eps_a, eps_b) or None to draw from the seed
         self.odom_timeout = 0.5
         self.respawn = False
+        self.schedule = []            # [(t, l_d, psi_d)] formation changes
+        self.transition_time = 3.0    # s, minimum-jerk transition to a new target
 
 
 class Scenario:
@@ -220,7 +224,7 @@ _TOP = {'name', 'description', 'duration', 'control_period', 'integration_step',
         'robots', 'record'}
 _ROBOT = {'leader', 'trajectory', 'tracking_gains', 'pose', 'initial', 'velocity', 'desired',
           'controller', 'gains', 'limits', 'disturbance', 'fluctuation', 'odom_timeout',
-          'respawn'}
+          'respawn', 'schedule', 'transition_time'}
 
 
 def load_scenario(path):
@@ -411,7 +415,7 @@ def _parse_leader(spec, d, key):
                            for k, v in gains.items()}
     if spec.pose is None:
         spec.pose = (0.0, 0.0, 0.0)
-    for bad in ('desired', 'controller', 'gains', 'initial'):
+    for bad in ('desired', 'controller', 'gains', 'initial', 'schedule', 'transition_time'):
         if bad in d:
             raise ScenarioError(f'{key}.{bad}', 'only followers (robots with a leader) take it')
 
@@ -461,6 +465,21 @@ def _parse_follower(sc, spec, d, key):
                             for k in ('a_max', 'beta_max'))
     if 'odom_timeout' in d:
         spec.odom_timeout = number(d['odom_timeout'], f'{key}.odom_timeout', 0.0)
+    if 'transition_time' in d:
+        spec.transition_time = number(d['transition_time'], f'{key}.transition_time', 0.0)
+    schedule = d.get('schedule', []) or []
+    if not isinstance(schedule, list):
+        raise ScenarioError(f'{key}.schedule', 'must be a list of {t, l, psi} entries')
+    for i, entry in enumerate(schedule):
+        ekey = f'{key}.schedule[{i}]'
+        entry = _mapping(entry, ekey)
+        _only(entry, {'t', 'l', 'psi'}, ekey)
+        for k in ('t', 'l', 'psi'):
+            if k not in entry:
+                raise ScenarioError(f'{ekey}.{k}', 'missing')
+        spec.schedule.append((number(entry['t'], f'{ekey}.t', 0.0, allow_equal=True),
+                              number(entry['l'], f'{ekey}.l', 0.0),
+                              number(entry['psi'], f'{ekey}.psi', expression=True)))
 
 
 def _limit(value, key):

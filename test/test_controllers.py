@@ -225,3 +225,41 @@ def test_smooth_dit_smc_meets_its_target(paper):
         assert abs(s['settling_time_2pct'] - b['settling_time_2pct']) <= \
             0.1 * b['settling_time_2pct']
         assert s['rms_l'] <= 2 * b['rms_l'] and s['rms_psi'] <= 2 * b['rms_psi']
+
+
+def test_formation_change_follows_a_minimum_jerk_reference():
+    from formation_control.follower import Follower
+    fol = Follower(make_controller('dit_smc_ndob', 0.01, 0.05), (0.2, 0.0),
+                   transition_time=2.0, schedule=[(1.0, 0.4, math.pi)])
+    assert fol.reference(0.5) == (0.2, 0.0, 0.0, 0.0, 0.0, 0.0)
+    ts = np.arange(100, 320) * 0.01
+    refs = np.array([fol.reference(t) for t in ts])
+    l, psi, l_dot, psi_dot, l_dd = refs[:, 0], refs[:, 1], refs[:, 2], refs[:, 3], refs[:, 4]
+    assert l[0] == pytest.approx(0.2) and l[-1] == pytest.approx(0.4)
+    assert abs(psi[-1]) == pytest.approx(math.pi)
+    # midway: half the change, peak rate 15/8 Δ/T, zero curvature (minimum-jerk closed form)
+    mid = np.argmin(np.abs(ts - 2.0))
+    assert l[mid] == pytest.approx(0.3, abs=1e-9)
+    assert l_dot[mid] == pytest.approx(15 / 8 * 0.2 / 2.0, rel=1e-9)
+    assert l_dd[mid] == pytest.approx(0.0, abs=1e-9)
+    # the derivatives fed forward are the derivatives of the reference (finite differences)
+    np.testing.assert_allclose(np.gradient(l, ts)[5:-5], l_dot[5:-5], atol=2e-4)
+    # (the jerk jumps at the ends: central differences err by h·jump/4 ≈ 4e-3 there)
+    np.testing.assert_allclose(np.gradient(l_dot, ts)[5:-5], l_dd[5:-5], atol=5e-3)
+    assert np.all(np.abs(psi_dot) <= 15 / 8 * math.pi / 2.0 + 1e-9)
+
+
+def test_formation_change_in_closed_loop(paper):
+    """Line → wedge mid-run: the follower tracks the moving reference and settles on it."""
+    import copy
+    sc = copy.deepcopy(paper)
+    sc.duration = 20.0
+    sc.robots['robot2'].schedule = [(8.0, 0.3, 2.0)]
+    run = simulate(sc)
+    f = run.followers['robot2']
+    t = run.t
+    during = (t > 8.0) & (t < 11.0)
+    assert np.max(np.abs(f['e_l'][during])) < 0.01      # tracks while the reference moves
+    assert np.max(np.abs(f['e_psi'][during])) < 0.03
+    assert f['l'][-1] == pytest.approx(0.3, abs=2e-3)
+    assert f['psi'][-1] == pytest.approx(2.0, abs=5e-3)
