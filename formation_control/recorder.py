@@ -1,0 +1,341 @@
+"""Recorder node: record topics, serialized as they arrive, into a rosbag2 MCAP bag.
+
+``ros2 run formation_control recorder --ros-args -p output:=runs/bag1`` records every topic it
+discovers (re-checking the ROS graph every ``discovery_period`` seconds) into the rosbag2
+directory ``runs/bag1`` (see :mod:`formation_control.bag`); ``-p topics:="[/clock, /robot2/odom]"``
+records only those. The bag is finished (MCAP summary and metadata.yaml) on SIGINT or SIGTERM.
+
+Subscriptions are raw: the CDR bytes go into the bag with no deserialize/serialize round trip.
+Their QoS is adapted to the publishers' offers, as ``ros2 bag record`` does (reliable if every
+publisher is reliable, else best effort; transient-local if every publisher is, else volatile),
+keep-last with depth 1000 so that a busy moment does not drop messages; the offered profiles are
+stored in the bag.
+
+Time stamps: ``log_time`` is the time of receipt on the node's clock: system time, or, with
+``use_sim_time:=true``, the latest ``/clock`` (read straight from the raw ``/clock`` messages: the
+simulator's time, and 0 before the first one, as with rosbag2's ``--use-sim-time``).
+``publish_time`` equals ``log_time``: the executor used here cannot hand message info (source
+time stamps) to callbacks (see below); the messages' own ``header.stamp`` is in the data.
+
+Speed: the node runs on rclpy's EventsExecutor (several times cheaper per callback than the
+SingleThreadedExecutor), driven by ``spin_once(timeout_sec=...)``, because in rclpy 7.1.6 its
+``spin()`` never runs a callback. A callback appends the bytes and a time stamp to the bag's
+current chunk (about 2 us); a full chunk is compressed and written in the same thread.
+"""
+
+import signal
+import struct
+import sys
+import time
+
+import rclpy
+from rclpy.clock import Clock, ClockType
+from rclpy.executors import ExternalShutdownException
+from rclpy.expand_topic_name import expand_topic_name
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.validate_full_topic_name import validate_full_topic_name
+
+from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
+
+from formation_control.bag import (
+    BagWriter, COMPRESSIONS, get_message_class, qos_profile, qos_profiles_yaml)
+
+RECORD_DEPTH = 1000
+CLOCK_TOPIC = '/clock'
+
+_HISTORY = {0: 'system_default', 1: 'keep_last', 2: 'keep_all'}
+_RELIABILITY = {0: 'system_default', 1: 'reliable', 2: 'best_effort', 4: 'best_available'}
+_DURABILITY = {0: 'system_default', 1: 'transient_local', 2: 'volatile', 4: 'best_available'}
+_LIVELINESS = {0: 'system_default', 1: 'automatic', 3: 'manual_by_topic', 5: 'best_available'}
+
+
+class RecorderError(Exception):
+    """A configuration problem that stops the recorder before it records anything."""
+
+
+def offered_qos(profile) -> dict:
+    """Convert a publisher's offered rclpy QoSProfile to the bag's QoS entry."""
+    def name(table, value):
+        return table.get(int(value), 'unknown')
+
+    return qos_profile(
+        history=name(_HISTORY, profile.history), depth=profile.depth,
+        reliability=name(_RELIABILITY, profile.reliability),
+        durability=name(_DURABILITY, profile.durability),
+        deadline=profile.deadline.nanoseconds, lifespan=profile.lifespan.nanoseconds,
+        liveliness=name(_LIVELINESS, profile.liveliness),
+        liveliness_lease_duration=profile.liveliness_lease_duration.nanoseconds,
+        avoid_ros_namespace_conventions=profile.avoid_ros_namespace_conventions)
+
+
+def subscription_qos(offers) -> QoSProfile:
+    """Return a subscription QoS that matches every offered profile and keeps up to 1000."""
+    offers = list(offers)
+    reliable = bool(offers) and all(
+        p.reliability == ReliabilityPolicy.RELIABLE for p in offers)
+    transient = bool(offers) and all(
+        p.durability == DurabilityPolicy.TRANSIENT_LOCAL for p in offers)
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST, depth=RECORD_DEPTH,
+        reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL if transient else DurabilityPolicy.VOLATILE)
+
+
+def _is_hidden(topic: str) -> bool:
+    return any(part.startswith('_') for part in topic.split('/'))
+
+
+_CLOCK_LE = struct.Struct('<iI')
+_CLOCK_BE = struct.Struct('>iI')
+
+
+def clock_ns(data: bytes) -> int:
+    """Return the time in a serialized rosgraph_msgs/msg/Clock message, in nanoseconds."""
+    layout = _CLOCK_LE if data[1] & 1 else _CLOCK_BE  # CDR encapsulation: 0x0001 = little end
+    sec, nanosec = layout.unpack_from(data, 4)
+    return sec * 1_000_000_000 + nanosec
+
+
+class Recorder(Node):
+    """Record discovered (or listed) topics, raw, into a rosbag2 MCAP bag."""
+
+    def __init__(self, **kwargs):
+        super().__init__('recorder', **kwargs)
+        output = self.declare_parameter('output', Parameter.Type.STRING, ParameterDescriptor(
+            description='bag directory to create (required; an existing bag is never '
+                        'overwritten)', read_only=True)).value
+        topics = self.declare_parameter('topics', Parameter.Type.STRING_ARRAY, ParameterDescriptor(
+            description='topics to record; empty: every topic discovered (hidden ones '
+                        'excepted)', read_only=True)).value or []
+        compression = self.declare_parameter('compression', 'zstd', ParameterDescriptor(
+            description='MCAP chunk compression', additional_constraints='zstd, lz4 or none',
+            read_only=True)).value
+        period = self.declare_parameter('discovery_period', 1.0, ParameterDescriptor(
+            description='seconds between two looks at the ROS graph for new topics',
+            floating_point_range=[FloatingPointRange(from_value=0.05, to_value=60.0)],
+            read_only=True)).value
+        flush_period = self.declare_parameter('flush_period', 2.0, ParameterDescriptor(
+            description='seconds between two flushes of the bag to disk (bounds what a crash '
+                        'loses)',
+            floating_point_range=[FloatingPointRange(from_value=0.1, to_value=3600.0)],
+            read_only=True)).value
+        if not output:
+            raise RecorderError("parameter 'output' is required: "
+                                '--ros-args -p output:=<bag directory>')
+        if compression not in COMPRESSIONS:
+            raise RecorderError(f"parameter 'compression' must be one of "
+                                f"{', '.join(COMPRESSIONS)}, not '{compression}'")
+        self._wanted = set()
+        for topic in topics:
+            try:
+                name = expand_topic_name(topic, self.get_name(), self.get_namespace())
+                validate_full_topic_name(name)
+            except Exception as exc:
+                raise RecorderError(f"parameter 'topics': '{topic}' is not a valid topic name "
+                                    f'({exc})') from None
+            self._wanted.add(name)
+        try:
+            self.bag = BagWriter(output, compression=compression)
+        except FileExistsError as exc:
+            raise RecorderError(str(exc)) from None
+        except OSError as exc:
+            raise RecorderError(f"cannot create the bag '{output}': {exc}") from None
+        try:
+            self._start(period, flush_period, compression)
+        except BaseException:
+            self.bag.close()
+            raise
+
+    def _start(self, period: float, flush_period: float, compression: str) -> None:
+        self._recording = {}
+        self._ignored = set()
+        self._closed = False
+        self._use_sim_time = bool(self.get_parameter('use_sim_time').value)
+        self._sim_ns = 0
+        if self._use_sim_time and self._wanted and CLOCK_TOPIC not in self._wanted:
+            # The time stamps need /clock even when it is not recorded.
+            self.create_subscription(
+                get_message_class('rosgraph_msgs/msg/Clock'), CLOCK_TOPIC, self._on_clock,
+                QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT), raw=True)
+        # Wall-clock timers: with use_sim_time, ROS time stands still until /clock comes.
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self.create_timer(period, self.discover, clock=steady)
+        self.create_timer(flush_period, self.bag.flush, clock=steady)
+        self.get_logger().info(
+            f"recording {'all topics' if not self._wanted else ', '.join(sorted(self._wanted))} "
+            f"to '{self.bag.path}' ({compression}; log time: "
+            f"{'/clock' if self._use_sim_time else 'system time'})")
+        self.discover()
+
+    # -- discovery ---------------------------------------------------------------------------
+    def discover(self) -> None:
+        """Subscribe to every wanted topic that has publishers and no subscription yet."""
+        for topic, types in self.get_topic_names_and_types():
+            if topic in self._recording or topic in self._ignored:
+                continue
+            if self._wanted:
+                if topic not in self._wanted:
+                    continue
+            elif _is_hidden(topic):
+                continue
+            publishers = self.get_publishers_info_by_topic(topic)
+            if not publishers:
+                continue  # subscribers only, for now: look again later
+            self._subscribe(topic, types, publishers)
+
+    def _subscribe(self, topic, types, publishers) -> None:
+        type_name = publishers[0].topic_type
+        if len(set(types)) > 1:
+            self.get_logger().warning(
+                f"topic '{topic}' has several types ({', '.join(types)}); recording {type_name}")
+        try:
+            msg_class = get_message_class(type_name)
+        except (LookupError, ValueError) as exc:
+            self.get_logger().warning(f"not recording '{topic}': {exc}")
+            self._ignored.add(topic)
+            return
+        offers = [p.qos_profile for p in publishers if p.topic_type == type_name]
+        type_hash = str(publishers[0].topic_type_hash)
+        self.bag.add_topic(topic, type_name, qos_profiles_yaml([offered_qos(p) for p in offers]),
+                           type_hash=None if type_hash == 'INVALID' else type_hash)
+        self._recording[topic] = self.create_subscription(
+            msg_class, topic, self._callback(topic), subscription_qos(offers), raw=True)
+        self.get_logger().info(f"subscribed to '{topic}' ({type_name})")
+
+    def _callback(self, topic: str):
+        write = self.bag.write
+        if self._use_sim_time:
+            if topic == CLOCK_TOPIC:
+                def record_clock(data):
+                    self._on_clock(data)
+                    write(topic, data, self._sim_ns, self._sim_ns)
+                return record_clock
+
+            def record_sim(data):
+                now = self._sim_ns
+                write(topic, data, now, now)
+            return record_sim
+
+        now_ns = time.time_ns
+
+        def record(data):
+            now = now_ns()
+            write(topic, data, now, now)
+        return record
+
+    def _on_clock(self, data) -> None:
+        try:
+            self._sim_ns = max(self._sim_ns, clock_ns(data))
+        except (IndexError, struct.error):
+            pass
+
+    # -- shutting down -----------------------------------------------------------------------
+    def drain(self) -> int:
+        """Record the messages that arrived but were not handed to a callback yet.
+
+        Works after the context was shut down (by a signal). Returns how many there were.
+        """
+        count = 0
+        for subscription in list(self._recording.values()):
+            callback = subscription.callback
+            while True:
+                try:
+                    taken = subscription.handle.take_message(
+                        subscription.msg_type, subscription.raw)
+                except Exception:  # the handle is gone: nothing more to take
+                    break
+                if taken is None:
+                    break
+                callback(taken[0])
+                count += 1
+        return count
+
+    def close(self) -> list:
+        """Drain the subscriptions and finish the bag; return the lines to log about it.
+
+        The lines are returned rather than logged: after a signal the context is gone, and the
+        node's logger would complain that it cannot publish to /rosout.
+        """
+        if self._closed:
+            return []
+        self._closed = True
+        try:
+            drained = self.drain()
+        finally:
+            self.bag.close()
+        counts = self.bag.topic_counts
+        lines = [f'{topic}: {count} messages' for topic, count in counts.items()]
+        lines.append(f"bag '{self.bag.path}' closed: {sum(counts.values())} messages on "
+                     f'{len(counts)} topics ({drained} taken at shutdown)')
+        return lines
+
+
+def _make_executor(context=None):
+    try:
+        from rclpy.experimental import EventsExecutor
+    except ImportError:  # an rclpy without it
+        from rclpy.executors import SingleThreadedExecutor
+        return SingleThreadedExecutor(context=context)
+    return EventsExecutor(context=context)
+
+
+def _ignore_sigint(signum, frame):
+    """Let rclpy's own SIGINT handler shut the context down; raise nothing here.
+
+    rclpy calls the Python handler after its own. The default one raises KeyboardInterrupt at
+    whatever line runs at that moment, which may be in the middle of a bag write.
+    """
+
+
+def main(args=None):
+    """Run the recorder until SIGINT or SIGTERM; return the exit code."""
+    previous = None
+    try:
+        previous = signal.signal(signal.SIGINT, _ignore_sigint)
+    except ValueError:  # not the main thread: keep Python's handler
+        pass
+    rclpy.init(args=args)
+    node = executor = None
+    code = 0
+    try:
+        node = Recorder()
+        executor = _make_executor(node.context)
+        executor.add_node(node)
+        # EventsExecutor: spin() and spin_once() without a timeout never run callbacks and
+        # block signal handlers in rclpy 7.1.6; spin_once with a timeout works.
+        while node.context.ok():
+            try:
+                executor.spin_once(timeout_sec=0.1)
+            except Exception as exc:  # RCLError: the context went away in the middle
+                if isinstance(exc, ExternalShutdownException) or not node.context.ok():
+                    break
+                raise
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except RecorderError as exc:
+        rclpy.logging.get_logger('recorder').fatal(str(exc))
+        code = 1
+    finally:
+        if executor is not None:
+            try:
+                executor.shutdown()  # lets go of the node, so that destroy_node really does
+            except Exception:  # the context is already gone: nothing to shut down
+                pass
+        if node is not None:
+            try:
+                lines = node.close()
+            finally:
+                node.destroy_node()
+            logger = rclpy.logging.get_logger('recorder')
+            for line in lines:
+                logger.info(line)
+        rclpy.try_shutdown()
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
+    return code
+
+
+if __name__ == '__main__':
+    sys.exit(main())
