@@ -151,6 +151,7 @@ class Recorder(Node):
     def _start(self, period: float, flush_period: float, compression: str) -> None:
         self._recording = {}
         self._ignored = set()
+        self._warned = set()
         self._closed = False
         self._use_sim_time = bool(self.get_parameter('use_sim_time').value)
         self._sim_ns = 0
@@ -184,6 +185,26 @@ class Recorder(Node):
             if not publishers:
                 continue  # subscribers only, for now: look again later
             self._subscribe(topic, types, publishers)
+        self._check_new_offers()
+
+    def _check_new_offers(self) -> None:
+        """Warn (once per topic) about a publisher that came later and cannot match."""
+        for topic, subscription in self._recording.items():
+            if topic in self._warned:
+                continue
+            ours = subscription.qos_profile
+            for publisher in self.get_publishers_info_by_topic(topic):
+                offer = publisher.qos_profile
+                if (ours.reliability == ReliabilityPolicy.RELIABLE
+                        and offer.reliability != ReliabilityPolicy.RELIABLE) or (
+                        ours.durability == DurabilityPolicy.TRANSIENT_LOCAL
+                        and offer.durability != DurabilityPolicy.TRANSIENT_LOCAL):
+                    self.get_logger().warning(
+                        f"'{publisher.node_namespace.rstrip('/')}/{publisher.node_name}' "
+                        f"publishes '{topic}' with a QoS the recorder's subscription (made for "
+                        'the first publishers) does not match: its messages are not recorded')
+                    self._warned.add(topic)
+                    break
 
     def _subscribe(self, topic, types, publishers) -> None:
         type_name = publishers[0].topic_type

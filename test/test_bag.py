@@ -179,6 +179,46 @@ def test_mcap_library_reads_ros2_profile_schemas_and_channels(written):
         assert sum(1 for _ in StreamReader(stream, validate_crcs=True).records) > 3 * N
 
 
+def test_chunk_and_message_indexes_point_at_the_messages(written):
+    """Indexed readers (rosbag2's C++ reader, Foxglove) seek with these: they must be exact."""
+    import struct
+    from mcap.data_stream import ReadDataStream
+    from mcap.records import Chunk, MessageIndex
+    import zstandard
+    path, _ = written
+    with open(path / 'run1_0.mcap', 'rb') as stream:
+        summary = make_reader(stream).get_summary()
+        channels = summary.channels
+        seen = 0
+        for index in summary.chunk_indexes:
+            stream.seek(index.chunk_start_offset)
+            opcode, length = struct.unpack('<BQ', stream.read(9))
+            assert opcode == 0x06 and 9 + length == index.chunk_length
+            chunk = Chunk.read(ReadDataStream(stream))
+            assert (chunk.compression, len(chunk.data), chunk.uncompressed_size) == (
+                index.compression, index.compressed_size, index.uncompressed_size)
+            assert (chunk.message_start_time, chunk.message_end_time) == (
+                index.message_start_time, index.message_end_time)
+            records = zstandard.ZstdDecompressor().decompress(
+                chunk.data, max_output_size=chunk.uncompressed_size)
+            assert set(index.message_index_offsets) <= set(channels)
+            total = 0
+            for channel_id, offset in index.message_index_offsets.items():
+                stream.seek(offset)
+                opcode, _ = struct.unpack('<BQ', stream.read(9))
+                assert opcode == 0x07
+                message_index = MessageIndex.read(ReadDataStream(stream))
+                assert message_index.channel_id == channel_id
+                for log_time, at in message_index.records:
+                    op, _, channel, _, t = struct.unpack_from('<BQHIQ', records, at)
+                    assert (op, channel, t) == (0x05, channel_id, log_time)
+                    total += 1
+            first = min(index.message_index_offsets.values())
+            assert first == index.chunk_start_offset + index.chunk_length
+            seen += total
+        assert seen == summary.statistics.message_count
+
+
 @pytest.mark.parametrize('compression', ['zstd', 'lz4', 'none'])
 def test_every_compression_reads_back(tmp_path, compression):
     path = tmp_path / compression

@@ -287,3 +287,39 @@ def test_drain_records_what_the_executor_has_not_handed_over(tmp_path, monkeypat
     with bag.open_bag(tmp_path / 'drained') as reader:
         secs = [bag.deserialize(m.data, m.type).clock.sec for m in reader.messages()]
     assert secs == list(range(200))
+
+
+def test_warns_about_a_later_publisher_it_cannot_match(tmp_path, monkeypatch, capfd):
+    import rclpy
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from rosgraph_msgs.msg import Clock
+    from formation_control.recorder import Recorder
+    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    monkeypatch.setenv('FASTDDS_BUILTIN_TRANSPORTS', 'UDPv4')
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=65,
+               args=['--ros-args', '-p', f'output:={tmp_path / "mixed"}'])
+    try:
+        recorder = Recorder(context=context)
+        other = rclpy.create_node('mixed_publishers', context=context)
+        reliable = other.create_publisher(
+            Clock, '/mixed', QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
+        deadline = time.monotonic() + 30
+        while reliable.get_subscription_count() < 1:
+            assert time.monotonic() < deadline, 'the recorder never subscribed'
+            recorder.discover()
+            time.sleep(0.02)
+        recorder.discover()
+        assert '/mixed' not in recorder._warned  # every publisher matches so far
+        other.create_publisher(
+            Clock, '/mixed', QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT))
+        while '/mixed' not in recorder._warned:
+            assert time.monotonic() < deadline, 'no warning about the best-effort publisher'
+            recorder.discover()
+            time.sleep(0.02)
+        recorder.close()
+        other.destroy_node()
+        recorder.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
+    assert "publishes '/mixed' with a QoS" in capfd.readouterr().err
