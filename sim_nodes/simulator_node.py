@@ -50,6 +50,7 @@ from rclpy.parameter import Parameter
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message, serialize_message
 from rclpy.signals import SignalHandlerOptions
+from rclpy.time import Time
 from rosgraph_msgs.msg import Clock as ClockMsg
 from std_msgs.msg import Float64
 from std_srvs.srv import Trigger
@@ -340,6 +341,10 @@ class SimulatorNode(Node):
         self.substeps = max(1, int(round(self.control_period / self.integration_step)))
         self.total_steps = int(round(self.duration / self.control_period)) \
             if self.duration > 0.0 else None
+        if self.mode == 'realtime' and self.get_parameter('use_sim_time').value:
+            self.get_logger().warning('realtime mode with use_sim_time: odometry is stamped '
+                                      'with /clock time, which nobody publishes; set '
+                                      'use_sim_time false')
         self.robot_params = {name: self._read_robot(name) for name in robots}
         self._check_unknown()
         self.add_post_set_parameters_callback(self._on_parameters_set)
@@ -426,6 +431,7 @@ class SimulatorNode(Node):
         self._clock_buf = clock.buffer
         (self._pack_sec, _), (self._pack_nanosec, _) = clock.packers
         self._clock_offsets = (clock.packers[0][1], clock.packers[1][1])
+        self._own_clock = self._take_over_clock() if lockstep else None
         self._min_pub = self.create_publisher(Float64, '~/min_distance', qos)
         self._min_msg = Float64()
         self.create_service(Trigger, '~/start', self._start_service)
@@ -445,6 +451,7 @@ class SimulatorNode(Node):
         self.steps_done = 0
         self.wall_start = None
         self.wall_end = None
+        self.cpu_start = self.cpu_end = None
         self.min_distance = math.inf
         self._update_min_distance()
         # Timers run on the steady clock: with use_sim_time the node's clock is our own /clock.
@@ -462,6 +469,22 @@ class SimulatorNode(Node):
         else:
             self.last_tick = 0.0
             self.create_timer(self.period, self._realtime_tick, clock=self._steady)
+
+    def _take_over_clock(self):
+        """Set our own ROS clock directly instead of through our own /clock (use_sim_time).
+
+        With use_sim_time the node's TimeSource subscribes to /clock, i.e. to this node's own
+        publications: a DDS delivery and a callback per step (about 15 % of a step's CPU).
+        The simulator is the time source, so it drops that subscription and sets its clock
+        when it publishes /clock. Returns the clock, or None if nothing needs doing.
+        """
+        source = getattr(self, '_time_source', None)
+        subscription = getattr(source, '_clock_sub', None)
+        if subscription is None:
+            return None
+        self.destroy_subscription(subscription)
+        source._clock_sub = None
+        return self.get_clock()
 
     @staticmethod
     def _bind(callback, robot):
@@ -504,6 +527,7 @@ class SimulatorNode(Node):
         self.running = True
         now = time.monotonic()
         self.wall_start = now
+        self.cpu_start = time.process_time()
         self.get_logger().info('starting')
         if self.mode == 'lockstep':
             self._publish_step()
@@ -529,8 +553,7 @@ class SimulatorNode(Node):
     # --- lockstep ---------------------------------------------------------------------------
     def _publish_step(self):
         """Publish /clock and every odometry for step n and await the commands."""
-        sec, nanosec = divmod(self.t_ns, NS_PER_S)
-        self._publish_clock(sec, nanosec)
+        sec, nanosec = self._publish_clock(self.t_ns)
         for r in self.robots:
             r.fill(sec, nanosec)
             r.publish()
@@ -538,12 +561,18 @@ class SimulatorNode(Node):
         self.resends = 0
         self.published_at = time.monotonic()
 
-    def _publish_clock(self, sec, nanosec):
+    def _publish_clock(self, t_ns):
+        """Publish /clock = t_ns (and set our own ROS clock); return (sec, nanosec)."""
+        sec, nanosec = divmod(t_ns, NS_PER_S)
         buf = self._clock_buf
         off_sec, off_nanosec = self._clock_offsets
         self._pack_sec(buf, off_sec, sec)
         self._pack_nanosec(buf, off_nanosec, nanosec)
         self._clock_pub.publish(bytes(buf))
+        if self._own_clock is not None:
+            self._own_clock.set_ros_time_override(Time(nanoseconds=t_ns,
+                                                       clock_type=ClockType.ROS_TIME))
+        return sec, nanosec
 
     def _advance(self):
         """Step every robot over [t_n, t_n + T] and publish step n + 1."""
@@ -553,8 +582,7 @@ class SimulatorNode(Node):
         substeps = self.substeps
         self.n = n + 1
         self.t_ns = t_ns = self.n * self.period_ns
-        sec, nanosec = divmod(t_ns, NS_PER_S)
-        self._publish_clock(sec, nanosec)
+        sec, nanosec = self._publish_clock(t_ns)
         # Each robot is published as soon as it is stepped, so its controller starts early.
         for r in self.robots:
             r.robot.step(r.cmd, t0, period, substeps)
@@ -572,6 +600,7 @@ class SimulatorNode(Node):
         self.running = False
         self.finished = True
         self.wall_end = time.monotonic()
+        self.cpu_end = time.process_time()
         self.get_logger().info(f'run complete: {self._summary()}')
 
     def _accel_callback_lockstep(self, r, data):
@@ -755,6 +784,9 @@ class SimulatorNode(Node):
             wall = (self.wall_end or time.monotonic()) - self.wall_start
             if wall > 0.0:
                 text += f', real-time factor {sim_time / wall:.3g}'
+            cpu = (self.cpu_end or time.process_time()) - self.cpu_start
+            if self.steps_done:
+                text += f', {cpu / self.steps_done * 1e6:.0f} µs CPU per step'
         return text
 
     def shutdown(self):
