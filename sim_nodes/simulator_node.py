@@ -429,8 +429,8 @@ class SimulatorNode(Node):
         self._clock_pub = self.create_publisher(ClockMsg, '/clock', qos) if lockstep else None
         clock = RawTemplate(ClockMsg(), CLOCK_FIELDS)
         self._clock_buf = clock.buffer
-        (self._pack_sec, _), (self._pack_nanosec, _) = clock.packers
-        self._clock_offsets = (clock.packers[0][1], clock.packers[1][1])
+        (self._pack_sec, self._off_sec), (self._pack_nanosec, self._off_nanosec) = \
+            clock.packers
         self._own_clock = self._take_over_clock() if lockstep else None
         self._min_pub = self.create_publisher(Float64, '~/min_distance', qos)
         self._min_msg = Float64()
@@ -565,9 +565,8 @@ class SimulatorNode(Node):
         """Publish /clock = t_ns (and set our own ROS clock); return (sec, nanosec)."""
         sec, nanosec = divmod(t_ns, NS_PER_S)
         buf = self._clock_buf
-        off_sec, off_nanosec = self._clock_offsets
-        self._pack_sec(buf, off_sec, sec)
-        self._pack_nanosec(buf, off_nanosec, nanosec)
+        self._pack_sec(buf, self._off_sec, sec)
+        self._pack_nanosec(buf, self._off_nanosec, nanosec)
         self._clock_pub.publish(bytes(buf))
         if self._own_clock is not None:
             self._own_clock.set_ros_time_override(Time(nanoseconds=t_ns,
@@ -811,7 +810,12 @@ def main(args=None):
     except Exception as exc:    # bad --ros-args (e.g. an unreadable params file)
         print(f'{NODE_NAME}: error: {exc}', file=sys.stderr)
         return 2
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    previous = {}
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        try:
+            previous[signum] = signal.signal(signum, on_signal)
+        except ValueError:      # not the main thread: the caller handles signals
+            pass
     node = None
     try:
         try:
