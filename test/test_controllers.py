@@ -263,3 +263,42 @@ def test_formation_change_in_closed_loop(paper):
     assert np.max(np.abs(f['e_psi'][during])) < 0.03
     assert f['l'][-1] == pytest.approx(0.3, abs=2e-3)
     assert f['psi'][-1] == pytest.approx(2.0, abs=5e-3)
+
+
+def large_error_with_limits(paper, controller, limits):
+    import copy
+    from formation_control.geometry import place_follower
+    sc = copy.deepcopy(paper.with_controller(controller))
+    for name, l0 in (('robot2', 2.0), ('robot3', 2.5)):
+        spec = sc.robots[name]
+        spec.limits = limits
+        spec.pose = (*place_follower(0.0, 0.0, 0.0, l0, 3.2 * math.pi / 4, 0.0, 0.05), 0.0)
+    return sc
+
+
+class WindingUpSmoothDitSmc(CONTROLLERS['smooth_dit_smc_ndob']):
+    """The smooth law without its anti-wind-up: e_I integrates through saturation."""
+
+    name = 'winding_up'
+
+    def _applied(self, fs, a, b, saturated):
+        super()._applied(fs, a, b, False)
+
+
+def test_anti_windup_keeps_the_surface_under_long_saturation(paper, monkeypatch):
+    """Start 2 m away with |a| ≤ 1 m/s², |β| ≤ 10 rad/s²: long saturation, still converges."""
+    sc = large_error_with_limits(paper, 'smooth_dit_smc_ndob', (1.0, 10.0))
+    run = simulate(sc)
+    monkeypatch.setitem(CONTROLLERS, 'winding_up', WindingUpSmoothDitSmc)
+    wound = large_error_with_limits(paper, 'winding_up', (1.0, 10.0))
+    wound.controllers['winding_up'] = sc.controllers['smooth_dit_smc_ndob']
+    wound_run = simulate(wound)
+    for name in sc.followers:
+        f = run.followers[name]
+        assert f['saturation_count'] > 100            # the limits really bind
+        assert np.all(np.abs(run.commands[name][:, 0]) <= 1.0)
+        assert np.all(np.abs(run.commands[name][:, 1]) <= 10.0)
+        assert run.metrics()[name]['settling_time_2pct'] is not None
+        assert abs(f['e_l'][-1]) < 2e-3 and abs(f['e_psi'][-1]) < 5e-3
+        # without the protection the same run winds up and loses the formation
+        assert abs(wound_run.followers[name]['e_l'][-1]) > 0.1

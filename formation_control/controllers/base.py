@@ -84,7 +84,9 @@ class FormationController(abc.ABC):
     (returning v = (v1, v2), the commanded ÿ) and ``_reset_state``.
 
     Input limits ``a_max`` (m/s²) and ``beta_max`` (rad/s²) clip u after G⁻¹; every clipped
-    step is counted in ``saturation_count``.
+    step is counted in ``saturation_count``. Laws with an integral state protect it against
+    wind-up on a clipped step (each law says how), and observers are told the clipped input
+    that the robot really got.
     """
 
     name = 'base'
@@ -164,19 +166,20 @@ class FormationController(abc.ABC):
         self.v = (v1, v2)
         a, b = fs.apply_inverse(v1, v2)
         a_max, b_max = self.a_max, self.beta_max
-        if a > a_max or a < -a_max or b > b_max or b < -b_max:
+        saturated = a > a_max or a < -a_max or b > b_max or b < -b_max
+        if saturated:
             self.saturation_count += 1
             a = max(-a_max, min(a_max, a))
             b = max(-b_max, min(b_max, b))
-        self._applied(fs, a, b)
+        self._applied(fs, a, b, saturated)
         return a, b
 
     @abc.abstractmethod
     def _virtual_input(self, fs, ref):
         """Return the virtual input v = (v1, v2), the commanded ÿ."""
 
-    def _applied(self, fs, a, b):
-        """Tell the law which (saturated) input was applied (the observer needs it)."""
+    def _applied(self, fs, a, b, saturated):
+        """Tell the law which (clipped) input was applied and whether it was clipped."""
 
     def internals(self):
         """Return the quantities worth logging as a flat dict of floats."""

@@ -88,6 +88,16 @@ class DitSmc(FormationController):
     def _disturbance_estimate(self, fs):
         return 0.0, 0.0
 
+    def _applied(self, fs, a, b, saturated):
+        # Anti-wind-up: a clipped step restarts the surface through the current state
+        # (e_I = −e1/λ at the next step, so s = 0 there, as at t = 0). Freezing e_I instead
+        # (conditional integration) leaves s away from 0 after a long saturation and was
+        # measured to diverge; plain integration winds up (README, "Input limits").
+        if saturated:
+            self.e_integral = None
+        else:
+            self.e_integral = self._e_integral_next
+
     @staticmethod
     def _switching(s1, s2):
         """Return sign(s) and s / ‖s‖₁ (both 0 at s = 0), the law's discontinuous terms."""
@@ -114,8 +124,8 @@ class DitSmc(FormationController):
         s2 = e12 + lam2 * ei2
         sg1 = copysign(abs(e11) ** a21, e11)
         sg2 = copysign(abs(e12) ** a22, e12)
-        # ė_I = sig^{a2}(e1), forward Euler over the control period
-        self.e_integral = (ei1 + self.period * sg1, ei2 + self.period * sg2)
+        # ė_I = sig^{a2}(e1), forward Euler over the control period; committed in _applied
+        self._e_integral_next = (ei1 + self.period * sg1, ei2 + self.period * sg2)
         phi1 = g1 * de1 + lam1 * sg1
         phi2 = g2 * de2 + lam2 * sg2
         # A_K = max(|ė0_K|^{a1−1}, ε) (paper (26))
@@ -158,7 +168,8 @@ class DitSmcNdob(DitSmc):
     def _disturbance_estimate(self, fs):
         return self.observer.estimate(fs.l_dot, fs.psi_dot)
 
-    def _applied(self, fs, a, b):
+    def _applied(self, fs, a, b, saturated):
+        super()._applied(fs, a, b, saturated)
         gu1, gu2 = fs.apply_decoupling(a, b)
         self.observer.update(gu1, gu2, *self._ff)
 

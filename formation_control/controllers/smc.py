@@ -67,6 +67,6 @@ class SmcNdob(Smc):
     def _disturbance_estimate(self, fs):
         return self.observer.estimate(fs.l_dot, fs.psi_dot)
 
-    def _applied(self, fs, a, b):
+    def _applied(self, fs, a, b, saturated):
         gu1, gu2 = fs.apply_decoupling(a, b)
         self.observer.update(gu1, gu2, *self._ff)

@@ -30,6 +30,11 @@ class SuperTwisting(FormationController):
     def _reset_state(self):
         self.w = (0.0, 0.0)
 
+    def _applied(self, fs, a, b, saturated):
+        # conditional integration: a clipped step does not integrate w (anti-wind-up)
+        if not saturated:
+            self.w = self._w_next
+
     def _virtual_input(self, fs, ref):
         p = self.params
         c1, c2 = p['c_s']
@@ -45,7 +50,7 @@ class SuperTwisting(FormationController):
         w1, w2 = self.w
         v1 = ref[4] - f1 - c1 * de1 - k11 * math.sqrt(abs(s1)) * sign(s1) + w1
         v2 = ref[5] - f2 - c2 * de2 - k12 * math.sqrt(abs(s2)) * sign(s2) + w2
-        self.w = (w1 - self.period * k21 * sign(s1), w2 - self.period * k22 * sign(s2))
+        self._w_next = (w1 - self.period * k21 * sign(s1), w2 - self.period * k22 * sign(s2))
         self.e = (e01, e02)
         self.s = (s1, s2)
         # −w estimates the lumped disturbance once s ≡ 0
