@@ -134,9 +134,10 @@ class UnicycleRobot:
         cos, sin = math.cos, math.sin
         half = 0.5 * h
         sixth = h / 6.0
+        end = dist(t0)
         for j in range(substeps):
             t = t0 + j * h
-            px, py, pt = dist(t)
+            px, py, pt = end              # π(t): the previous substep's π(t + h)
             ax1 = a * cos(th) - w * vy + px
             ay1 = a * sin(th) + w * vx + py
             aw1 = b + pt
@@ -151,7 +152,7 @@ class UnicycleRobot:
             ay3 = a * sin(th3) + w3 * vx3 + py
             aw3 = b + pt
             th4, vx4, vy4, w4 = th + h * w3, vx + h * ax3, vy + h * ay3, w + h * aw3
-            px, py, pt = dist(t + h)
+            end = px, py, pt = dist(t0 + (j + 1) * h)
             ax4 = a * cos(th4) - w4 * vy4 + px
             ay4 = a * sin(th4) + w4 * vx4 + py
             aw4 = b + pt
