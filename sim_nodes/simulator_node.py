@@ -441,6 +441,7 @@ class SimulatorNode(Node):
         self.finished = False
         self.n = 0                  # lockstep: index of the step being awaited
         self.t_ns = 0               # lockstep: its stamp (ns)
+        self.t0 = 0.0               # lockstep: its time t_n = n * period_ns / 1e9 (s)
         self.sim_time = 0.0         # realtime: integrated time (s)
         self.pending = 0            # lockstep: controlled robots still to answer step n
         self.resends = 0
@@ -574,23 +575,24 @@ class SimulatorNode(Node):
         return sec, nanosec
 
     def _advance(self):
-        """Step every robot over [t_n, t_n + T] and publish step n + 1."""
-        n = self.n
-        t0 = n * self.period_ns / 1e9
+        """Complete step n (robots not stepped yet hold their command) and publish step n + 1.
+
+        A controlled robot is stepped as soon as its command arrives (robots are independent,
+        so the result is the same), which keeps the integration off the critical path: here
+        only the robots still due are integrated before /clock and the odometry go out.
+        """
+        t0 = self.t0
+        t_ns = self.t_ns
         period = self.period
         substeps = self.substeps
-        self.n = n + 1
-        self.t_ns = t_ns = self.n * self.period_ns
-        sec, nanosec = self._publish_clock(t_ns)
-        # Each robot is published as soon as it is stepped, so its controller starts early.
         for r in self.robots:
-            r.robot.step(r.cmd, t0, period, substeps)
-            r.fill(sec, nanosec)
-            r.publish()
-        self.pending = len(self.controlled)
-        self.resends = 0
-        self.published_at = time.monotonic()
+            if r.answered_ns != t_ns or not r.controlled:
+                r.robot.step(r.cmd, t0, period, substeps)
+        self.n += 1
         self.steps_done += 1
+        self.t_ns = self.n * self.period_ns
+        self.t0 = self.n * self.period_ns / 1e9
+        self._publish_step()
         self._update_min_distance()
         if self.total_steps is not None and self.n >= self.total_steps:
             self._finish()
@@ -606,36 +608,27 @@ class SimulatorNode(Node):
         stamp_ns, a, b = parse_accel(data)
         if not r.controlled:
             self._accept_zoh(r, a, b)
-            return
-        if stamp_ns != self.t_ns or not self.running:
-            if self.running:
-                self.ignored_commands += 1
-            return
-        if r.answered_ns == stamp_ns:     # a re-sent answer to a re-published odometry
-            return
-        r.answered_ns = stamp_ns
-        if math.isfinite(a) and math.isfinite(b):
-            r.cmd = (a, b)
-        else:
-            self._reject(r, a, b)
-        self.pending -= 1
-        if self.pending == 0:
-            self._advance()
+        elif stamp_ns == self.t_ns and self.running:
+            if r.answered_ns != stamp_ns:     # else a re-sent answer to re-sent odometry
+                self._answer(r, a, b)
+        elif self.running:
+            self.ignored_commands += 1
 
     def _twist_callback_lockstep(self, r, msg):
         if not r.controlled:
             self._accept_zoh(r, msg.linear.x, msg.angular.z)
-            return
         # A Twist has no stamp: the first one after step n was published answers step n.
-        if not self.running or r.answered_ns == self.t_ns:
-            return
+        elif self.running and r.answered_ns != self.t_ns:
+            self._answer(r, msg.linear.x, msg.angular.z)
+
+    def _answer(self, r, u0, u1):
+        """Take robot r's command for the current step, step r, and complete the step."""
         r.answered_ns = self.t_ns
-        v = msg.linear.x
-        w = msg.angular.z
-        if math.isfinite(v) and math.isfinite(w):
-            r.cmd = (v, w)
+        if math.isfinite(u0) and math.isfinite(u1):
+            r.cmd = (u0, u1)
         else:
-            self._reject(r, v, w)
+            self._reject(r, u0, u1)
+        r.robot.step(r.cmd, self.t0, self.period, self.substeps)
         self.pending -= 1
         if self.pending == 0:
             self._advance()
@@ -737,6 +730,7 @@ class SimulatorNode(Node):
             # so controllers see it with a fresh stamp; answers to the old stamp are stale.
             self.n += 1
             self.t_ns = self.n * self.period_ns
+            self.t0 = self.n * self.period_ns / 1e9
             self._publish_step()
             if self.total_steps is not None and self.n >= self.total_steps:
                 self._finish()
