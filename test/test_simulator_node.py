@@ -189,13 +189,19 @@ class OdomLog:
 
 
 class Responder:
-    """Answer every new odometry stamp of a robot with a constant AccelStamped."""
+    """Answer every odometry message of a robot with a constant AccelStamped.
+
+    Like a real controller it answers a re-published stamp again (the simulator ignores the
+    duplicate). It stays silent until enable(), called once its publishers are matched, so no
+    answer can be lost to discovery; enable() then answers the last stamp seen.
+    """
 
     def __init__(self, ros, commands):
         self.commands = commands
         self.pubs = {r: ros.node.create_publisher(AccelStamped, f'/{r}/cmd_accel', QOS)
                      for r in commands}
-        self.answered = {r: set() for r in commands}
+        self.enabled = False
+        self.last = {}
         self.hold_from = None         # stamps >= this are not answered (pause)
         self.override = {}            # (robot, stamp_ns) -> command, or None = stay silent
 
@@ -208,14 +214,17 @@ class Responder:
 
     def on_odom(self, robot, entry):
         stamp = entry[0]
-        if self.hold_from is not None and stamp >= self.hold_from:
+        self.last[robot] = stamp
+        if not self.enabled or (self.hold_from is not None and stamp >= self.hold_from):
             return
         command = self.override.get((robot, stamp), self.commands[robot])
-        if command is None:
-            return
-        if stamp not in self.answered[robot]:
-            self.answered[robot].add(stamp)
+        if command is not None:
             self.send(robot, stamp, command)
+
+    def enable(self):
+        self.enabled = True
+        for robot, stamp in list(self.last.items()):
+            self.on_odom(robot, (stamp, None, None))
 
 
 def offline_robot(params, name, model='dynamic'):
@@ -292,6 +301,7 @@ def test_lockstep_reproduces_offline_robots_bit_for_bit(tmp_path, sims, ros_fact
                                  QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE))
     sim = sims.start(tmp_path, params, 70)
     wait_matched(ros, sim, responder.pubs.values(), odom.subs)
+    responder.enable()
 
     # Runs up to the pause, then does not advance while no command arrives ...
     ros.spin_until(lambda: all(odom.last_stamp(r) == pause * period_ns for r in commands),
@@ -351,6 +361,7 @@ def test_lockstep_resends_then_holds_and_rejects_non_finite(tmp_path, sims, ros_
                                                   responder.on_odom(r, e)))
     sim = sims.start(tmp_path, params, 76)
     wait_matched(ros, sim, responder.pubs.values(), odom.subs)
+    responder.enable()
     ros.spin_until(lambda: odom.last_stamp('robot1') == 10 * period_ns, 30.0, 'the run', sim)
 
     at4 = [t for s, t in arrivals if s == 4 * period_ns]
@@ -378,6 +389,7 @@ def test_lockstep_real_time_factor_three_robots(tmp_path, sims, ros_factory):
               'robot2.pose': [-0.5, 0.2, 0.0], 'robot3.pose': [-0.5, -0.2, 0.0]}
     ros = ros_factory(77)
     final = int(round(duration * NS))
+    start = 10 * int(round(period * NS))       # timed from step 10, past any start-up delay
     seen = {'first': None, 'last': None, 'done': set()}
     unpack = struct.Struct('<iI').unpack_from
     pubs, subs = [], []
@@ -390,9 +402,11 @@ def test_lockstep_real_time_factor_three_robots(tmp_path, sims, ros_factory):
             stamp.sec, stamp.nanosec = unpack(data, 4)
             pub.publish(msg)
             now = time.monotonic()
-            seen['first'] = seen['first'] or now
+            t = stamp.sec * NS + stamp.nanosec
+            if t == start and seen['first'] is None:
+                seen['first'] = now
             seen['last'] = now
-            if stamp.sec * NS + stamp.nanosec >= final:
+            if t >= final:
                 seen['done'].add(r)
         pubs.append(pub)
         subs.append(ros.node.create_subscription(Odometry, f'/{r}/odom', answer, QOS,
@@ -401,7 +415,7 @@ def test_lockstep_real_time_factor_three_robots(tmp_path, sims, ros_factory):
     wait_matched(ros, sim, pubs, subs)
     ros.spin_until(lambda: len(seen['done']) == 3, 120.0, 'the run', sim)
     wall = seen['last'] - seen['first']
-    steps = int(round(duration / period))
+    steps = int(round(duration / period)) - 10
     rate = steps / wall
     assert sim.stop() == 0
     out = sim.output()
@@ -455,15 +469,17 @@ def test_kinematic_cmd_vel_follows_the_arc(tmp_path, sims, ros_factory):
     pub = ros.node.create_publisher(Twist, '/robot1/cmd_vel', QOS)
     cmd = Twist()
     cmd.linear.x, cmd.angular.z = v, w
-    answered = set()
+    gate = []
 
     def answer(robot, entry):
-        if entry[0] not in answered:
-            answered.add(entry[0])
+        if gate:
             pub.publish(cmd)
     odom = OdomLog(ros, ['robot1'], answer)
     sim = sims.start(tmp_path, params, 72)
     wait_matched(ros, sim, [pub], odom.subs)
+    gate.append(True)
+    if odom.log['robot1']:
+        pub.publish(cmd)
     ros.spin_until(lambda: odom.last_stamp('robot1') == NS, 30.0, 'the run', sim)
     r = v / w
     cx, cy = x0 - r * math.sin(th0), y0 + r * math.cos(th0)
@@ -496,6 +512,7 @@ def test_start_and_reset_services(tmp_path, sims, ros_factory):
     odom = OdomLog(ros, ['robot1'], responder.on_odom)
     sim = sims.start(tmp_path, params, 73)
     wait_matched(ros, sim, responder.pubs.values(), odom.subs)
+    responder.enable()
     ros.spin_for(0.5)
     assert odom.log['robot1'] == []           # autostart false: waits for ~/start
     assert call(ros, sim, 'start').success
