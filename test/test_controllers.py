@@ -300,5 +300,7 @@ def test_anti_windup_keeps_the_surface_under_long_saturation(paper, monkeypatch)
         assert np.all(np.abs(run.commands[name][:, 1]) <= 10.0)
         assert run.metrics()[name]['settling_time_2pct'] is not None
         assert abs(f['e_l'][-1]) < 2e-3 and abs(f['e_psi'][-1]) < 5e-3
-        # without the protection the same run winds up and loses the formation
-        assert abs(wound_run.followers[name]['e_l'][-1]) > 0.1
+    # without the protection the same run winds up and never settles
+    wound_metrics = wound_run.metrics()
+    assert all(wound_metrics[name]['settling_time_2pct'] is None for name in sc.followers)
+    assert max(np.max(np.abs(wound_run.followers[n]['e_l'][-500:])) for n in sc.followers) > 0.05

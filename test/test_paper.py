@@ -198,10 +198,10 @@ def test_invalid_scenario_and_period_exit_2(tmp_path, short_scenario, capsys):
     assert paper.main([str(bad), '--out', str(tmp_path / 'o')]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and 'duration' in err[0], err
-    # 1.5 ms is not a whole number of 1 ms integration steps
-    assert paper.main([str(short_scenario), '--periods', '1.5', '--out', str(tmp_path)]) == 2
+    # 15 ms is not a whole number of 10 ms integration steps
+    assert paper.main([str(short_scenario), '--periods', '15', '--out', str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and '1.5' in err[0], err
+    assert len(err) == 1 and '15' in err[0], err
 
 
 def test_console_entry_exit_code_for_bad_path(tmp_path):

@@ -25,7 +25,7 @@ def paper_data():
 def test_paper_scenario_values():
     sc = load_scenario(PAPER)
     assert sc.leaders == ['robot1'] and sc.followers == ['robot2', 'robot3']
-    assert sc.period_ns == 10_000_000 and sc.substeps == 10 and sc.steps == 3000
+    assert sc.period_ns == 10_000_000 and sc.substeps == 1 and sc.steps == 3000
     # the initial (l, ψ) of the paper's x⁰: [0.5, 3.2π/4] and [0.707, 3π/4], at rest
     lead = RobotMeasurement(*sc.robots['robot1'].pose, 0.0, 0.0, 0.0)
     for name, (l0, psi0) in (('robot2', (0.5, 3.2 * math.pi / 4)),

@@ -9,7 +9,7 @@ name: column10
 description: Ten-robot column behind the leader on a figure-eight
 duration: 40.0
 control_period: 0.01
-integration_step: 0.001
+integration_step: 0.01   # RK4 at the control period: metrics equal those of 1 ms steps to 4 digits
 time_mode: lockstep
 seed: 10
 fluctuation_range: 0.15

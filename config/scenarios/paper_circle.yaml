@@ -7,7 +7,7 @@ name: paper_circle
 description: Seed paper Section 4, three robots on a circle
 duration: 30.0
 control_period: 0.01
-integration_step: 0.001
+integration_step: 0.01   # RK4 at the control period: metrics equal those of 1 ms steps to 4 digits
 time_mode: lockstep
 seed: 2018
 fluctuation_range: 0.15

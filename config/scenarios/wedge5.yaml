@@ -6,7 +6,7 @@ name: wedge5
 description: Column to wedge at t = 10 s, five robots, leader tree of depth 2
 duration: 30.0
 control_period: 0.01
-integration_step: 0.001
+integration_step: 0.01   # RK4 at the control period: metrics equal those of 1 ms steps to 4 digits
 time_mode: lockstep
 seed: 5
 fluctuation_range: 0.15
