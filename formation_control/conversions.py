@@ -1,0 +1,511 @@
+"""Message ↔ core conversions and ROS parameter helpers shared by the controller nodes.
+
+Speed is the point of this module: converting a whole nav_msgs/Odometry into a Python object
+costs 55–190 µs in rclpy (its two 36-double covariance arrays), more than the control law.
+The nodes therefore subscribe to odometry *serialized* (``raw=True``) and ``OdometryReader``
+unpacks only the fields a controller needs (stamp, frame_id, x, y, q_z, q_w, v, v_lat, ω)
+straight from the CDR bytes, with one precompiled ``struct`` call. The doubles are copied bit
+for bit, so a node sees exactly the numbers the simulator wrote (the lockstep bit-for-bit
+contract). Likewise ``StampedDoublesWriter`` keeps one serialized message per topic and only
+patches its stamp and values before publishing the bytes.
+
+Both fall back to rclpy's own (de)serialization when the bytes are not plain little/big
+endian CDR (encapsulation 0x0000/0x0001), or when a template fails its self-check.
+
+Time: ``stamp_ns(sec, nanosec) = sec * 1_000_000_000 + nanosec`` (integers), t = stamp_ns / 1e9.
+"""
+
+import math
+import struct
+import sys
+import time
+
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                ParameterType)
+import rclpy
+from rclpy.exceptions import (InvalidParameterTypeException, InvalidParameterValueException,
+                              ParameterUninitializedException)
+from rclpy.executors import ExternalShutdownException
+from rclpy.parameter import Parameter
+from rclpy.serialization import deserialize_message, serialize_message
+
+from formation_control.controllers import ParameterError
+from formation_control.controllers.base import check_value
+
+NS_PER_S = 1_000_000_000
+BRAKE_GAIN = 2.0
+
+_U32 = {'<': struct.Struct('<I'), '>': struct.Struct('>I')}
+_HEAD = {'<': struct.Struct('<iII'), '>': struct.Struct('>iII')}
+# From pose.pose.position.x: x, y, (z, q_x, q_y), q_z, q_w, (pose covariance 36 d),
+# twist.linear.x, .y, (.z, angular.x, .y), angular.z.
+_ODOM_FIELDS = {'<': struct.Struct('<2d24x2d288x2d24xd'),
+                '>': struct.Struct('>2d24x2d288x2d24xd')}
+_ENDIAN = {b'\x00\x01': '<', b'\x00\x00': '>'}
+
+
+def stamp_ns(stamp):
+    """Return a builtin_interfaces/Time as integer nanoseconds."""
+    return stamp.sec * NS_PER_S + stamp.nanosec
+
+
+def split_ns(ns):
+    """Return (sec, nanosec) of integer nanoseconds."""
+    return divmod(ns, NS_PER_S)
+
+
+def brake(v, omega, gain=BRAKE_GAIN):
+    """Return the braking command (a, β) = (−k v, −k ω); non-finite inputs give 0."""
+    return (-gain * v if math.isfinite(v) else 0.0,
+            -gain * omega if math.isfinite(omega) else 0.0)
+
+
+class OdometrySample:
+    """The parts of one nav_msgs/Odometry a controller uses.
+
+    ``stamp_ns`` (int), ``frame_ok`` (header.frame_id is the expected world frame),
+    ``frame_id`` (the received one, decoded only when wrong) and ``fields`` =
+    (x, y, q_z, q_w, v, v_lat, ω), the arguments of RobotMeasurement.from_odom_fields.
+    """
+
+    __slots__ = ('stamp_ns', 'frame_ok', 'frame_id', 'fields')
+
+    def __init__(self, stamp, frame_ok, frame_id, fields):
+        self.stamp_ns = stamp
+        self.frame_ok = frame_ok
+        self.frame_id = frame_id
+        self.fields = fields
+
+
+class OdometryReader:
+    """Read an OdometrySample from serialized (CDR) nav_msgs/Odometry bytes."""
+
+    def __init__(self, world_frame):
+        self.world_frame = world_frame
+        encoded = world_frame.encode('utf-8')
+        self._frame = encoded
+        self._frame_len = len(encoded) + 1   # CDR strings carry their NUL
+
+    def read(self, data):
+        """Return the OdometrySample of ``data``; ValueError if the bytes are malformed."""
+        endian = _ENDIAN.get(bytes(data[0:2]))
+        if endian is None:
+            return self._read_slow(data)
+        try:
+            sec, nsec, n = _HEAD[endian].unpack_from(data, 4)
+            off = 16 + n
+            off += -(off - 4) & 3
+            off += 4 + _U32[endian].unpack_from(data, off)[0]
+            off += -(off - 4) & 7
+            fields = _ODOM_FIELDS[endian].unpack_from(data, off)
+        except struct.error as exc:
+            raise ValueError(f'truncated Odometry message ({exc})') from None
+        frame_ok = n == self._frame_len and data[16:15 + n] == self._frame
+        frame_id = None if frame_ok else bytes(data[16:15 + n]).decode('utf-8', 'replace')
+        return OdometrySample(sec * NS_PER_S + nsec, frame_ok, frame_id, fields)
+
+    def _read_slow(self, data):
+        from nav_msgs.msg import Odometry
+        try:
+            msg = deserialize_message(bytes(data), Odometry)
+        except Exception as exc:  # noqa: B902 - rclpy raises plain exceptions here
+            raise ValueError(f'cannot deserialize Odometry ({exc})') from None
+        return sample_from_odometry(msg, self.world_frame)
+
+
+def sample_from_odometry(msg, world_frame):
+    """Return the OdometrySample of a deserialized nav_msgs/Odometry message."""
+    p = msg.pose.pose
+    tw = msg.twist.twist
+    frame = msg.header.frame_id
+    return OdometrySample(stamp_ns(msg.header.stamp), frame == world_frame,
+                          None if frame == world_frame else frame,
+                          (p.position.x, p.position.y, p.orientation.z, p.orientation.w,
+                           tw.linear.x, tw.linear.y, tw.angular.z))
+
+
+class StampedDoublesWriter:
+    """One pre-serialized stamped message whose stamp and float64 payload are patched in place.
+
+    Works for messages made of a std_msgs/Header followed by float64 fields only
+    (geometry_msgs/AccelStamped: 6, Vector3Stamped: 3). ``pack(stamp_ns, *values)`` returns
+    the bytes to hand to ``Publisher.publish``. The template is checked once against rclpy's
+    own serialization; if it does not match, ``raw`` is False and ``message(...)`` fills a
+    reused message object instead.
+    """
+
+    def __init__(self, msg_type, frame_id, count, setter):
+        self.msg_type = msg_type
+        self.count = count
+        self._setter = setter     # setter(msg, values) fills a message (fallback path)
+        self._msg = msg_type()
+        self._msg.header.frame_id = frame_id
+        encoded = frame_id.encode('utf-8') + b'\x00'
+        head = struct.pack('<iII', 0, 0, len(encoded)) + encoded
+        head += b'\x00' * (-len(head) & 7)
+        self._buf = bytearray(b'\x00\x01\x00\x00' + head + b'\x00' * (8 * count))
+        self._head = struct.Struct('<iI')
+        self._values = struct.Struct(f'<{count}d')
+        self._offset = 4 + len(head)
+        self.raw = self._self_check()
+
+    def _self_check(self):
+        probe = tuple(0.5 + i for i in range(self.count))
+        try:
+            got = deserialize_message(self.pack(1_234_567_890_123, *probe), self.msg_type)
+        except Exception:  # noqa: B902
+            return False
+        want = self.message(1_234_567_890_123, *probe)
+        return (serialize_message(got) == serialize_message(want)
+                and got.header.frame_id == want.header.frame_id)
+
+    def pack(self, stamp, *values):
+        """Return the serialized message with ``stamp`` (int ns) and ``values``."""
+        buf = self._buf
+        self._head.pack_into(buf, 4, *divmod(stamp, NS_PER_S))
+        self._values.pack_into(buf, self._offset, *values)
+        return bytes(buf)
+
+    def message(self, stamp, *values):
+        """Return the reused message object filled with ``stamp`` and ``values``."""
+        msg = self._msg
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp, NS_PER_S)
+        self._setter(msg, values)
+        return msg
+
+    def data(self, stamp, *values):
+        """Return what to publish: bytes when raw, else the filled message."""
+        if self.raw:
+            return self.pack(stamp, *values)
+        return self.message(stamp, *values)
+
+
+def _set_accel(msg, values):
+    lin, ang = msg.accel.linear, msg.accel.angular
+    lin.x, lin.y, lin.z, ang.x, ang.y, ang.z = values
+
+
+def _set_vector(msg, values):
+    vec = msg.vector
+    vec.x, vec.y, vec.z = values
+
+
+def accel_writer(frame_id):
+    """Return the writer of geometry_msgs/AccelStamped; ``data(stamp, a, 0, 0, 0, 0, β)``."""
+    from geometry_msgs.msg import AccelStamped
+    return StampedDoublesWriter(AccelStamped, frame_id, 6, _set_accel)
+
+
+def vector_writer(frame_id=''):
+    """Return the writer of geometry_msgs/Vector3Stamped; ``data(stamp, x, y, z)``."""
+    from geometry_msgs.msg import Vector3Stamped
+    return StampedDoublesWriter(Vector3Stamped, frame_id, 3, _set_vector)
+
+
+class Throttle:
+    """Let one message per key through every ``period`` wall seconds (warnings)."""
+
+    def __init__(self, period=2.0):
+        self.period = period
+        self._last = {}
+
+    def __call__(self, key):
+        now = time.monotonic()
+        last = self._last.get(key)
+        if last is None or now - last >= self.period:
+            self._last[key] = now
+            return True
+        return False
+
+
+class StampClock:
+    """Drive a node's ROS clock from odometry stamps instead of a /clock subscription.
+
+    In lockstep the simulator publishes /clock = t_n and then every odometry stamped t_n, so
+    the stamps carry the same time; taking it from them saves one received message (about
+    0.1 ms of CPU with rclpy and Fast DDS) per node and step. ``attach(node)`` returns None,
+    leaving /clock in place, unless the node uses sim time.
+    """
+
+    def __init__(self, node, time_source):
+        from rclpy.clock_type import ClockType
+        from rclpy.time import Time
+        self._time = Time
+        self._type = ClockType.ROS_TIME
+        self._clock = node.get_clock()
+        self._source = time_source
+        self.last_ns = None
+
+    @classmethod
+    def attach(cls, node):
+        """Replace ``node``'s /clock subscription by stamps; return the StampClock or None."""
+        source = getattr(node, '_time_source', None)
+        sub = getattr(source, '_clock_sub', None)
+        if source is None or sub is None or not source.ros_time_is_active:
+            return None
+        node.destroy_subscription(sub)
+        source._clock_sub = None
+        return cls(node, source)
+
+    def __call__(self, ns):
+        """Set the ROS time to ``ns`` (integer nanoseconds) if it changed."""
+        if ns != self.last_ns:
+            self.last_ns = ns
+            now = self._time(nanoseconds=ns, clock_type=self._type)
+            self._source._last_time_set = now
+            self._clock.set_ros_time_override(now)
+
+
+# --- ROS parameters --------------------------------------------------------------------------
+
+INF = math.inf
+
+
+def descriptor(description, *, read_only=False, lo=None, hi=None, integer=False,
+               constraints=''):
+    """Return a ParameterDescriptor; ``lo``/``hi`` give a (closed) numeric range."""
+    d = ParameterDescriptor(description=description, read_only=read_only,
+                            additional_constraints=constraints)
+    if lo is not None or hi is not None:
+        if integer:
+            d.integer_range = [IntegerRange(from_value=int(lo if lo is not None else -2 ** 63),
+                                            to_value=int(hi if hi is not None else 2 ** 63 - 1),
+                                            step=0)]
+        else:
+            d.floating_point_range = [FloatingPointRange(
+                from_value=float(lo if lo is not None else -INF),
+                to_value=float(hi if hi is not None else INF), step=0.0)]
+    return d
+
+
+def _number(v):
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def coerce_value(value, ros_type):
+    """Return ``value`` converted to ``ros_type`` when that is lossless, else unchanged.
+
+    Integers are accepted for doubles (``desired_l: 1``), integer lists for double arrays,
+    integral doubles for integer arrays (``p1: [9.0, 9.0]``) and one number for a pair.
+    """
+    if ros_type == ParameterType.PARAMETER_DOUBLE and _number(value):
+        return float(value)
+    if ros_type == ParameterType.PARAMETER_DOUBLE_ARRAY:
+        if _number(value):
+            return [float(value), float(value)]
+        if isinstance(value, (list, tuple)) or hasattr(value, 'tolist'):
+            items = list(value)
+            if all(_number(v) for v in items):
+                return [float(v) for v in items]
+    if ros_type == ParameterType.PARAMETER_INTEGER_ARRAY and (
+            isinstance(value, (list, tuple)) or hasattr(value, 'tolist')):
+        items = list(value)
+        if all(_number(v) and float(v).is_integer() for v in items):
+            return [int(v) for v in items]
+    return value
+
+
+def _ros_type(value):
+    return Parameter.Type.from_parameter_value(value).value
+
+
+def declare(node, name, default, description, *, ros_type=None, check=None, **desc):
+    """Declare one parameter with a descriptor; return its value.
+
+    A params-file value of a compatible type is coerced first (``coerce_value``). rclpy's
+    refusals (type, range) are raised as ParameterError(name, reason); for a value out of
+    range, ``check(value)`` (if given) raises the ParameterError with the precise reason.
+    """
+    want = ros_type if ros_type is not None else _ros_type(default)
+    d = descriptor(description, integer=want == ParameterType.PARAMETER_INTEGER, **desc)
+    overrides = getattr(node, '_parameter_overrides', None)
+    if isinstance(overrides, dict) and name in overrides:
+        given = overrides[name].value
+        fixed = coerce_value(given, want)
+        if fixed is not given:
+            overrides[name] = Parameter(name, value=fixed)
+    try:
+        if default is None:
+            param = node.declare_parameter(name, Parameter.Type(want), d)
+        else:
+            param = node.declare_parameter(name, default, d)
+    except InvalidParameterTypeException:
+        given = overrides[name].value if isinstance(overrides, dict) and name in overrides \
+            else None
+        raise ParameterError(name, f'must be of type {Parameter.Type(want).name.lower()}, '
+                                   f'got {given!r}') from None
+    except InvalidParameterValueException:
+        given = overrides[name].value if isinstance(overrides, dict) and name in overrides \
+            else default
+        if check is not None:
+            check(given)
+        lo, hi = desc.get('lo'), desc.get('hi')
+        if hi is None or hi == INF:
+            raise ParameterError(name, f'must be >= {lo:g}, got {given!r}') from None
+        raise ParameterError(name, f'must be within [{lo:g}, {hi:g}], got {given!r}') from None
+    except ParameterUninitializedException:
+        raise ParameterError(name, 'is required') from None
+    value = param.value
+    if hasattr(value, 'tolist'):   # array.array from a params file
+        value = value.tolist()
+    return value
+
+
+_GAIN_TYPES = {'pair': ParameterType.PARAMETER_DOUBLE_ARRAY,
+               'odd_pair': ParameterType.PARAMETER_INTEGER_ARRAY,
+               'float': ParameterType.PARAMETER_DOUBLE,
+               'bool': ParameterType.PARAMETER_BOOL}
+_GAIN_TEXT = {'pair': 'pair [l channel, psi channel] of doubles',
+              'odd_pair': 'pair [l channel, psi channel] of odd positive integers',
+              'float': 'double', 'bool': 'bool'}
+
+
+def gain_default(kind, default):
+    """Return a spec default as a ROS parameter value."""
+    if kind == 'pair':
+        return [float(v) for v in default]
+    if kind == 'odd_pair':
+        return [int(v) for v in default]
+    if kind == 'float':
+        return float(default)
+    return bool(default)
+
+
+def gain_value(kind, value):
+    """Return a ROS parameter value as the plain Python value a controller validates."""
+    if hasattr(value, 'tolist'):
+        value = value.tolist()
+    if isinstance(value, tuple):
+        value = list(value)
+    return value
+
+
+def gain_ros_type(kind):
+    """Return the ROS ParameterType of a spec kind."""
+    return _GAIN_TYPES[kind]
+
+
+def _check_gain(name, kind, value, minimum):
+    try:
+        check_value(name, kind, value, minimum)
+    except ParameterError as exc:
+        raise ParameterError(name, exc.reason) from None
+
+
+def declare_gains(node, controller_cls, prefix='gains.'):
+    """Declare ``<prefix><name>`` for every entry of ``controller_cls.spec``; return the values.
+
+    The values are returned unvalidated (the controller validates them with the relations
+    between gains); pairs are double arrays, p/q integer arrays. A params-file entry under
+    ``prefix`` that the controller does not have raises ParameterError.
+    """
+    values = {}
+    for name, (kind, default, minimum) in controller_cls.spec.items():
+        text = (f'{controller_cls.name} gain {name}: {_GAIN_TEXT[kind]}'
+                + (f', each > {minimum:g}' if minimum is not None else ''))
+        lo = minimum if kind == 'float' and minimum is not None else None
+        values[name] = gain_value(kind, declare(
+            node, prefix + name, gain_default(kind, default), text, ros_type=_GAIN_TYPES[kind],
+            lo=lo, check=lambda v, n=name, k=kind, m=minimum: _check_gain(prefix + n, k, v, m)))
+    overrides = getattr(node, '_parameter_overrides', None)
+    for key in sorted(overrides or ()):
+        if key.startswith(prefix) and key[len(prefix):] not in controller_cls.spec:
+            raise ParameterError(key, f'unknown gain of controller {controller_cls.name!r} '
+                                      f'(known: {", ".join(sorted(controller_cls.spec))})')
+    return values
+
+
+def coerce_parameters(node, params):
+    """Pre-set callback body: convert compatible types of ``params`` to the declared ones."""
+    out = []
+    for p in params:
+        try:
+            want = node.describe_parameter(p.name).type
+        except Exception:  # noqa: B902 - undeclared: leave it to rclpy
+            out.append(p)
+            continue
+        fixed = coerce_value(p.value, want)
+        out.append(p if fixed is p.value else Parameter(p.name, value=fixed))
+    return out
+
+
+def finite(name, value, minimum=None, strict=True):
+    """Return ``value`` as a finite float (> or ≥ ``minimum``) or raise ParameterError."""
+    if not _number(value) or not math.isfinite(value):
+        raise ParameterError(name, f'must be a finite number, got {value!r}')
+    if minimum is not None and (value <= minimum if strict else value < minimum):
+        raise ParameterError(name, f'must be {">" if strict else ">="} {minimum:g}, '
+                                   f'got {value!r}')
+    return float(value)
+
+
+def limit(name, value):
+    """Return a positive number or inf as a float, or raise ParameterError."""
+    if not _number(value) or not value > 0.0:
+        raise ParameterError(name, f'must be a positive number or inf, got {value!r}')
+    return float(value)
+
+
+# --- running a node ----------------------------------------------------------------------
+
+def spin(node, stop=None):
+    """Drive ``node`` with an EventsExecutor until shutdown or until ``stop`` is non-empty."""
+    from rclpy.experimental import EventsExecutor
+    executor = EventsExecutor()
+    executor.add_node(node)
+    stop = [] if stop is None else stop
+    try:
+        # rclpy 7.1.6: EventsExecutor.spin() and spin_once() without a timeout never run
+        # callbacks; a loop of spin_once(timeout_sec) does.
+        while not stop and rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        executor.remove_node(node)
+        executor.shutdown(timeout_sec=1.0)
+
+
+def run(node_class, args=None, shutdown_timeout=10.0):
+    """Init rclpy, build ``node_class`` and spin it; return the process exit code.
+
+    0 after Ctrl-C / SIGTERM, 2 when the node refused its parameters (it logged the one
+    error line). SIGINT and SIGTERM end the loop through our own handlers, so the context is
+    still up for the exit log (``node.summary()``). Should tearing the middleware down hang
+    (seen once, in Fast DDS' participant destruction), a watchdog ends the process after
+    ``shutdown_timeout`` s.
+    """
+    import faulthandler
+    import signal
+    from rclpy.signals import SignalHandlerOptions
+    stop = []
+
+    def on_signal(signum, frame):
+        stop.append(signum)
+    try:
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    except Exception as exc:  # noqa: B902 - bad --ros-args, e.g. an unreadable params file
+        print(f'{getattr(node_class, "NODE_NAME", "node")}: error: {exc}', file=sys.stderr)
+        return 2
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, on_signal)
+    node = None
+    try:
+        node = node_class()
+        spin(node, stop)
+    except ParameterError:
+        return 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        faulthandler.dump_traceback_later(shutdown_timeout, exit=True)
+        try:
+            if node is not None:
+                summary = getattr(node, 'summary', None)
+                if summary is not None and rclpy.ok():
+                    node.get_logger().info(f'exiting: {summary()}')
+                node.destroy_node()
+            rclpy.try_shutdown()
+        finally:
+            faulthandler.cancel_dump_traceback_later()
+    return 0

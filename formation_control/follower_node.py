@@ -1,0 +1,471 @@
+"""follower_controller: one follower's formation controller as a ROS 2 node.
+
+A thin wrapper around ``formation_control.follower.Follower``: it reads its own odometry
+(``odom``) and its leader's (``/<leader>/odom``), calls ``Follower.command`` and publishes the
+acceleration command on ``cmd_accel`` and the controller's internals on ``formation/measured``,
+``formation/desired``, ``formation/error``, ``formation/sliding`` and
+``formation/disturbance_estimate`` (geometry_msgs/Vector3Stamped, x = l channel, y = ψ
+channel), every message stamped with the odometry stamp it was computed from.
+
+Time modes (parameter ``mode``):
+
+* ``lockstep``: the controller steps exactly once per stamp, as soon as it holds its own and
+  its leader's odometry with that stamp (t = stamp_ns / 1e9). A repeated stamp re-publishes
+  the cached command; an older stamp, a wrong frame_id or missing leader odometry gives a
+  braking command for that stamp (the controller is not stepped).
+* ``realtime``: a timer at ``control_period`` steps the controller with the latest odometry
+  (at most once per own-odometry stamp; otherwise the last command is re-sent). Odometry older
+  than ``odom_timeout``, non-finite, with a stamp going backwards or a wrong frame_id gives
+  ``Follower.brake`` and a throttled warning.
+
+Parameters: see the README section ``follower_controller``. Bad parameters at start: one
+error line naming the parameter, exit code 2.
+"""
+
+import math
+import sys
+import time
+
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.validate_topic_name import validate_topic_name
+
+from formation_control import conversions as conv
+from formation_control.controllers import CONTROLLERS, make_controller, ParameterError
+from formation_control.follower import Follower
+from formation_control.geometry import RobotMeasurement
+
+NODE_NAME = 'follower_controller'
+MODES = ('lockstep', 'realtime')
+FORMATION_TOPICS = ('measured', 'desired', 'error', 'sliding', 'disturbance_estimate')
+QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                 reliability=ReliabilityPolicy.RELIABLE)
+# lockstep: a stamp of ours re-sent this many times without the leader's odometry → brake
+MAX_WAIT_REPEATS = 2
+
+
+def _odometry_type():
+    from nav_msgs.msg import Odometry
+    return Odometry
+
+
+class FollowerNode(Node):
+    """The follower_controller node (module docstring)."""
+
+    NODE_NAME = NODE_NAME
+
+    def __init__(self, **kwargs):
+        super().__init__(NODE_NAME, **kwargs)
+        try:
+            self._configure()
+        except ParameterError as exc:
+            self.get_logger().error(f'bad parameter {exc.name}: {exc.reason}')
+            self.destroy_node()
+            raise
+
+    # --- set-up ----------------------------------------------------------------------------
+    def _configure(self):
+        d = conv.declare
+        robot = self.get_namespace().strip('/')
+        self.robot = robot
+        leader = d(self, 'leader', '', 'name of the leader robot: its odometry is '
+                   '/<leader>/odom', read_only=True)
+        leader = leader.strip('/')
+        if not leader:
+            raise ParameterError('leader', 'must name the leader robot (e.g. robot1), got ""')
+        if leader == robot:
+            raise ParameterError('leader', f'a robot cannot follow itself ({leader!r})')
+        leader_topic = f'/{leader}/odom'
+        try:
+            validate_topic_name(leader_topic)
+        except Exception as exc:  # noqa: B902 - rclpy raises its own exception types
+            raise ParameterError('leader', f'{leader!r} is not a valid robot name ({exc})') \
+                from None
+        self.leader = leader
+        l_d = d(self, 'desired_l', 0.5, 'desired distance l_d from the leader (m), > 0',
+                lo=0.0, hi=conv.INF, check=lambda v: conv.finite('desired_l', v, 0.0))
+        psi_d = d(self, 'desired_psi', math.pi / 2, 'desired bearing psi_d from the leader '
+                  'heading (rad)')
+        conv.finite('desired_l', l_d, 0.0)
+        conv.finite('desired_psi', psi_d)
+        kind = d(self, 'controller', 'dit_smc_ndob',
+                 f'formation law, one of: {", ".join(CONTROLLERS)}', read_only=True)
+        if kind not in CONTROLLERS:
+            raise ParameterError('controller', f'unknown controller {kind!r} '
+                                               f'(known: {", ".join(CONTROLLERS)})')
+        self._spec = CONTROLLERS[kind].spec
+        gains = conv.declare_gains(self, CONTROLLERS[kind])
+        period = d(self, 'control_period', 0.01, 'control period T (s)', read_only=True,
+                   lo=0.0, hi=conv.INF, check=lambda v: conv.finite('control_period', v, 0.0))
+        radius = d(self, 'robot_radius', 0.05, 'reference-point offset r (m)',
+                   read_only=True, lo=0.0, hi=conv.INF,
+                   check=lambda v: conv.finite('robot_radius', v, 0.0))
+        a_max = d(self, 'a_max', conv.INF, 'acceleration limit (m/s^2, > 0, inf allowed)',
+                  lo=0.0, hi=conv.INF, check=lambda v: conv.limit('a_max', v))
+        beta_max = d(self, 'beta_max', conv.INF, 'angular acceleration limit (rad/s^2, > 0, '
+                     'inf allowed)', lo=0.0, hi=conv.INF,
+                     check=lambda v: conv.limit('beta_max', v))
+        odom_timeout = d(self, 'odom_timeout', 0.5, 'odometry older than this (s) is stale '
+                         '(realtime: brake)', lo=0.0, hi=conv.INF,
+                         check=lambda v: conv.finite('odom_timeout', v, 0.0))
+        l_min = d(self, 'l_min', 0.02, 'brake when l falls below this (m)', lo=0.0,
+                  hi=conv.INF)
+        mode = d(self, 'mode', 'lockstep', 'time mode: lockstep | realtime', read_only=True)
+        clock_from_odom = d(self, 'clock_from_odom', False, 'lockstep with use_sim_time: take '
+                            'the ROS time from odometry stamps (= /clock of the step) instead of '
+                            'subscribing to /clock', read_only=True)
+        world = d(self, 'world_frame', 'world', 'expected header.frame_id of odometry',
+                  read_only=True)
+        if mode not in MODES:
+            raise ParameterError('mode', f'must be lockstep or realtime, got {mode!r}')
+        if not world:
+            raise ParameterError('world_frame', 'must not be empty')
+        period = conv.finite('control_period', period, 0.0)
+        self.period_ns = int(round(period * 1e9))
+        if self.period_ns <= 0:
+            raise ParameterError('control_period', f'must be at least 1 ns, got {period!r}')
+        self._odom_timeout_ns = int(conv.finite('odom_timeout', odom_timeout, 0.0) * 1e9)
+        l_min = conv.finite('l_min', l_min, 0.0, strict=False)
+        try:
+            controller = make_controller(kind, self.period_ns / 1e9, radius, gains,
+                                         a_max=a_max, beta_max=beta_max)
+        except ParameterError as exc:
+            name = f'gains.{exc.name}' if exc.name in self._spec else exc.name
+            raise ParameterError(name, exc.reason) from None
+        transition = d(self, 'transition_time', 3.0, 'duration of the minimum-jerk move of '
+                       'the reference to a new desired (l, psi) (s), > 0', lo=0.0, hi=conv.INF,
+                       check=lambda v: conv.finite('transition_time', v, 0.0))
+        transition = conv.finite('transition_time', transition, 0.0)
+        schedule = self._declare_schedule()
+        self.follower = Follower(controller, (l_d, psi_d), l_min=l_min,
+                                 transition_time=transition, schedule=schedule)
+        self.mode = mode
+        self.world_frame = world
+
+        # --- state
+        self._reader = conv.OdometryReader(world)
+        self._throttle = conv.Throttle(2.0)
+        self._own = None          # latest OdometrySample of this robot
+        self._own_meas = None
+        self._own_problem = None  # why the latest own odometry cannot be used (or None)
+        self._own_repeats = 0
+        self._lead = None
+        self._lead_meas = None
+        self._lead_problem = None
+        self._done_ns = None      # stamp of the last command (computed or braking)
+        self._cached = (0, 0.0, 0.0)
+        self._cpu0 = None         # process CPU time at the first step
+        self.steps = 0            # controller steps taken
+        self.brakes = 0           # braking commands sent
+
+        # --- interfaces
+        base = f'{robot}/base_link' if robot else 'base_link'
+        self._accel = conv.accel_writer(base)
+        self._vectors = [conv.vector_writer('') for _ in FORMATION_TOPICS]
+        from geometry_msgs.msg import AccelStamped, Vector3Stamped
+        self._cmd_pub = self.create_publisher(AccelStamped, 'cmd_accel', QOS)
+        self._formation_pubs = [self.create_publisher(Vector3Stamped, f'formation/{name}', QOS)
+                                for name in FORMATION_TOPICS]
+        odom = _odometry_type()
+        if mode == 'lockstep':
+            own_cb, lead_cb = self._on_own_lockstep, self._on_leader_lockstep
+        else:
+            own_cb, lead_cb = self._on_own_realtime, self._on_leader_realtime
+        self._own_sub = self.create_subscription(odom, 'odom', own_cb, QOS, raw=True)
+        self._lead_sub = self.create_subscription(odom, leader_topic, lead_cb, QOS, raw=True)
+        self._stamp_clock = conv.StampClock.attach(self) \
+            if mode == 'lockstep' and clock_from_odom else None
+        self._timer = None
+        if mode == 'realtime':
+            self._timer = self.create_timer(self.period_ns / 1e9, self._on_timer)
+        self.add_pre_set_parameters_callback(lambda ps: conv.coerce_parameters(self, ps))
+        self.add_on_set_parameters_callback(self._validate_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
+        self.get_logger().info(
+            f'{kind} follower of {leader_topic} ({mode}, T = {self.period_ns / 1e9:g} s, '
+            f'desired l = {l_d:g} m, psi = {psi_d:g} rad)')
+
+    def _declare_schedule(self):
+        """Declare schedule.t/l/psi (parallel arrays of formation changes); return them."""
+        columns = {}
+        for key, text in (('t', 'time of each formation change (s)'),
+                          ('l', 'desired l of each change (m), > 0'),
+                          ('psi', 'desired psi of each change (rad)')):
+            value = conv.declare(self, f'schedule.{key}', None, text, read_only=True,
+                                 ros_type=conv.ParameterType.PARAMETER_DOUBLE_ARRAY)
+            columns[key] = list(value or [])
+        n = len(columns['t'])
+        for key in ('l', 'psi'):
+            if len(columns[key]) != n:
+                raise ParameterError(f'schedule.{key}', f'needs one entry per schedule.t ({n}), '
+                                                        f'got {len(columns[key])}')
+        for t in columns['t']:
+            conv.finite('schedule.t', t, 0.0, strict=False)
+        for l_d in columns['l']:
+            conv.finite('schedule.l', l_d, 0.0)
+        for psi in columns['psi']:
+            conv.finite('schedule.psi', psi)
+        return list(zip(columns['t'], columns['l'], columns['psi']))
+
+    def summary(self):
+        """Return the exit log line: steps, braking commands, CPU per step."""
+        text = f'{self.steps} controller steps, {self.brakes} braking commands'
+        if self._cpu0 is not None and self.steps > 1:
+            cpu = (time.process_time() - self._cpu0) / (self.steps - 1)
+            text += f', {cpu * 1e6:.0f} µs process CPU per step'
+        return text
+
+    # --- helpers ---------------------------------------------------------------------------
+    def _warn(self, key, text):
+        if self._throttle(key):
+            self.get_logger().warning(text)
+
+    def _read(self, data, who):
+        try:
+            sample = self._reader.read(data)
+        except ValueError as exc:
+            self._warn(f'bad-{who}', f'ignoring {who} odometry: {exc}')
+            return None
+        if not sample.frame_ok:
+            self._warn(f'frame-{who}', f'{who} odometry has frame_id {sample.frame_id!r}, '
+                                       f'expected {self.world_frame!r}: braking')
+        return sample
+
+    def _publish_command(self, stamp, a, b, cache=True):
+        if cache:
+            self._cached = (stamp, a, b)
+        self._cmd_pub.publish(self._accel.data(stamp, a, 0.0, 0.0, 0.0, 0.0, b))
+
+    def _republish(self):
+        stamp, a, b = self._cached
+        self._cmd_pub.publish(self._accel.data(stamp, a, 0.0, 0.0, 0.0, 0.0, b))
+
+    def _brake(self, stamp, meas, reason, cache=True):
+        if meas is None:
+            a = b = 0.0
+        else:
+            a, b = self.follower.brake(meas)
+        self.brakes += 1
+        self._publish_command(stamp, a, b, cache)
+        self._warn(reason, f'braking: {reason}')
+
+    def _step(self, stamp):
+        """Step the controller with the held pair (both usable) and publish everything."""
+        fol = self.follower
+        a, b, problem = fol.command(self._lead_meas, self._own_meas, stamp / 1e9)
+        self._publish_command(stamp, a, b)
+        if problem is not None:
+            self.brakes += 1
+            self._warn('cmd-' + problem.split()[0], f'braking: {problem}')
+            return
+        if self._cpu0 is None:
+            self._cpu0 = time.process_time()
+        self.steps += 1
+        fs = fol.state
+        ctrl = fol.controller
+        # the reference the law tracked at t (idempotent for the t just stepped)
+        ref = fol.reference(stamp / 1e9)
+        values = ((fs.l, fs.psi), (ref[0], ref[1]), ctrl.e, ctrl.s, ctrl.dhat)
+        for pub, writer, (x, y) in zip(self._formation_pubs, self._vectors, values):
+            pub.publish(writer.data(stamp, x, y, 0.0))
+
+    # --- lockstep ----------------------------------------------------------------------------
+    def _on_own_lockstep(self, data):
+        sample = self._read(data, 'own')
+        if sample is None:
+            return
+        stamp = sample.stamp_ns
+        if self._stamp_clock is not None:
+            self._stamp_clock(stamp)
+        done = self._done_ns
+        if done is not None and stamp <= done:
+            if stamp == done:
+                self._republish()      # the simulator re-sent: same command, no new step
+            else:
+                self._brake(stamp, RobotMeasurement.from_odom_fields(*sample.fields),
+                            f'odometry stamp {stamp} ns went backwards (last {done} ns)',
+                            cache=False)
+            return
+        own = self._own
+        self._own_repeats = self._own_repeats + 1 if own is not None and \
+            own.stamp_ns == stamp else 0
+        self._own = sample
+        self._own_meas = RobotMeasurement.from_odom_fields(*sample.fields)
+        self._try_step()
+
+    def _on_leader_lockstep(self, data):
+        sample = self._read(data, 'leader')
+        if sample is None:
+            return
+        stamp = sample.stamp_ns
+        done = self._done_ns
+        if (done is not None and stamp <= done) or (
+                self._lead is not None and stamp < self._lead.stamp_ns):
+            if done is None or stamp < done:
+                self._warn('back-leader', f'leader odometry stamp {stamp} ns went backwards: '
+                                          'ignored')
+            return
+        self._lead = sample
+        self._lead_meas = RobotMeasurement.from_odom_fields(*sample.fields)
+        self._try_step()
+
+    def _try_step(self):
+        own, lead = self._own, self._lead
+        if own is None:
+            return
+        stamp = own.stamp_ns
+        if self._done_ns is not None and stamp <= self._done_ns:
+            return
+        if lead is not None and lead.stamp_ns == stamp:
+            self._done_ns = stamp
+            if not own.frame_ok:
+                self._brake(stamp, self._own_meas, 'own odometry has the wrong frame_id')
+            elif not lead.frame_ok:
+                self._brake(stamp, self._own_meas, 'leader odometry has the wrong frame_id')
+            else:
+                self._step(stamp)
+        elif (lead is not None and stamp - lead.stamp_ns > self._odom_timeout_ns) \
+                or self._own_repeats >= MAX_WAIT_REPEATS:
+            self._done_ns = stamp
+            self._brake(stamp, self._own_meas, f'no odometry from /{self.leader}/odom for '
+                                               f'stamp {stamp} ns')
+
+    # --- realtime ----------------------------------------------------------------------------
+    def _on_own_realtime(self, data):
+        sample = self._read(data, 'own')
+        if sample is None:
+            return
+        if self._own is not None and sample.stamp_ns < self._own.stamp_ns:
+            self._own_problem = (f'own odometry stamp went backwards ({sample.stamp_ns} < '
+                                 f'{self._own.stamp_ns} ns)')
+            return
+        self._own = sample
+        self._own_meas = RobotMeasurement.from_odom_fields(*sample.fields)
+        self._own_problem = None if sample.frame_ok else \
+            f'own odometry frame_id {sample.frame_id!r} is not {self.world_frame!r}'
+
+    def _on_leader_realtime(self, data):
+        sample = self._read(data, 'leader')
+        if sample is None:
+            return
+        if self._lead is not None and sample.stamp_ns < self._lead.stamp_ns:
+            self._lead_problem = (f'leader odometry stamp went backwards ({sample.stamp_ns} < '
+                                  f'{self._lead.stamp_ns} ns)')
+            return
+        self._lead = sample
+        self._lead_meas = RobotMeasurement.from_odom_fields(*sample.fields)
+        self._lead_problem = None if sample.frame_ok else \
+            f'leader odometry frame_id {sample.frame_id!r} is not {self.world_frame!r}'
+
+    def _on_timer(self):
+        own = self._own
+        if own is None:
+            if self._throttle('wait'):
+                self.get_logger().info(f'waiting for odometry on {self._own_sub.topic_name}')
+            return
+        now = self.get_clock().now().nanoseconds
+        age = now - own.stamp_ns
+        timeout = self._odom_timeout_ns
+        if age > timeout:
+            # Brake on the last known velocity for as long as that takes to stop (1/k s),
+            # then hold a zero command: a stale v must not drive the robot backwards.
+            meas = self._own_meas if age <= timeout + conv.NS_PER_S / conv.BRAKE_GAIN \
+                else None
+            self._brake(now, meas, f'own odometry is {age / 1e9:.3f} s old')
+            return
+        if self._own_problem is not None:
+            self._brake(own.stamp_ns, self._own_meas, self._own_problem)
+            return
+        lead = self._lead
+        if lead is None:
+            self._brake(own.stamp_ns, self._own_meas, f'no odometry from /{self.leader}/odom')
+            return
+        if now - lead.stamp_ns > timeout:
+            self._brake(own.stamp_ns, self._own_meas,
+                        f'leader odometry is {(now - lead.stamp_ns) / 1e9:.3f} s old')
+            return
+        if self._lead_problem is not None:
+            self._brake(own.stamp_ns, self._own_meas, self._lead_problem)
+            return
+        if own.stamp_ns == self._done_ns:
+            self._republish()          # no new odometry since the last step
+            return
+        self._done_ns = own.stamp_ns
+        self._step(own.stamp_ns)
+
+    # --- parameters --------------------------------------------------------------------------
+    def _check_parameters(self, params):
+        """Return {name: value} of the changes ``params`` ask for; ParameterError if invalid."""
+        out = {}
+        gains = {}
+        for p in params:
+            name, value = p.name, p.value
+            if name.startswith('gains.'):
+                key = name[len('gains.'):]
+                if key not in self._spec:
+                    raise ParameterError(name, 'unknown gain of this controller')
+                gains[key] = conv.gain_value(self._spec[key][0], value)
+            elif name == 'desired_l':
+                out[name] = conv.finite(name, value, 0.0)
+            elif name == 'desired_psi':
+                out[name] = conv.finite(name, value)
+            elif name in ('a_max', 'beta_max'):
+                out[name] = conv.limit(name, value)
+            elif name == 'odom_timeout':
+                out[name] = conv.finite(name, value, 0.0)
+            elif name == 'l_min':
+                out[name] = conv.finite(name, value, 0.0, strict=False)
+            elif name == 'transition_time':
+                out[name] = conv.finite(name, value, 0.0)
+        if gains:
+            ctrl = self.follower.controller
+            merged = dict(ctrl.params)
+            merged.update(gains)
+            try:
+                ctrl.validate(merged)
+            except ParameterError as exc:
+                raise ParameterError(f'gains.{exc.name}', exc.reason) from None
+            out['gains'] = gains
+        return out
+
+    def _validate_parameters(self, params):
+        try:
+            self._check_parameters(params)
+        except ParameterError as exc:
+            return SetParametersResult(successful=False, reason=f'{exc.name}: {exc.reason}')
+        return SetParametersResult(successful=True)
+
+    def _apply_parameters(self, params):
+        try:
+            changes = self._check_parameters(params)
+        except ParameterError:   # cannot happen: validated before
+            return
+        fol = self.follower
+        ctrl = fol.controller
+        if 'gains' in changes:
+            ctrl.set_params(changes['gains'])
+        if 'desired_l' in changes or 'desired_psi' in changes:
+            fol.set_desired(changes.get('desired_l', fol.desired[0]),
+                            changes.get('desired_psi', fol.desired[1]))
+        if 'a_max' in changes:
+            ctrl.a_max = changes['a_max']
+        if 'beta_max' in changes:
+            ctrl.beta_max = changes['beta_max']
+        if 'odom_timeout' in changes:
+            self._odom_timeout_ns = int(changes['odom_timeout'] * 1e9)
+        if 'l_min' in changes:
+            fol.l_min = changes['l_min']
+        if 'transition_time' in changes:
+            fol.transition_time = changes['transition_time']
+        if changes:
+            self.get_logger().info('parameters changed: ' + ', '.join(p.name for p in params))
+
+
+def main(args=None):
+    """Run the follower_controller node; exit code 2 on bad parameters."""
+    return conv.run(FollowerNode, args)
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,334 @@
+"""leader_trajectory: the leader robot's trajectory tracking as a ROS 2 node.
+
+A thin wrapper around ``closed_loop.build_trajectory`` and
+``trajectories.LeaderController``: it reads the leader's odometry (``odom``) and publishes its
+acceleration command on ``cmd_accel`` (geometry_msgs/AccelStamped, linear.x = a,
+angular.z = β), stamped with the odometry stamp it was computed from, and the reference path
+once on ``path`` (nav_msgs/Path, transient local, so late subscribers such as viewers get it).
+
+Time modes (parameter ``mode``):
+
+* ``lockstep``: one command per odometry stamp, t = stamp_ns / 1e9; a repeated stamp
+  re-publishes the cached command (the law is evaluated once per stamp).
+* ``realtime``: a timer at ``control_period`` uses the latest odometry (t counted from the
+  first odometry stamp); odometry older than ``odom_timeout`` gives a braking command
+  (a = −2 v, β = −2 ω) and a throttled warning.
+
+Parameters: see the README section ``leader_trajectory``.
+"""
+
+import math
+import sys
+import time
+
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from formation_control import conversions as conv
+from formation_control.closed_loop import build_trajectory
+from formation_control.controllers import ParameterError
+from formation_control.geometry import RobotMeasurement
+from formation_control.trajectories import LeaderController, TRAJECTORIES
+
+NODE_NAME = 'leader_trajectory'
+MODES = ('lockstep', 'realtime')
+QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                 reliability=ReliabilityPolicy.RELIABLE)
+PATH_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+GAINS = ('k_v', 'k_omega', 'k_x', 'k_y', 'k_theta')
+GAIN_DEFAULTS = {'k_v': 5.0, 'k_omega': 5.0, 'k_x': 1.0, 'k_y': 4.0, 'k_theta': 2.0}
+MAX_PATH_POSES = 10000
+
+
+def trajectory_params(kind, v, omega, size, period, points):
+    """Return the keyword arguments of trajectory ``kind``; ParameterError if invalid."""
+    if kind == 'circle':
+        return {'v': conv.finite('trajectory.v', v),
+                'omega': conv.finite('trajectory.omega', omega)}
+    if kind == 'line':
+        return {'v': conv.finite('trajectory.v', v)}
+    if kind == 'figure_eight':
+        return {'size': conv.finite('trajectory.size', size, 0.0),
+                'period': conv.finite('trajectory.period', period, 0.0)}
+    points = list(points or [])
+    if len(points) < 4 or len(points) % 2:
+        raise ParameterError('trajectory.points', 'needs a flat list [x0, y0, x1, y1, ...] of '
+                                                  f'at least two points, got {points}')
+    for value in points:
+        conv.finite('trajectory.points', value)
+    return {'points': [(float(points[i]), float(points[i + 1]))
+                       for i in range(0, len(points), 2)],
+            'v': conv.finite('trajectory.v', v, 0.0)}
+
+
+class LeaderNode(Node):
+    """The leader_trajectory node (module docstring)."""
+
+    NODE_NAME = NODE_NAME
+
+    def __init__(self, **kwargs):
+        super().__init__(NODE_NAME, **kwargs)
+        try:
+            self._configure()
+        except ParameterError as exc:
+            self.get_logger().error(f'bad parameter {exc.name}: {exc.reason}')
+            self.destroy_node()
+            raise
+
+    def _configure(self):
+        d = conv.declare
+        robot = self.get_namespace().strip('/')
+        mode = d(self, 'mode', 'lockstep', 'time mode: lockstep | realtime', read_only=True)
+        if mode not in MODES:
+            raise ParameterError('mode', f'must be lockstep or realtime, got {mode!r}')
+        period = d(self, 'control_period', 0.01, 'control period T (s), realtime timer',
+                   read_only=True, lo=0.0, hi=conv.INF)
+        period = conv.finite('control_period', period, 0.0)
+        self.period_ns = int(round(period * 1e9))
+        if self.period_ns <= 0:
+            raise ParameterError('control_period', f'must be at least 1 ns, got {period!r}')
+        timeout = d(self, 'odom_timeout', 0.5, 'odometry older than this (s) is stale '
+                    '(realtime: brake)', lo=0.0, hi=conv.INF)
+        self._odom_timeout_ns = int(conv.finite('odom_timeout', timeout, 0.0) * 1e9)
+        kind = d(self, 'trajectory.type', 'circle',
+                 f'reference trajectory, one of: {", ".join(TRAJECTORIES)}', read_only=True)
+        if kind not in TRAJECTORIES:
+            raise ParameterError('trajectory.type', f'unknown trajectory {kind!r} '
+                                                    f'(known: {", ".join(TRAJECTORIES)})')
+        v = d(self, 'trajectory.v', 0.5, 'reference speed (m/s)', read_only=True)
+        omega = d(self, 'trajectory.omega', 1.0, 'circle: reference yaw rate (rad/s)',
+                  read_only=True)
+        size = d(self, 'trajectory.size', 2.0, 'figure_eight: half width A (m)',
+                 read_only=True, lo=0.0, hi=conv.INF)
+        tperiod = d(self, 'trajectory.period', 30.0, 'figure_eight: period of one lap (s)',
+                    read_only=True, lo=0.0, hi=conv.INF)
+        points = d(self, 'trajectory.points', None, 'waypoints: flat [x0, y0, x1, y1, ...] (m)',
+                   ros_type=conv.ParameterType.PARAMETER_DOUBLE_ARRAY, read_only=True)
+        pose = d(self, 'trajectory.start_pose', [0.0, 0.0, 0.0],
+                 'circle/line: start pose [x (m), y (m), theta (rad)]', read_only=True)
+        if len(pose) != 3:
+            raise ParameterError('trajectory.start_pose', f'must be [x, y, theta], got {pose}')
+        pose = [conv.finite('trajectory.start_pose', value) for value in pose]
+        gains = {}
+        for name in GAINS:
+            value = d(self, f'tracking_gains.{name}', GAIN_DEFAULTS[name],
+                      f'leader tracking gain {name} (>= 0)', lo=0.0, hi=conv.INF)
+            gains[name] = conv.finite(f'tracking_gains.{name}', value, 0.0, strict=False)
+        clock_from_odom = d(self, 'clock_from_odom', False, 'lockstep with use_sim_time: take '
+                            'the ROS time from odometry stamps (= /clock of the step) instead of '
+                            'subscribing to /clock', read_only=True)
+        world = d(self, 'world_frame', 'world', 'expected header.frame_id of odometry and '
+                  'frame of the path', read_only=True)
+        if not world:
+            raise ParameterError('world_frame', 'must not be empty')
+        path_duration = d(self, 'path_duration', 30.0, 'seconds of reference published on '
+                          'path (0: none)', read_only=True, lo=0.0, hi=conv.INF)
+        path_duration = conv.finite('path_duration', path_duration, 0.0, strict=False)
+        params = trajectory_params(kind, v, omega, size, tperiod, points)
+        try:
+            trajectory = build_trajectory(kind, params, pose)
+        except (ValueError, TypeError) as exc:
+            raise ParameterError(f'trajectory.{"points" if kind == "waypoints" else "type"}',
+                                 str(exc)) from None
+        self.law = LeaderController(trajectory, **gains)
+        self.mode = mode
+        self.world_frame = world
+
+        self._reader = conv.OdometryReader(world)
+        self._throttle = conv.Throttle(2.0)
+        self._latest = None        # realtime: latest OdometrySample
+        self._latest_meas = None
+        self._problem = None
+        self._t0_ns = None         # realtime: stamp of the first odometry (t = 0)
+        self._done_ns = None
+        self._cached = (0, 0.0, 0.0)
+        self._cpu0 = None         # process CPU time at the first step
+        self.steps = 0
+        self.brakes = 0
+
+        from geometry_msgs.msg import AccelStamped
+        from nav_msgs.msg import Odometry, Path
+        self._accel = conv.accel_writer(f'{robot}/base_link' if robot else 'base_link')
+        self._cmd_pub = self.create_publisher(AccelStamped, 'cmd_accel', QOS)
+        self._path_pub = self.create_publisher(Path, 'path', PATH_QOS)
+        cb = self._on_odom_lockstep if mode == 'lockstep' else self._on_odom_realtime
+        self._sub = self.create_subscription(Odometry, 'odom', cb, QOS, raw=True)
+        self._stamp_clock = conv.StampClock.attach(self) \
+            if mode == 'lockstep' and clock_from_odom else None
+        self._timer = None
+        if mode == 'realtime':
+            self._timer = self.create_timer(self.period_ns / 1e9, self._on_timer)
+        self.add_pre_set_parameters_callback(lambda ps: conv.coerce_parameters(self, ps))
+        self.add_on_set_parameters_callback(self._validate_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
+        if path_duration > 0.0:
+            self._publish_path(path_duration)
+        self.get_logger().info(f'{kind} leader ({mode}, T = {self.period_ns / 1e9:g} s)')
+
+    def _publish_path(self, duration):
+        from geometry_msgs.msg import PoseStamped
+        from nav_msgs.msg import Path
+        step = max(self.period_ns / 1e9, duration / MAX_PATH_POSES)
+        msg = Path()
+        msg.header.frame_id = self.world_frame
+        msg.header.stamp = self.get_clock().now().to_msg()
+        for x, y, th in self.law.trajectory.sample_path(duration, step):
+            ps = PoseStamped()
+            ps.header.frame_id = self.world_frame
+            ps.pose.position.x = float(x)
+            ps.pose.position.y = float(y)
+            ps.pose.orientation.z = math.sin(0.5 * th)
+            ps.pose.orientation.w = math.cos(0.5 * th)
+            msg.poses.append(ps)
+        self._path_pub.publish(msg)
+
+    def summary(self):
+        """Return the exit log line: steps, braking commands, CPU per step."""
+        text = f'{self.steps} controller steps, {self.brakes} braking commands'
+        if self._cpu0 is not None and self.steps > 1:
+            cpu = (time.process_time() - self._cpu0) / (self.steps - 1)
+            text += f', {cpu * 1e6:.0f} µs process CPU per step'
+        return text
+
+    # --- helpers ---------------------------------------------------------------------------
+    def _warn(self, key, text):
+        if self._throttle(key):
+            self.get_logger().warning(text)
+
+    def _publish_command(self, stamp, a, b, cache=True):
+        if cache:
+            self._cached = (stamp, a, b)
+        self._cmd_pub.publish(self._accel.data(stamp, a, 0.0, 0.0, 0.0, 0.0, b))
+
+    def _brake(self, stamp, fields, reason, cache=True):
+        a, b = (0.0, 0.0) if fields is None else conv.brake(fields[4], fields[6])
+        self.brakes += 1
+        self._publish_command(stamp, a, b, cache)
+        self._warn(reason.split()[0], f'braking: {reason}')
+
+    def _read(self, data):
+        try:
+            return self._reader.read(data)
+        except ValueError as exc:
+            self._warn('bad', f'ignoring odometry: {exc}')
+            return None
+
+    def _step(self, stamp, sample, t):
+        """Evaluate the law for ``sample`` at time ``t``, or brake when it is unusable."""
+        if not sample.frame_ok:
+            self._brake(stamp, sample.fields, f'odometry frame_id {sample.frame_id!r} is not '
+                                              f'{self.world_frame!r}')
+            return
+        meas = RobotMeasurement.from_odom_fields(*sample.fields)
+        if not meas.is_finite():
+            self._brake(stamp, sample.fields, 'non-finite odometry')
+            return
+        a, b = self.law.step(meas, t)
+        if self._cpu0 is None:
+            self._cpu0 = time.process_time()
+        self.steps += 1
+        self._publish_command(stamp, a, b)
+
+    # --- lockstep ----------------------------------------------------------------------------
+    def _on_odom_lockstep(self, data):
+        sample = self._read(data)
+        if sample is None:
+            return
+        stamp = sample.stamp_ns
+        if self._stamp_clock is not None:
+            self._stamp_clock(stamp)
+        done = self._done_ns
+        if done is not None and stamp <= done:
+            if stamp == done:
+                stamp_c, a, b = self._cached
+                self._cmd_pub.publish(self._accel.data(stamp_c, a, 0.0, 0.0, 0.0, 0.0, b))
+            else:
+                self._brake(stamp, sample.fields, f'odometry stamp {stamp} ns went backwards '
+                                                  f'(last {done} ns)', cache=False)
+            return
+        self._done_ns = stamp
+        self._step(stamp, sample, stamp / 1e9)
+
+    # --- realtime ----------------------------------------------------------------------------
+    def _on_odom_realtime(self, data):
+        sample = self._read(data)
+        if sample is None:
+            return
+        if self._latest is not None and sample.stamp_ns < self._latest.stamp_ns:
+            self._problem = (f'odometry stamp went backwards ({sample.stamp_ns} < '
+                             f'{self._latest.stamp_ns} ns)')
+            return
+        self._problem = None
+        self._latest = sample
+
+    def _on_timer(self):
+        sample = self._latest
+        if sample is None:
+            if self._throttle('wait'):
+                self.get_logger().info(f'waiting for odometry on {self._sub.topic_name}')
+            return
+        now = self.get_clock().now().nanoseconds
+        age = now - sample.stamp_ns
+        timeout = self._odom_timeout_ns
+        if age > timeout:
+            # brake on the last known velocity for as long as stopping takes, then hold zero
+            fields = sample.fields if age <= timeout + conv.NS_PER_S / conv.BRAKE_GAIN \
+                else None
+            self._brake(now, fields, f'odometry is {age / 1e9:.3f} s old')
+            return
+        if self._problem is not None:
+            self._brake(sample.stamp_ns, sample.fields, self._problem)
+            return
+        stamp = sample.stamp_ns
+        if stamp == self._done_ns:
+            stamp_c, a, b = self._cached
+            self._cmd_pub.publish(self._accel.data(stamp_c, a, 0.0, 0.0, 0.0, 0.0, b))
+            return
+        self._done_ns = stamp
+        if self._t0_ns is None:
+            self._t0_ns = stamp
+        self._step(stamp, sample, (stamp - self._t0_ns) / 1e9)
+
+    # --- parameters --------------------------------------------------------------------------
+    def _check_parameters(self, params):
+        out = {}
+        for p in params:
+            if p.name.startswith('tracking_gains.'):
+                key = p.name[len('tracking_gains.'):]
+                if key not in GAINS:
+                    raise ParameterError(p.name, f'unknown tracking gain (known: '
+                                                 f'{", ".join(GAINS)})')
+                out[key] = conv.finite(p.name, p.value, 0.0, strict=False)
+            elif p.name == 'odom_timeout':
+                out['odom_timeout'] = conv.finite(p.name, p.value, 0.0)
+        return out
+
+    def _validate_parameters(self, params):
+        try:
+            self._check_parameters(params)
+        except ParameterError as exc:
+            return SetParametersResult(successful=False, reason=f'{exc.name}: {exc.reason}')
+        return SetParametersResult(successful=True)
+
+    def _apply_parameters(self, params):
+        try:
+            changes = self._check_parameters(params)
+        except ParameterError:
+            return
+        for key, value in changes.items():
+            if key == 'odom_timeout':
+                self._odom_timeout_ns = int(value * 1e9)
+            else:
+                setattr(self.law, key, value)
+
+
+def main(args=None):
+    """Run the leader_trajectory node; exit code 2 on bad parameters."""
+    return conv.run(LeaderNode, args)
+
+
+if __name__ == '__main__':
+    sys.exit(main())

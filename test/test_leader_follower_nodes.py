@@ -1,0 +1,646 @@
+"""Tests of the leader_trajectory and follower_controller nodes.
+
+Each node runs as a child process (``python -m formation_control.follower_node --ros-args -r
+__ns:=/robot2 --params-file FILE``, in its own session, stopped with SIGINT, killed if it
+hangs) and the test plays the simulator: a test-side rclpy node publishes the robots'
+odometry, built with ``odom_fields`` from known states and stamped t, and checks the commands
+and formation topics against what the pure core (Follower, LeaderController) computes offline
+for the same measurements — with exact float equality. Every test has its own ROS_DOMAIN_ID
+(80-89), ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and UDP transport only (so a killed process
+leaves no shared memory behind); every wait polls matched counts or messages and is bounded.
+"""
+
+import math
+import os
+from pathlib import Path
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+rclpy = pytest.importorskip('rclpy')
+yaml = pytest.importorskip('yaml')
+
+from geometry_msgs.msg import AccelStamped, Vector3Stamped  # noqa: E402
+from nav_msgs.msg import Odometry, Path as PathMsg  # noqa: E402
+from rcl_interfaces.msg import Parameter as ParameterMsg, ParameterEvent  # noqa: E402
+from rcl_interfaces.msg import ParameterType  # noqa: E402
+from rcl_interfaces.msg import ParameterValue  # noqa: E402
+from rcl_interfaces.srv import GetParameters, SetParameters  # noqa: E402
+from rclpy.experimental import EventsExecutor  # noqa: E402
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile  # noqa: E402
+from rclpy.qos import ReliabilityPolicy  # noqa: E402
+from rclpy.serialization import serialize_message  # noqa: E402
+
+from formation_control import conversions  # noqa: E402
+from formation_control.closed_loop import build_trajectory  # noqa: E402
+from formation_control.controllers import make_controller  # noqa: E402
+from formation_control.follower import Follower  # noqa: E402
+from formation_control.geometry import place_follower, RobotMeasurement  # noqa: E402
+from formation_control.trajectories import LeaderController  # noqa: E402
+from sim_nodes.unicycle import odom_fields, UnicycleRobot  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+NS = 1_000_000_000
+PERIOD_NS = 10_000_000
+QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+                 reliability=ReliabilityPolicy.RELIABLE)
+PATH_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+FORMATION = ('measured', 'desired', 'error', 'sliding', 'disturbance_estimate')
+GAINS = {'K': [2.5, 2.0], 'c': [40.0, 40.0], 'eta': [0.2, 0.3]}
+FOLLOWER = {
+    'use_sim_time': True, 'mode': 'lockstep', 'leader': 'robot1', 'desired_l': 0.26,
+    'desired_psi': math.pi / 2, 'controller': 'dit_smc_ndob', 'control_period': 0.01,
+    'robot_radius': 0.05, 'a_max': 8.0, 'beta_max': math.inf, 'transition_time': 0.05,
+    **{f'gains.{k}': v for k, v in GAINS.items()},
+}
+LEADER = {
+    'use_sim_time': True, 'mode': 'lockstep', 'control_period': 0.01,
+    'trajectory.type': 'figure_eight', 'trajectory.size': 1.5, 'trajectory.period': 20.0,
+    'tracking_gains.k_v': 4.0, 'tracking_gains.k_x': 1.5, 'path_duration': 2.0,
+}
+
+
+# --- helpers -----------------------------------------------------------------------------------
+class NodeProcess:
+    """A node module run as ``python -m`` in its own session."""
+
+    def __init__(self, tmp_path, module, namespace, params, domain, name):
+        self.params_file = tmp_path / f'{name}.yaml'
+        self.params_file.write_text(yaml.safe_dump({'/**': {'ros__parameters': params}}))
+        env = dict(os.environ, ROS_DOMAIN_ID=str(domain),
+                   ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', FASTDDS_BUILTIN_TRANSPORTS='UDPv4',
+                   PYTHONUNBUFFERED='1', PYTHONPATH=os.pathsep.join(
+                       [str(ROOT)] + [p for p in [os.environ.get('PYTHONPATH')] if p]))
+        self.out_path = tmp_path / f'{name}.out'
+        self.err_path = tmp_path / f'{name}.err'
+        with open(self.out_path, 'w') as out, open(self.err_path, 'w') as err:
+            self.proc = subprocess.Popen(
+                [sys.executable, '-m', module, '--ros-args', '-r', f'__ns:={namespace}',
+                 '--params-file', str(self.params_file)],
+                cwd=ROOT, env=env, stdout=out, stderr=err, stdin=subprocess.DEVNULL,
+                start_new_session=True)
+
+    def alive(self):
+        return self.proc.poll() is None
+
+    def stop(self, timeout=15.0):
+        """SIGINT the process group, SIGKILL it if it does not exit; return the exit code."""
+        if self.proc.poll() is None:
+            try:
+                os.killpg(self.proc.pid, signal.SIGINT)
+                return self.proc.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait(timeout=timeout)
+                raise
+            except ProcessLookupError:
+                pass
+        return self.proc.wait(timeout=timeout)
+
+    def output(self):
+        return self.out_path.read_text() + self.err_path.read_text()
+
+
+@pytest.fixture
+def nodes(tmp_path):
+    """Start node processes with nodes.start(...); all are stopped at teardown."""
+    started = []
+
+    class Factory:
+        def start(self, module, namespace, params, domain, name=None):
+            proc = NodeProcess(tmp_path, module, namespace, params, domain,
+                               name or f'n{len(started)}')
+            started.append(proc)
+            return proc
+
+    yield Factory()
+    for proc in started:
+        try:
+            proc.stop()
+        except Exception:   # already killed; nothing must be left behind
+            pass
+
+
+class Ros:
+    """A test-side rclpy context, node and EventsExecutor on one domain."""
+
+    def __init__(self, domain):
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, domain_id=domain)
+        self.node = rclpy.create_node('node_test', context=self.context)
+        self.executor = EventsExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.watch = []
+
+    def spin_until(self, predicate, timeout=20.0, what='condition'):
+        end = time.monotonic() + timeout
+        while not predicate():
+            for proc in self.watch:
+                if not proc.alive():
+                    raise AssertionError(f'a node exited while waiting for {what}:\n'
+                                         + proc.output())
+            if time.monotonic() > end:
+                detail = ''.join('\n' + p.output() for p in self.watch)
+                raise AssertionError(f'timed out after {timeout} s waiting for {what}{detail}')
+            self.executor.spin_once(timeout_sec=0.02)
+
+    def call(self, client, request, timeout=10.0):
+        self.spin_until(lambda: client.service_is_ready(), what=f'service {client.srv_name}')
+        future = client.call_async(request)
+        self.spin_until(future.done, timeout, what=f'reply of {client.srv_name}')
+        return future.result()
+
+    def close(self):
+        self.executor.remove_node(self.node)
+        self.node.destroy_node()
+        self.context.try_shutdown()
+
+
+@pytest.fixture
+def ros_factory(monkeypatch):
+    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    monkeypatch.setenv('FASTDDS_BUILTIN_TRANSPORTS', 'UDPv4')
+    made = []
+
+    def make(domain):
+        ros = Ros(domain)
+        made.append(ros)
+        return ros
+    yield make
+    for ros in made:
+        ros.close()
+
+
+def stamp_of(msg):
+    stamp = msg.header.stamp if hasattr(msg, 'header') else msg.stamp
+    return stamp.sec * NS + stamp.nanosec
+
+
+def odom_msg(robot, stamp, state=None, fields=None, frame='world'):
+    """Return the Odometry the simulator publishes for ``state`` (or raw ``fields``)."""
+    x, y, qz, qw, v, v_lat, w = fields if fields is not None else odom_fields(state)
+    msg = Odometry()
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp, NS)
+    msg.header.frame_id = frame
+    msg.child_frame_id = f'{robot}/base_link'
+    msg.pose.pose.position.x, msg.pose.pose.position.y = x, y
+    msg.pose.pose.orientation.z, msg.pose.pose.orientation.w = qz, qw
+    msg.twist.twist.linear.x, msg.twist.twist.linear.y = v, v_lat
+    msg.twist.twist.angular.z = w
+    return msg
+
+
+def measure(state):
+    return RobotMeasurement.from_odom_fields(*odom_fields(state))
+
+
+class Robot:
+    """The test's side of one robot: its odometry publisher and its command log."""
+
+    def __init__(self, ros, name, formation=False):
+        self.name = name
+        self.odom = ros.node.create_publisher(Odometry, f'/{name}/odom', QOS)
+        self.commands = []
+        self.cmd_sub = ros.node.create_subscription(AccelStamped, f'/{name}/cmd_accel',
+                                                    self.commands.append, QOS)
+        self.formation = {}
+        self.formation_subs = []
+        if formation:
+            for topic in FORMATION:
+                log = self.formation[topic] = []
+                self.formation_subs.append(ros.node.create_subscription(
+                    Vector3Stamped, f'/{name}/formation/{topic}', log.append, QOS))
+
+    def publish(self, stamp, state=None, **kwargs):
+        self.odom.publish(odom_msg(self.name, stamp, state, **kwargs))
+
+    def formation_count(self):
+        """Return how many complete sets of formation messages arrived."""
+        return min(len(log) for log in self.formation.values())
+
+    def command_for(self, stamp):
+        """Return the (a, β) of the commands stamped ``stamp``, in arrival order."""
+        return [(m.accel.linear.x, m.accel.angular.z) for m in self.commands
+                if stamp_of(m) == stamp]
+
+
+def wait_matched(ros, robots, odom_subscribers):
+    """Wait until every robot's odom has its subscribers and its command topics a publisher."""
+    def ready():
+        for robot in robots:
+            if robot.odom.get_subscription_count() < odom_subscribers[robot.name]:
+                return False
+            if robot.name in odom_subscribers.get('controlled', ()):
+                subs = [robot.cmd_sub] + robot.formation_subs
+                if any(s.get_publisher_count() < 1 for s in subs):
+                    return False
+        return True
+    ros.spin_until(ready, 30.0, 'discovery')
+
+
+def offline_follower(params, gains=GAINS):
+    ctrl = make_controller(params['controller'], int(round(params['control_period'] * 1e9)) / 1e9,
+                           params['robot_radius'], gains, a_max=params['a_max'],
+                           beta_max=params['beta_max'])
+    return Follower(ctrl, (params['desired_l'], params['desired_psi']),
+                    transition_time=params['transition_time'])
+
+
+def start_pair():
+    """Return a leader robot on a circle law and a follower robot placed behind it."""
+    leader = UnicycleRobot(0.0, 0.0, 0.0, v=0.2, omega=0.1)
+    x, y = place_follower(0.0, 0.0, 0.0, 0.5, 3.2 * math.pi / 4, 0.0, 0.05)
+    follower = UnicycleRobot(x, y, 0.0, v=0.1)
+    law = LeaderController(build_trajectory('circle', {'v': 0.5, 'omega': 1.0}, (0, 0, 0)))
+    return leader, follower, law
+
+
+def check_formation(robot, stamp, fol, index):
+    """Check that the formation topics carry what the offline Follower holds after a step."""
+    ctrl = fol.controller
+    ref = fol.reference(stamp / 1e9)
+    want = {'measured': (fol.state.l, fol.state.psi), 'desired': (ref[0], ref[1]),
+            'error': ctrl.e, 'sliding': ctrl.s, 'disturbance_estimate': ctrl.dhat}
+    for topic, (x, y) in want.items():
+        msg = robot.formation[topic][index]
+        assert stamp_of(msg) == stamp, topic
+        assert (msg.vector.x, msg.vector.y, msg.vector.z) == (x, y, 0.0), (topic, stamp)
+
+
+def set_params(ros, client, **values):
+    request = SetParameters.Request()
+    for name, value in values.items():
+        p = ParameterMsg(name=name)
+        if isinstance(value, float):
+            p.value = ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=value)
+        elif isinstance(value, list) and all(isinstance(v, int) for v in value):
+            p.value = ParameterValue(type=ParameterType.PARAMETER_INTEGER_ARRAY,
+                                     integer_array_value=value)
+        elif isinstance(value, list):
+            p.value = ParameterValue(type=ParameterType.PARAMETER_DOUBLE_ARRAY,
+                                     double_array_value=value)
+        elif isinstance(value, int):
+            p.value = ParameterValue(type=ParameterType.PARAMETER_INTEGER, integer_value=value)
+        else:
+            p.value = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=value)
+        request.parameters.append(p)
+    return ros.call(client, request).results
+
+
+def get_params(ros, client, *names):
+    values = ros.call(client, GetParameters.Request(names=list(names))).values
+    out = []
+    for v in values:
+        out.append({ParameterType.PARAMETER_DOUBLE: v.double_value,
+                    ParameterType.PARAMETER_INTEGER_ARRAY: list(v.integer_array_value),
+                    ParameterType.PARAMETER_DOUBLE_ARRAY: list(v.double_array_value)}
+                   .get(v.type, v))
+    return out
+
+
+# --- pure parts ----------------------------------------------------------------------------------
+def test_odometry_reader_reads_the_serialized_fields_bit_for_bit():
+    state = (1.25, -3.5, 2.9, 0.3, -0.2, 0.7)
+    msg = odom_msg('robot2', 12 * NS + 345, state)
+    sample = conversions.OdometryReader('world').read(serialize_message(msg))
+    assert sample.stamp_ns == 12 * NS + 345
+    assert sample.frame_ok and sample.frame_id is None
+    assert sample.fields == odom_fields(state)
+    other = conversions.OdometryReader('map').read(serialize_message(msg))
+    assert not other.frame_ok and other.frame_id == 'world'
+    assert other.fields == odom_fields(state)
+    with pytest.raises(ValueError):
+        conversions.OdometryReader('world').read(serialize_message(msg)[:200])
+
+
+def test_writers_produce_what_rclpy_serializes():
+    accel = conversions.accel_writer('robot2/base_link')
+    assert accel.raw
+    msg = AccelStamped()
+    msg.header.stamp.sec, msg.header.stamp.nanosec = 3, 99
+    msg.header.frame_id = 'robot2/base_link'
+    msg.accel.linear.x, msg.accel.angular.z = -1.5, 0.25
+    from rclpy.serialization import deserialize_message
+    got = deserialize_message(accel.pack(3 * NS + 99, -1.5, 0.0, 0.0, 0.0, 0.0, 0.25),
+                              AccelStamped)
+    assert got == msg
+    vec = conversions.vector_writer('')
+    got = deserialize_message(vec.pack(7, 1.0, 2.0, 0.0), Vector3Stamped)
+    assert (got.header.stamp.nanosec, got.vector.x, got.vector.y) == (7, 1.0, 2.0)
+
+
+# --- follower ------------------------------------------------------------------------------------
+def test_follower_commands_equal_the_offline_follower(nodes, ros_factory):
+    domain = 80
+    ros = ros_factory(domain)
+    proc = nodes.start('formation_control.follower_node', '/robot2', FOLLOWER, domain, 'f')
+    ros.watch.append(proc)
+    lead, fol = Robot(ros, 'robot1'), Robot(ros, 'robot2', formation=True)
+    wait_matched(ros, [lead, fol], {'robot1': 1, 'robot2': 1, 'controlled': ('robot2',)})
+
+    leader, follower, law = start_pair()
+    offline = offline_follower(FOLLOWER)
+    steps = 40
+    for n in range(steps):
+        stamp = n * PERIOD_NS
+        t = stamp / 1e9
+        lm, fm = measure(leader.state), measure(follower.state)
+        u_lead = law.step(lm, t)
+        a, b, problem = offline.command(lm, fm, t)
+        assert problem is None
+        if n % 2:   # either arrival order pairs the two odometries
+            fol.publish(stamp, follower.state)
+            lead.publish(stamp, leader.state)
+        else:
+            lead.publish(stamp, leader.state)
+            fol.publish(stamp, follower.state)
+        ros.spin_until(lambda: fol.command_for(stamp) and fol.formation_count() > n,
+                       what=f'command {n}')
+        assert fol.command_for(stamp) == [(a, b)]
+        check_formation(fol, stamp, offline, n)
+        if n == 20:
+            # the simulator re-sends this step (with other numbers, which must be ignored)
+            # and floods the leader's odometry: same command again, no new step
+            fol.publish(stamp, (9.0, 9.0, 1.0, 0.0, 0.0, 0.0))
+            for _ in range(20):
+                lead.publish(stamp, (5.0, 5.0, 0.0, 0.0, 0.0, 0.0))
+            ros.spin_until(lambda: len(fol.command_for(stamp)) == 2, what='the re-sent command')
+            assert fol.command_for(stamp) == [(a, b), (a, b)]
+        leader.step(u_lead, t, 0.01, 10)
+        follower.step((a, b), t, 0.01, 10)
+    # nothing more than one command per stamp (plus the one re-send) and one formation set
+    assert len(fol.commands) == steps + 1
+    assert all(len(log) == steps for log in fol.formation.values())
+    assert proc.stop() == 0
+
+
+def test_follower_runtime_parameters(nodes, ros_factory):
+    domain = 81
+    ros = ros_factory(domain)
+    params = dict(FOLLOWER, clock_from_odom=True)
+    proc = nodes.start('formation_control.follower_node', '/robot2', params, domain, 'f')
+    ros.watch.append(proc)
+    lead, fol = Robot(ros, 'robot1'), Robot(ros, 'robot2', formation=True)
+    wait_matched(ros, [lead, fol], {'robot1': 1, 'robot2': 1, 'controlled': ('robot2',)})
+    events = []
+    ros.node.create_subscription(ParameterEvent, '/parameter_events', events.append, QOS)
+    setter = ros.node.create_client(SetParameters, '/robot2/follower_controller/set_parameters')
+    getter = ros.node.create_client(GetParameters, '/robot2/follower_controller/get_parameters')
+
+    leader, follower, law = start_pair()
+    offline = offline_follower(FOLLOWER)
+    for n in range(30):
+        if n == 5:
+            results = set_params(ros, setter, desired_l=0.35)
+            assert results[0].successful, results[0].reason
+            offline.set_desired(0.35, FOLLOWER['desired_psi'])
+            # clock_from_odom: no /clock subscription, the ROS time is the last stamp
+            ros.spin_until(lambda: [e for e in events
+                                    if e.node == '/robot2/follower_controller'],
+                           what='the parameter event')
+            event = [e for e in events if e.node == '/robot2/follower_controller'][-1]
+            assert stamp_of(event) == 4 * PERIOD_NS
+            assert [p.name for p in event.changed_parameters] == ['desired_l']
+            subs = dict(ros.node.get_subscriber_names_and_types_by_node(
+                'follower_controller', '/robot2'))
+            assert '/robot2/odom' in subs and '/clock' not in subs
+        if n == 8:
+            bad = set_params(ros, setter, desired_l=-1.0)
+            assert not bad[0].successful and 'desired_l' in bad[0].reason
+            bad = set_params(ros, setter, **{'gains.p1': [8, 8]})
+            assert not bad[0].successful and 'p1' in bad[0].reason and 'odd' in bad[0].reason
+            bad = set_params(ros, setter, controller='smc')
+            assert not bad[0].successful and bad[0].reason
+            assert get_params(ros, getter, 'desired_l', 'gains.p1') == [0.35, [9, 9]]
+        if n == 12:
+            ok = set_params(ros, setter, **{'gains.K': [3.0, 3.0]})
+            assert ok[0].successful, ok[0].reason
+            offline.controller.set_params({'K': [3.0, 3.0]})
+        if n == 15:   # an integer for a double parameter is taken as the double
+            ok = set_params(ros, setter, desired_l=1)
+            assert ok[0].successful, ok[0].reason
+            offline.set_desired(1.0, FOLLOWER['desired_psi'])
+            assert get_params(ros, getter, 'desired_l') == [1.0]
+        stamp = n * PERIOD_NS
+        t = stamp / 1e9
+        lm, fm = measure(leader.state), measure(follower.state)
+        u_lead = law.step(lm, t)
+        a, b, problem = offline.command(lm, fm, t)
+        lead.publish(stamp, leader.state)
+        fol.publish(stamp, follower.state)
+        ros.spin_until(lambda: fol.command_for(stamp) and fol.formation_count() > n,
+                       what=f'step {n}')
+        assert fol.command_for(stamp) == [(a, b)]
+        check_formation(fol, stamp, offline, n)
+        leader.step(u_lead, t, 0.01, 10)
+        follower.step((a, b), t, 0.01, 10)
+    desired = [m.vector.x for m in fol.formation['desired']]
+    assert desired[:5] == [0.26] * 5
+    assert desired[5] == 0.26 and 0.26 < desired[7] < 0.35    # a minimum-jerk move ...
+    assert desired[14] == pytest.approx(0.35, abs=1e-12)      # ... that arrives in 50 ms
+    assert proc.stop() == 0
+
+
+def test_follower_brakes_on_bad_odometry(nodes, ros_factory):
+    domain = 82
+    ros = ros_factory(domain)
+    proc = nodes.start('formation_control.follower_node', '/robot2', FOLLOWER, domain, 'f')
+    ros.watch.append(proc)
+    lead, fol = Robot(ros, 'robot1'), Robot(ros, 'robot2', formation=True)
+    wait_matched(ros, [lead, fol], {'robot1': 1, 'robot2': 1, 'controlled': ('robot2',)})
+    leader, follower, _ = start_pair()
+    offline = offline_follower(FOLLOWER)
+    good = odom_fields(follower.state)
+
+    def step(n, own_fields, lead_fields=None, frame='world'):
+        stamp = n * PERIOD_NS
+        lead.publish(stamp, fields=lead_fields or odom_fields(leader.state), frame=frame)
+        fol.publish(stamp, fields=own_fields)
+        ros.spin_until(lambda: fol.command_for(stamp), what=f'command {n}')
+        return fol.command_for(stamp)[-1]
+
+    assert step(0, good) == offline.command(measure(leader.state), measure(follower.state),
+                                            0.0)[:2]
+    v, w = good[4], good[6]
+    nan_pose = (math.nan,) + good[1:]
+    assert step(1, nan_pose) == (-2.0 * v, -2.0 * w)          # finite braking command
+    nan_twist = good[:4] + (math.inf, 0.0, math.nan)
+    assert step(2, nan_twist) == (0.0, 0.0)
+    assert step(3, good, lead_fields=(math.nan,) * 7) == (-2.0 * v, -2.0 * w)
+    assert step(4, good, frame='map') == (-2.0 * v, -2.0 * w)  # the leader's frame is wrong
+    a_max = FOLLOWER['a_max']
+    fast = good[:4] + (10.0,) + good[5:]
+    assert step(5, fast, lead_fields=(math.nan,) * 7) == (-a_max, -2.0 * w)   # clipped
+    # a stamp older than the last one: braking for that stamp, no controller step
+    fol.publish(2 * PERIOD_NS, fields=good)
+    ros.spin_until(lambda: len(fol.command_for(2 * PERIOD_NS)) == 2, what='old-stamp brake')
+    assert fol.command_for(2 * PERIOD_NS)[-1] == (-2.0 * v, -2.0 * w)
+    # the controller stepped once only (step 0): the next good step matches offline
+    a, b, _ = offline.command(measure(leader.state), measure(follower.state), 0.06)
+    assert step(6, good) == (a, b)
+    ros.spin_until(lambda: fol.formation_count() == 2, what='formation topics of step 6')
+    assert all(stamp_of(log[-1]) == 6 * PERIOD_NS for log in fol.formation.values())
+    assert 'braking' in proc.output()
+    assert proc.stop() == 0
+
+
+def test_follower_realtime_brakes_on_stale_and_invalid_odometry(nodes, ros_factory):
+    domain = 83
+    ros = ros_factory(domain)
+    params = dict(FOLLOWER, use_sim_time=False, mode='realtime', odom_timeout=0.3)
+    proc = nodes.start('formation_control.follower_node', '/robot2', params, domain, 'f')
+    ros.watch.append(proc)
+    lead, fol = Robot(ros, 'robot1'), Robot(ros, 'robot2', formation=True)
+    wait_matched(ros, [lead, fol], {'robot1': 1, 'robot2': 1, 'controlled': ('robot2',)})
+    leader, follower, _ = start_pair()
+    lstate, fstate = leader.state, follower.state
+    v, w = odom_fields(fstate)[4], odom_fields(fstate)[6]
+    clock = ros.node.get_clock()
+
+    def publish(lead_fields=None, own_fields=None, lead_offset=0):
+        now = clock.now().nanoseconds
+        lead.publish(now - lead_offset, fields=lead_fields or odom_fields(lstate))
+        fol.publish(now, fields=own_fields or odom_fields(fstate))
+
+    def publish_until(predicate, what, **kwargs):
+        count = len(fol.commands)
+
+        def tick():
+            publish(**kwargs)
+            return predicate(fol.commands[count:])
+        ros.spin_until(tick, 10.0, what)
+
+    def braking(msgs):
+        return any((m.accel.linear.x, m.accel.angular.z) == (-2 * v, -2 * w) for m in msgs)
+
+    # fresh, valid odometry: the timer steps the controller (formation topics flow)
+    publish_until(lambda msgs: len(fol.formation['error']) > 2, 'controller steps')
+    assert not braking(fol.commands)
+    publish_until(braking, 'braking on NaN', own_fields=(math.nan,) + odom_fields(fstate)[1:])
+    stepped = len(fol.formation['error'])
+    # the leader's odometry is stale (stamped 1 s ago): braking
+    publish_until(lambda msgs: len(msgs) > 3 and braking(msgs[-2:]),
+                  'braking on stale leader odometry', lead_offset=NS)
+    braked = len(fol.formation['error'])
+    assert braked - stepped <= 2    # no steps while braking (but one in flight)
+    assert 'braking' in proc.output()
+    assert proc.stop() == 0
+
+
+def test_follower_namespace_placement(nodes, ros_factory):
+    domain = 84
+    ros = ros_factory(domain)
+    proc = nodes.start('formation_control.follower_node', '/robot3', FOLLOWER, domain, 'f')
+    ros.watch.append(proc)
+    lead, fol = Robot(ros, 'robot1'), Robot(ros, 'robot3', formation=True)
+    wait_matched(ros, [lead, fol], {'robot1': 1, 'robot3': 1, 'controlled': ('robot3',)})
+    expected_pubs = {'/robot3/cmd_accel'} | {f'/robot3/formation/{n}' for n in FORMATION}
+    graph = {}
+
+    def in_graph():
+        if ('follower_controller', '/robot3') not in ros.node.get_node_names_and_namespaces():
+            return False
+        graph['pubs'] = dict(ros.node.get_publisher_names_and_types_by_node(
+            'follower_controller', '/robot3'))
+        graph['subs'] = dict(ros.node.get_subscriber_names_and_types_by_node(
+            'follower_controller', '/robot3'))
+        return expected_pubs <= set(graph['pubs']) and \
+            {'/robot3/odom', '/robot1/odom'} <= set(graph['subs'])
+    ros.spin_until(in_graph, what='the node and its topics in the graph')
+    topics, subs = graph['pubs'], graph['subs']
+    assert topics['/robot3/cmd_accel'] == ['geometry_msgs/msg/AccelStamped']
+    for name in FORMATION:
+        assert topics[f'/robot3/formation/{name}'] == ['geometry_msgs/msg/Vector3Stamped']
+    assert subs['/robot3/odom'] == subs['/robot1/odom'] == ['nav_msgs/msg/Odometry']
+    assert subs['/clock'] == ['rosgraph_msgs/msg/Clock']     # use_sim_time
+    leader, follower, _ = start_pair()
+    lead.publish(0, leader.state)
+    fol.publish(0, follower.state)
+    ros.spin_until(lambda: fol.command_for(0), what='a command on /robot3/cmd_accel')
+    assert fol.commands[0].header.frame_id == 'robot3/base_link'
+    assert proc.stop() == 0
+
+
+BAD_START = [
+    ({'gains.p1': [8, 9]}, 'gains.p1'),                       # even p
+    ({'gains.p1': [7, 7], 'gains.q1': [7, 7]}, 'gains.p1'),   # p <= q
+    ({'gains.K': [-1.0, 2.0]}, 'gains.K'),                    # negative gain
+    ({'desired_l': 0.0}, 'desired_l'),
+    ({'desired_l': -0.5}, 'desired_l'),
+    ({'controller': 'pid'}, 'controller'),
+    ({'leader': ''}, 'leader'),
+    ({'gains.c_s': [1.0, 1.0]}, 'gains.c_s'),                 # a gain the law does not have
+    ({'schedule.t': [1.0], 'schedule.l': [0.3]}, 'schedule.psi'),
+]
+
+
+def test_bad_start_parameters_exit_2_naming_the_parameter(nodes):
+    domain = 85
+    procs = []
+    for i, (change, name) in enumerate(BAD_START):
+        params = dict(FOLLOWER)
+        params.update(change)
+        procs.append((nodes.start('formation_control.follower_node', '/robot2', params, domain,
+                                  f'bad{i}'), name))
+    leader_bad = [({'trajectory.type': 'spiral'}, 'trajectory.type'),
+                  ({'trajectory.type': 'waypoints', 'trajectory.points': [0.0, 0.0, 1.0]},
+                   'trajectory.points'),
+                  ({'tracking_gains.k_v': -1.0}, 'tracking_gains.k_v')]
+    for i, (change, name) in enumerate(leader_bad):
+        params = dict(LEADER)
+        params.update(change)
+        procs.append((nodes.start('formation_control.leader_node', '/robot1', params, domain,
+                                  f'badl{i}'), name))
+    for proc, name in procs:
+        code = proc.proc.wait(timeout=60)
+        err = proc.err_path.read_text()
+        lines = [line for line in err.splitlines() if line.strip()]
+        assert code == 2, (name, code, err)
+        assert 'Traceback' not in err, err
+        assert len(lines) == 1 and name in lines[0] and 'ERROR' in lines[0], (name, err)
+
+
+# --- leader --------------------------------------------------------------------------------------
+def test_leader_command_equals_the_leader_law(nodes, ros_factory):
+    domain = 86
+    ros = ros_factory(domain)
+    proc = nodes.start('formation_control.leader_node', '/robot1', LEADER, domain, 'l')
+    ros.watch.append(proc)
+    robot = Robot(ros, 'robot1')
+    paths = []
+    ros.node.create_subscription(PathMsg, '/robot1/path', paths.append, PATH_QOS)
+    ros.spin_until(lambda: robot.odom.get_subscription_count() >= 1
+                   and robot.cmd_sub.get_publisher_count() >= 1, 30.0, 'discovery')
+    trajectory = build_trajectory('figure_eight', {'size': 1.5, 'period': 20.0}, (0, 0, 0))
+    law = LeaderController(trajectory, k_v=4.0, k_x=1.5)
+    state = UnicycleRobot(0.1, -0.05, 0.3, v=0.2)
+    for n in range(25):
+        stamp = n * PERIOD_NS
+        t = stamp / 1e9
+        a, b = law.step(measure(state.state), t)
+        robot.publish(stamp, state.state)
+        ros.spin_until(lambda: robot.command_for(stamp), what=f'leader command {n}')
+        assert robot.command_for(stamp) == [(a, b)]
+        if n == 10:    # re-sent odometry: the cached command again
+            robot.publish(stamp, (3.0, 3.0, 0.0, 1.0, 0.0, 0.0))
+            ros.spin_until(lambda: len(robot.command_for(stamp)) == 2, what='re-sent command')
+            assert robot.command_for(stamp) == [(a, b), (a, b)]
+        state.step((a, b), t, 0.01, 10)
+    # non-finite odometry: braking, a = -2 v, beta = -2 omega
+    fields = (math.nan, 0.0, 0.0, 1.0, 0.4, 0.0, -0.3)
+    robot.publish(25 * PERIOD_NS, fields=fields)
+    ros.spin_until(lambda: robot.command_for(25 * PERIOD_NS), what='braking command')
+    assert robot.command_for(25 * PERIOD_NS) == [(-0.8, 0.6)]
+    # the reference path, transient local: 2 s at 10 ms
+    ros.spin_until(lambda: paths, what='the path')
+    poses = paths[0].poses
+    assert paths[0].header.frame_id == 'world' and len(poses) == 201
+    x, y, th = trajectory.reference(1.0)[:3]
+    assert (poses[100].pose.position.x, poses[100].pose.position.y) == (x, y)
+    assert poses[100].pose.orientation.z == math.sin(0.5 * th)
+    assert proc.stop() == 0
