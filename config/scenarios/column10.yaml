@@ -16,7 +16,7 @@ fluctuation_range: 0.15
 robot_radius: 0.05
 slip: true
 controllers:
-  smooth_dit_smc_ndob: {K: [2, 12], c: [100, 100], phi_width: [0.05, 0.08]}
+  smooth_dit_smc_ndob: {K: [2, 12], c: [100, 100], layer_rate: [5, 8]}
 robots:
   robot1:
     pose: {x: 0.0, y: 0.0, theta: 0.7853981633974483}

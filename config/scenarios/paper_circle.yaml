@@ -28,7 +28,7 @@ controllers:
   # beyond the paper: the DIT surface and NDOB with a boundary layer instead of sign(s)
   smooth_dit_smc_ndob: {gamma: [4, 4], lam: [1, 1], p1: [9, 9], q1: [7, 7], p2: [5, 9],
                         q2: [3, 7], k_e: 20, epsilon: 4, K: [2, 12], eta: [0.2, 0.2],
-                        c: [100, 100], phi_width: [0.05, 0.08]}
+                        c: [100, 100], layer_rate: [5, 8]}
 robots:
   robot1:
     pose: {x: 0.0, y: 0.0, theta: 0.0}

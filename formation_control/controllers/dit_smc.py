@@ -181,24 +181,28 @@ class SmoothDitSmcNdob(DitSmcNdob):
     s / ‖s‖₁ → s / max(‖s‖₁, Φ₁ + Φ₂): inside the layer the law is linear in s with gain K/Φ
     (plus η), outside it is the paper's law. The command is then continuous in the state, so
     G⁻¹ no longer maps a ±K switching into ±K sin γ / r yaw accelerations (DERIVATION §6).
+    The width is proportional to the control period, Φ_K = layer_rate_K · T_c, so the sampled
+    loop gain T_c K/Φ = K/layer_rate is the same at every period (a fixed Φ tuned at 10 ms
+    chatters again at 20 ms, measured).
 
     Why a boundary layer and not super-twisting on the DIT surface: s enters ṡ through
     D J(ė0) with J = |ė0|^{a1−1}, which vanishes at ė0 = 0, so a second-order sliding law on s
     loses its input gain exactly where the error settles; the boundary layer keeps the
-    surface, the finite-time reaching phase and the observer as they are. The defaults (Φ,
-    K = (2, 12), c = 100 rad/s) were chosen on the paper scenario at 10 ms: the ψ channel's
-    layer gain K/Φ = 150 s⁻¹ keeps its steady error within 2× of ``dit_smc_ndob``; a
-    faster observer (c T_c = 1, stable with the exact sampled NDOB) lowers the ripple it
-    leaves. See the README's controller table for the measured figures.
+    surface, the finite-time reaching phase and the observer as they are. The defaults
+    (layer_rate = (5, 8) s⁻¹, K = (2, 12), c = 100 rad/s) were chosen on the paper scenario
+    at 10 ms: the ψ channel's layer gain K/Φ = 150 s⁻¹ keeps its steady error within 2× of
+    ``dit_smc_ndob``, and a faster observer (c T_c = 1, stable with the exact sampled NDOB)
+    lowers the ripple it leaves. The README's controller table has the measured figures.
     """
 
     name = 'smooth_dit_smc_ndob'
     spec = dict(DitSmcNdob.spec, K=('pair', (2.0, 12.0), 0.0), c=('pair', (100.0, 100.0), 0.0),
-                phi_width=('pair', (0.05, 0.08), 0.0))
+                layer_rate=('pair', (5.0, 8.0), 0.0))
 
     def _configure(self):
         super()._configure()
-        self._width = self.params['phi_width']
+        rate = self.params['layer_rate']
+        self._width = (rate[0] * self.period, rate[1] * self.period)
 
     def _switching(self, s1, s2):
         w1, w2 = self._width
