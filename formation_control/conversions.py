@@ -448,11 +448,12 @@ def limit(name, value):
 
 # --- running a node ----------------------------------------------------------------------
 
-def spin(node, stop=None):
-    """Drive ``node`` with an EventsExecutor until shutdown or until ``stop`` is non-empty."""
+def spin(nodes, stop=None):
+    """Drive ``nodes`` with one EventsExecutor until shutdown or until ``stop`` is non-empty."""
     from rclpy.experimental import EventsExecutor
     executor = EventsExecutor()
-    executor.add_node(node)
+    for node in nodes:
+        executor.add_node(node)
     stop = [] if stop is None else stop
     try:
         # rclpy 7.1.6: EventsExecutor.spin() and spin_once() without a timeout never run
@@ -462,18 +463,19 @@ def spin(node, stop=None):
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        executor.remove_node(node)
+        for node in nodes:
+            executor.remove_node(node)
         executor.shutdown(timeout_sec=1.0)
 
 
-def run(node_class, args=None, shutdown_timeout=10.0):
-    """Init rclpy, build ``node_class`` and spin it; return the process exit code.
+def run(factories, args=None, name='node', shutdown_timeout=10.0):
+    """Init rclpy, build one node per factory, spin them together; return the exit code.
 
-    0 after Ctrl-C / SIGTERM, 2 when the node refused its parameters (it logged the one
-    error line). SIGINT and SIGTERM end the loop through our own handlers, so the context is
-    still up for the exit log (``node.summary()``). Should tearing the middleware down hang
-    (seen once, in Fast DDS' participant destruction), a watchdog ends the process after
-    ``shutdown_timeout`` s.
+    0 after Ctrl-C / SIGTERM, 2 when a node refused its parameters (it logged the one error
+    line) or the ROS arguments are invalid. SIGINT and SIGTERM end the loop through our own
+    handlers, so the context is still up for each node's exit log (``node.summary()``).
+    Should tearing the middleware down hang (seen once, in Fast DDS' participant
+    destruction), a watchdog ends the process after ``shutdown_timeout`` s.
     """
     import faulthandler
     import signal
@@ -485,27 +487,29 @@ def run(node_class, args=None, shutdown_timeout=10.0):
     try:
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     except Exception as exc:  # noqa: B902 - bad --ros-args, e.g. an unreadable params file
-        print(f'{getattr(node_class, "NODE_NAME", "node")}: error: {exc}', file=sys.stderr)
+        print(f'{name}: error: {exc}', file=sys.stderr)
         return 2
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, on_signal)
-    node = None
+    nodes = []
+    code = 0
     try:
-        node = node_class()
-        spin(node, stop)
+        for factory in factories:
+            nodes.append(factory())
+        spin(nodes, stop)
     except ParameterError:
-        return 2
+        code = 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
         faulthandler.dump_traceback_later(shutdown_timeout, exit=True)
         try:
-            if node is not None:
+            for node in nodes:
                 summary = getattr(node, 'summary', None)
-                if summary is not None and rclpy.ok():
+                if code == 0 and summary is not None and rclpy.ok():
                     node.get_logger().info(f'exiting: {summary()}')
                 node.destroy_node()
             rclpy.try_shutdown()
         finally:
             faulthandler.cancel_dump_traceback_later()
-    return 0
+    return code

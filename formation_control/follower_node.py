@@ -462,9 +462,31 @@ class FollowerNode(Node):
             self.get_logger().info('parameters changed: ' + ', '.join(p.name for p in params))
 
 
+def _robots_argument(args):
+    """Return the --robots names of the non-ROS arguments (None: one node, as usual)."""
+    import argparse
+    from rclpy.utilities import remove_ros_args
+    try:
+        argv = remove_ros_args(sys.argv if args is None else args)[1:]
+    except Exception:  # noqa: B902 - invalid --ros-args: rclpy.init reports them (exit 2)
+        return None
+    parser = argparse.ArgumentParser(
+        prog='follower_controller',
+        description='Run the follower_controller node. With --robots, one process hosts the '
+                    'followers /<robot>/follower_controller of several robots on one executor '
+                    '(key their parameters /<robot>/follower_controller: or /**: in the '
+                    'params files, and do not remap __ns).')
+    parser.add_argument('--robots', nargs='+', metavar='ROBOT',
+                        help='host the follower of each of these robots in this process')
+    return parser.parse_args(argv).robots
+
+
 def main(args=None):
-    """Run the follower_controller node; exit code 2 on bad parameters."""
-    return conv.run(FollowerNode, args)
+    """Run the follower_controller node(s); exit code 2 on bad parameters."""
+    robots = _robots_argument(args)
+    if not robots:
+        return conv.run([FollowerNode], args, NODE_NAME)
+    return conv.run([lambda r=r: FollowerNode(namespace=r) for r in robots], args, NODE_NAME)
 
 
 if __name__ == '__main__':

@@ -327,7 +327,7 @@ class LeaderNode(Node):
 
 def main(args=None):
     """Run the leader_trajectory node; exit code 2 on bad parameters."""
-    return conv.run(LeaderNode, args)
+    return conv.run([LeaderNode], args, NODE_NAME)
 
 
 if __name__ == '__main__':

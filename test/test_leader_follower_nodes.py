@@ -6,7 +6,7 @@ hangs) and the test plays the simulator: a test-side rclpy node publishes the ro
 odometry, built with ``odom_fields`` from known states and stamped t, and checks the commands
 and formation topics against what the pure core (Follower, LeaderController) computes offline
 for the same measurements — with exact float equality. Every test has its own ROS_DOMAIN_ID
-(80-89), ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and UDP transport only (so a killed process
+(80-87), ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and UDP transport only (so a killed process
 leaves no shared memory behind); every wait polls matched counts or messages and is bounded.
 """
 
@@ -66,12 +66,22 @@ LEADER = {
 
 
 # --- helpers -----------------------------------------------------------------------------------
+class NoAliasDumper(yaml.SafeDumper):
+    """A YAML dumper that writes shared values out (rcl's parser refuses aliases)."""
+
+    def ignore_aliases(self, data):
+        return True
+
+
 class NodeProcess:
     """A node module run as ``python -m`` in its own session."""
 
-    def __init__(self, tmp_path, module, namespace, params, domain, name):
+    def __init__(self, tmp_path, module, namespace, params, domain, name, extra=()):
         self.params_file = tmp_path / f'{name}.yaml'
-        self.params_file.write_text(yaml.safe_dump({'/**': {'ros__parameters': params}}))
+        sections = params if namespace is None else {'/**': params}
+        self.params_file.write_text(yaml.dump(
+            {key: {'ros__parameters': value} for key, value in sections.items()},
+            Dumper=NoAliasDumper))
         env = dict(os.environ, ROS_DOMAIN_ID=str(domain),
                    ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', FASTDDS_BUILTIN_TRANSPORTS='UDPv4',
                    PYTHONUNBUFFERED='1', PYTHONPATH=os.pathsep.join(
@@ -80,8 +90,9 @@ class NodeProcess:
         self.err_path = tmp_path / f'{name}.err'
         with open(self.out_path, 'w') as out, open(self.err_path, 'w') as err:
             self.proc = subprocess.Popen(
-                [sys.executable, '-m', module, '--ros-args', '-r', f'__ns:={namespace}',
-                 '--params-file', str(self.params_file)],
+                [sys.executable, '-m', module, *extra, '--ros-args']
+                + ([] if namespace is None else ['-r', f'__ns:={namespace}'])
+                + ['--params-file', str(self.params_file)],
                 cwd=ROOT, env=env, stdout=out, stderr=err, stdin=subprocess.DEVNULL,
                 start_new_session=True)
 
@@ -112,9 +123,9 @@ def nodes(tmp_path):
     started = []
 
     class Factory:
-        def start(self, module, namespace, params, domain, name=None):
+        def start(self, module, namespace, params, domain, name=None, extra=()):
             proc = NodeProcess(tmp_path, module, namespace, params, domain,
-                               name or f'n{len(started)}')
+                               name or f'n{len(started)}', extra)
             started.append(proc)
             return proc
 
@@ -564,6 +575,39 @@ def test_follower_namespace_placement(nodes, ros_factory):
     ros.spin_until(lambda: fol.command_for(0), what='a command on /robot3/cmd_accel')
     assert fol.commands[0].header.frame_id == 'robot3/base_link'
     assert proc.stop() == 0
+
+
+def test_one_process_hosts_several_followers(nodes, ros_factory):
+    domain = 87
+    ros = ros_factory(domain)
+    params = {'/robot2/follower_controller': FOLLOWER,
+              '/robot3/follower_controller': dict(FOLLOWER, desired_l=0.4, desired_psi=2.0)}
+    proc = nodes.start('formation_control.follower_node', None, params, domain, 'multi',
+                       extra=('--robots', 'robot2', 'robot3'))
+    ros.watch.append(proc)
+    lead = Robot(ros, 'robot1')
+    fols = {name: Robot(ros, name, formation=True) for name in ('robot2', 'robot3')}
+    wait_matched(ros, [lead, *fols.values()],
+                 {'robot1': 2, 'robot2': 1, 'robot3': 1, 'controlled': tuple(fols)})
+    leader, follower, law = start_pair()
+    offline = {name: offline_follower(params[f'/{name}/follower_controller']) for name in fols}
+    for n in range(10):
+        stamp = n * PERIOD_NS
+        t = stamp / 1e9
+        lm, fm = measure(leader.state), measure(follower.state)
+        lead.publish(stamp, leader.state)
+        for name, robot in fols.items():    # both follow robot1 from the same state
+            robot.publish(stamp, follower.state)
+        for name, robot in fols.items():
+            a, b, _ = offline[name].command(lm, fm, t)
+            ros.spin_until(lambda: robot.command_for(stamp), what=f'{name} command {n}')
+            assert robot.command_for(stamp) == [(a, b)]
+        leader.step(law.step(lm, t), t, 0.01, 10)
+        follower.step(fols['robot2'].command_for(stamp)[0], t, 0.01, 10)
+    assert fols['robot2'].commands[-1].header.frame_id == 'robot2/base_link'
+    assert fols['robot3'].commands[-1].header.frame_id == 'robot3/base_link'
+    assert proc.stop() == 0
+    assert 'robot3.follower_controller]: exiting: 10 controller steps' in proc.output()
 
 
 BAD_START = [
