@@ -175,9 +175,13 @@ def load_run(bag_path, scenario=None):
         for info in reader.topics():
             run.topic_counts[info.name] = info.count
             run.topic_types[info.name] = info.type
+        # only what the series need (formation/desired is not used; /clock only gives the
+        # end of a lockstep run without its scenario)
         wanted = [name for name, type_name in run.topic_types.items()
-                  if type_name in (ODOM_TYPE, ACCEL_TYPE, VECTOR_TYPE)
-                  or name in ('/clock', '/unicycle_sim/min_distance')]
+                  if (type_name in (ODOM_TYPE, ACCEL_TYPE, VECTOR_TYPE)
+                      and not name.endswith('/formation/desired'))
+                  or name == '/unicycle_sim/min_distance'
+                  or (name == '/clock' and scenario is None)]
         for topic, type_name, _, raw in reader.messages(wanted):
             if topic == '/clock':
                 msg = deserialize(raw, type_name)
