@@ -27,12 +27,21 @@ from rclpy.exceptions import (InvalidParameterTypeException, InvalidParameterVal
                               ParameterUninitializedException)
 from rclpy.executors import ExternalShutdownException
 from rclpy.parameter import Parameter
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message, serialize_message
 
 from formation_control.controllers import ParameterError
 from formation_control.controllers.base import check_value
 
 NS_PER_S = 1_000_000_000
+# State, command and formation topics: reliable, keep-last. The depth is what a slow reader (the
+# recorder on a busy machine) may lag behind before a reliable writer drops a message it never
+# acknowledged: 1000 periods (10 s at 100 Hz) instead of the usual 10.
+STATE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
+                       reliability=ReliabilityPolicy.RELIABLE)
+# Controllers' subscriptions: only the latest odometry matters to them.
+INPUT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                       reliability=ReliabilityPolicy.RELIABLE)
 BRAKE_GAIN = 2.0
 
 _U32 = {'<': struct.Struct('<I'), '>': struct.Struct('>I')}

@@ -28,7 +28,6 @@ import time
 
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.validate_topic_name import validate_topic_name
 
 from formation_control import conversions as conv
@@ -39,8 +38,6 @@ from formation_control.geometry import RobotMeasurement
 NODE_NAME = 'follower_controller'
 MODES = ('lockstep', 'realtime')
 FORMATION_TOPICS = ('measured', 'desired', 'error', 'sliding', 'disturbance_estimate')
-QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
-                 reliability=ReliabilityPolicy.RELIABLE)
 # lockstep: a stamp of ours re-sent this many times without the leader's odometry → brake
 MAX_WAIT_REPEATS = 2
 
@@ -164,16 +161,18 @@ class FollowerNode(Node):
         self._accel = conv.accel_writer(base)
         self._vectors = [conv.vector_writer('') for _ in FORMATION_TOPICS]
         from geometry_msgs.msg import AccelStamped, Vector3Stamped
-        self._cmd_pub = self.create_publisher(AccelStamped, 'cmd_accel', QOS)
-        self._formation_pubs = [self.create_publisher(Vector3Stamped, f'formation/{name}', QOS)
-                                for name in FORMATION_TOPICS]
+        self._cmd_pub = self.create_publisher(AccelStamped, 'cmd_accel', conv.STATE_QOS)
+        self._formation_pubs = [
+            self.create_publisher(Vector3Stamped, f'formation/{name}', conv.STATE_QOS)
+            for name in FORMATION_TOPICS]
         odom = _odometry_type()
         if mode == 'lockstep':
             own_cb, lead_cb = self._on_own_lockstep, self._on_leader_lockstep
         else:
             own_cb, lead_cb = self._on_own_realtime, self._on_leader_realtime
-        self._own_sub = self.create_subscription(odom, 'odom', own_cb, QOS, raw=True)
-        self._lead_sub = self.create_subscription(odom, leader_topic, lead_cb, QOS, raw=True)
+        self._own_sub = self.create_subscription(odom, 'odom', own_cb, conv.INPUT_QOS, raw=True)
+        self._lead_sub = self.create_subscription(odom, leader_topic, lead_cb, conv.INPUT_QOS,
+                                                  raw=True)
         self._stamp_clock = conv.StampClock.attach(self) \
             if mode == 'lockstep' and clock_from_odom else None
         self._timer = None

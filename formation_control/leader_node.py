@@ -33,8 +33,6 @@ from formation_control.trajectories import LeaderController, TRAJECTORIES
 
 NODE_NAME = 'leader_trajectory'
 MODES = ('lockstep', 'realtime')
-QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
-                 reliability=ReliabilityPolicy.RELIABLE)
 PATH_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                       reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -152,10 +150,10 @@ class LeaderNode(Node):
         from geometry_msgs.msg import AccelStamped
         from nav_msgs.msg import Odometry, Path
         self._accel = conv.accel_writer(f'{robot}/base_link' if robot else 'base_link')
-        self._cmd_pub = self.create_publisher(AccelStamped, 'cmd_accel', QOS)
+        self._cmd_pub = self.create_publisher(AccelStamped, 'cmd_accel', conv.STATE_QOS)
         self._path_pub = self.create_publisher(Path, 'path', PATH_QOS)
         cb = self._on_odom_lockstep if mode == 'lockstep' else self._on_odom_realtime
-        self._sub = self.create_subscription(Odometry, 'odom', cb, QOS, raw=True)
+        self._sub = self.create_subscription(Odometry, 'odom', cb, conv.INPUT_QOS, raw=True)
         self._stamp_clock = conv.StampClock.attach(self) \
             if mode == 'lockstep' and clock_from_odom else None
         self._timer = None

@@ -8,8 +8,8 @@ records only those. The bag is finished (MCAP summary and metadata.yaml) on SIGI
 Subscriptions are raw: the CDR bytes go into the bag with no deserialize/serialize round trip.
 Their QoS is adapted to the publishers' offers, as ``ros2 bag record`` does (reliable if every
 publisher is reliable, else best effort; transient-local if every publisher is, else volatile),
-keep-last with depth 1000 so that a busy moment does not drop messages; the offered profiles are
-stored in the bag.
+keep-all, so that the reader itself never drops what it has received (the publishers' keep-last
+depth bounds how far it may lag); the offered profiles are stored in the bag.
 
 Time stamps: ``log_time`` is the time of receipt on the node's clock: system time, or, with
 ``use_sim_time:=true``, the latest ``/clock`` (read straight from the raw ``/clock`` messages: the
@@ -78,7 +78,7 @@ def subscription_qos(offers) -> QoSProfile:
     transient = bool(offers) and all(
         p.durability == DurabilityPolicy.TRANSIENT_LOCAL for p in offers)
     return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST, depth=RECORD_DEPTH,
+        history=HistoryPolicy.KEEP_ALL, depth=RECORD_DEPTH,
         reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
         durability=DurabilityPolicy.TRANSIENT_LOCAL if transient else DurabilityPolicy.VOLATILE)
 

@@ -47,7 +47,6 @@ from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValu
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message, serialize_message
 from rclpy.signals import SignalHandlerOptions
 from rclpy.time import Time
@@ -55,6 +54,7 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from std_msgs.msg import Float64
 from std_srvs.srv import Trigger
 
+from formation_control.conversions import STATE_QOS
 from sim_nodes.unicycle import Disturbance, draw_fluctuation, odom_fields, UnicycleRobot
 
 NODE_NAME = 'unicycle_sim'
@@ -413,8 +413,7 @@ class SimulatorNode(Node):
         self.controlled = [r for r in self.robots if r.controlled]
 
     def _setup_interfaces(self):
-        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
-                         reliability=ReliabilityPolicy.RELIABLE)
+        qos = STATE_QOS
         lockstep = self.mode == 'lockstep'
         for r in self.robots:
             r.pub = self.create_publisher(Odometry, f'/{r.name}/odom', qos)
