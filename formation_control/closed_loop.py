@@ -170,3 +170,37 @@ def min_distance(run):
             pa, pb = run.states[a][:, :2], run.states[b][:, :2]
             best = min(best, float(np.min(np.hypot(*(pa - pb).T))))
     return best
+
+
+def main(argv=None):
+    """Run one scenario offline; print each follower's metrics and the minimum distance."""
+    import argparse
+    import sys
+
+    from formation_control.scenario import load_scenario, ScenarioError
+    parser = argparse.ArgumentParser(prog='python -m formation_control.closed_loop',
+                                     description='Run a scenario in the offline closed loop.')
+    parser.add_argument('scenario')
+    args = parser.parse_args(argv)
+    try:
+        sc = load_scenario(args.scenario)
+    except ScenarioError as exc:
+        print(f'error: {exc}', file=sys.stderr)
+        return 2
+    run = simulate(sc)
+    print(f'{sc.name}: {sc.duration:g} s, {len(sc.robots)} robots, minimum distance between '
+          f'robot centres {min_distance(run):.3f} m')
+    for name, m in run.metrics().items():
+        f = run.followers[name]
+        settle = m['settling_time_2pct']
+        print(f'  {name}: settling 2 % {"never" if settle is None else f"{settle:.2f} s"}, '
+              f'RMS l {m["rms_l"] * 1e3:.3f} mm, RMS psi {m["rms_psi"] * 1e3:.3f} mrad, '
+              f'final |e| {abs(f["e_l"][-1]) * 1e3:.3f} mm / '
+              f'{abs(f["e_psi"][-1]) * 1e3:.3f} mrad, '
+              f'TV beta {m["tv_beta"]:.1f}, peak beta {m["peak_beta"]:.1f}, '
+              f'clipped steps {f["saturation_count"]}')
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
