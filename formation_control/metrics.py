@@ -13,6 +13,8 @@ observer, the estimation error e_d(t) = d_ℓ − d̂ (two channels):
   (None without an observer).
 """
 
+import math
+
 import numpy as np
 
 METRIC_KEYS = ('settling_time_2pct', 'settling_time_5pct', 'rms_l', 'rms_psi', 'max_l',
@@ -59,3 +61,20 @@ def follower_metrics(t, e_l, e_psi, a, beta, ed_l=None, ed_psi=None):
         out['ndob_error_0'] = float(max(abs(ed_l[0]), abs(ed_psi[0])))
         out['ndob_error_rms'] = float(np.sqrt(np.mean(ed_l[tail] ** 2 + ed_psi[tail] ** 2)))
     return out
+
+
+def format_metric(value, scale=1.0, none='—'):
+    """Format a metric for a table: 3 significant digits in plain notation, ``none`` for None."""
+    if value is None:
+        return none
+    v = value * scale
+    if math.isnan(v):
+        return 'nan'
+    if v == 0:
+        return '0'
+    if abs(v) >= 1000:
+        return f'{v:.0f}'
+    if abs(v) < 1e-3:
+        return f'{v:.2e}'
+    digits = max(0, 2 - int(math.floor(math.log10(abs(v)))))
+    return f'{v:.{digits}f}'

@@ -30,7 +30,7 @@ import time
 
 from formation_control.closed_loop import simulate
 from formation_control.controllers import CONTROLLERS
-from formation_control.metrics import METRIC_KEYS
+from formation_control.metrics import format_metric, METRIC_KEYS
 from formation_control.scenario import load_scenario, ScenarioError
 
 PACKAGE = 'formation_control'
@@ -128,25 +128,10 @@ def markdown_table(metrics):
     for period, per_ctrl in metrics.items():
         for ctrl, per_f in per_ctrl.items():
             for follower, m in per_f.items():
-                cells = [period, ctrl, follower] + [_number(m[key], scale, none)
+                cells = [period, ctrl, follower] + [format_metric(m[key], scale, none)
                                                     for _, key, scale, none in MD_COLUMNS]
                 lines.append('| ' + ' | '.join(cells) + ' |')
     return '\n'.join(lines)
-
-
-def _number(value, scale, none):
-    """Format one metric value for the table (3 significant digits, plain notation)."""
-    if value is None:
-        return none
-    v = value * scale
-    if v == 0:
-        return '0'
-    if abs(v) >= 1000:
-        return f'{v:.0f}'
-    if abs(v) < 1e-3:
-        return f'{v:.2e}'
-    digits = max(0, 2 - int(math.floor(math.log10(abs(v)))))
-    return f'{v:.{digits}f}'
 
 
 def markdown_report(scenario, metrics):

@@ -33,7 +33,7 @@ import numpy as np
 
 from formation_control.bag import deserialize, open_bag
 from formation_control.geometry import FormationState, RobotMeasurement
-from formation_control.metrics import follower_metrics, METRIC_KEYS
+from formation_control.metrics import follower_metrics, format_metric, METRIC_KEYS
 
 ODOM_TYPE = 'nav_msgs/msg/Odometry'
 ACCEL_TYPE = 'geometry_msgs/msg/AccelStamped'
@@ -327,28 +327,12 @@ COLUMNS = (('settling 2 % (s)', 'settling_time_2pct', 1.0, 'not settled'),
 assert tuple(c[1] for c in COLUMNS) == METRIC_KEYS
 
 
-def _number(value, scale, none):
-    if value is None:
-        return none
-    v = value * scale
-    if v != v:
-        return 'nan'
-    if v == 0:
-        return '0'
-    if abs(v) >= 1000:
-        return f'{v:.0f}'
-    if abs(v) < 1e-3:
-        return f'{v:.2e}'
-    digits = max(0, 2 - int(np.floor(np.log10(abs(v)))))
-    return f'{v:.{digits}f}'
-
-
 def format_table(metrics):
     """Return the metrics as a plain text table: one row per metric, one column per follower."""
     followers = list(metrics)
     rows = [['metric'] + followers]
     for label, key, scale, none in COLUMNS:
-        rows.append([label] + [_number(metrics[f][key], scale, none) if metrics[f] else
+        rows.append([label] + [format_metric(metrics[f][key], scale, none) if metrics[f] else
                                'no data' for f in followers])
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     lines = []
