@@ -167,7 +167,7 @@ class SimRobot:
     """One simulated robot: dynamics, held command, its odometry buffer and publisher."""
 
     __slots__ = ('name', 'robot', 'controlled', 'initial_cmd', 'cmd', 'answered_ns',
-                 'last_cmd_wall', 'odom', 'packers', 'pub', 'sub')
+                 'last_cmd_wall', 'odom', 'packers', 'pub', 'sub', 'published')
 
     def __init__(self, name, robot, controlled, initial_cmd, world_frame):
         self.name = name
@@ -185,6 +185,7 @@ class SimRobot:
         self.packers = template.packers
         self.pub = None
         self.sub = None
+        self.published = 0     # odometry messages published
 
     def fill(self, sec, nanosec):
         """Write the stamp and the current state's odom_fields into the odometry buffer."""
@@ -195,6 +196,7 @@ class SimRobot:
 
     def publish(self):
         """Publish the odometry buffer (serialized nav_msgs/Odometry)."""
+        self.published += 1
         self.pub.publish(bytes(self.odom))
 
 
@@ -448,6 +450,8 @@ class SimulatorNode(Node):
         self.missed_steps = 0
         self.ignored_commands = 0
         self.rejected_commands = 0
+        self.clock_published = 0
+        self.min_distance_published = 0
         self.steps_done = 0
         self.wall_start = None
         self.wall_end = None
@@ -568,6 +572,7 @@ class SimulatorNode(Node):
         self._pack_sec(buf, self._off_sec, sec)
         self._pack_nanosec(buf, self._off_nanosec, nanosec)
         self._clock_pub.publish(bytes(buf))
+        self.clock_published += 1
         if self._own_clock is not None:
             self._own_clock.set_ros_time_override(Time(nanoseconds=t_ns,
                                                        clock_type=ClockType.ROS_TIME))
@@ -761,6 +766,7 @@ class SimulatorNode(Node):
     def _publish_min_distance(self):
         self._min_msg.data = self.min_distance
         self._min_pub.publish(self._min_msg)
+        self.min_distance_published += 1
 
     def _summary(self):
         if self.mode == 'lockstep':
@@ -786,7 +792,12 @@ class SimulatorNode(Node):
         if rclpy.ok(context=self.context):
             self._publish_min_distance()
             self._min_pub.wait_for_all_acked(Duration(seconds=1.0))
-        self.get_logger().info(f'exiting: {self._summary()}')
+        counts = [(f'/{r.name}/odom', r.published) for r in self.robots]
+        if self._clock_pub is not None:
+            counts.append(('/clock', self.clock_published))
+        counts.append((self._min_pub.topic_name, self.min_distance_published))
+        self.get_logger().info(f'exiting: {self._summary()}; published: '
+                               + ', '.join(f'{topic} {n}' for topic, n in counts))
 
 
 def main(args=None):
