@@ -146,6 +146,9 @@ class LeaderNode(Node):
         self._cpu0 = None         # process CPU time at the first step
         self.steps = 0
         self.brakes = 0
+        self.commands_sent = 0     # cmd_accel messages published (steps, brakes, re-sends)
+        self.paths_sent = 0
+        self._silent = False       # realtime: stopped commanding (no odometry for long)
 
         from geometry_msgs.msg import AccelStamped
         from nav_msgs.msg import Odometry, Path
@@ -182,14 +185,17 @@ class LeaderNode(Node):
             ps.pose.orientation.w = math.cos(0.5 * th)
             msg.poses.append(ps)
         self._path_pub.publish(msg)
+        self.paths_sent += 1
 
     def summary(self):
-        """Return the exit log line: steps, braking commands, CPU per step."""
+        """Return the exit log line: steps, braking commands, CPU per step, publications."""
         text = f'{self.steps} controller steps, {self.brakes} braking commands'
         if self._cpu0 is not None and self.steps > 1:
             cpu = (time.process_time() - self._cpu0) / (self.steps - 1)
             text += f', {cpu * 1e6:.0f} µs process CPU per step'
-        return text
+        ns = self.get_namespace().rstrip('/')
+        return (text + f'; published: {ns}/cmd_accel {self.commands_sent}, '
+                f'{ns}/path {self.paths_sent}')
 
     # --- helpers ---------------------------------------------------------------------------
     def _warn(self, key, text):
@@ -199,6 +205,12 @@ class LeaderNode(Node):
     def _publish_command(self, stamp, a, b, cache=True):
         if cache:
             self._cached = (stamp, a, b)
+        self.commands_sent += 1
+        self._cmd_pub.publish(self._accel.data(stamp, a, 0.0, 0.0, 0.0, 0.0, b))
+
+    def _resend(self):
+        stamp, a, b = self._cached
+        self.commands_sent += 1
         self._cmd_pub.publish(self._accel.data(stamp, a, 0.0, 0.0, 0.0, 0.0, b))
 
     def _brake(self, stamp, fields, reason, cache=True):
@@ -241,8 +253,7 @@ class LeaderNode(Node):
         done = self._done_ns
         if done is not None and stamp <= done:
             if stamp == done:
-                stamp_c, a, b = self._cached
-                self._cmd_pub.publish(self._accel.data(stamp_c, a, 0.0, 0.0, 0.0, 0.0, b))
+                self._resend()
             else:
                 self._brake(stamp, sample.fields, f'odometry stamp {stamp} ns went backwards '
                                                   f'(last {done} ns)', cache=False)
@@ -272,18 +283,23 @@ class LeaderNode(Node):
         age = now - sample.stamp_ns
         timeout = self._odom_timeout_ns
         if age > timeout:
-            # brake on the last known velocity for as long as stopping takes, then hold zero
-            fields = sample.fields if age <= timeout + conv.NS_PER_S / conv.BRAKE_GAIN \
-                else None
-            self._brake(now, fields, f'odometry is {age / 1e9:.3f} s old')
+            # brake on the last known velocity for as long as stopping takes, then one zero
+            # command and no more until odometry comes back (nothing piles up for a
+            # simulator or robot driver that is gone)
+            if age <= timeout + conv.NS_PER_S / conv.BRAKE_GAIN:
+                self._brake(now, sample.fields, f'odometry is {age / 1e9:.3f} s old')
+            elif not self._silent:
+                self._silent = True
+                self._brake(now, None, f'no odometry for {age / 1e9:.3f} s: stopped commanding '
+                                       f'until {self._sub.topic_name} comes back')
             return
+        self._silent = False
         if self._problem is not None:
             self._brake(sample.stamp_ns, sample.fields, self._problem)
             return
         stamp = sample.stamp_ns
         if stamp == self._done_ns:
-            stamp_c, a, b = self._cached
-            self._cmd_pub.publish(self._accel.data(stamp_c, a, 0.0, 0.0, 0.0, 0.0, b))
+            self._resend()
             return
         self._done_ns = stamp
         if self._t0_ns is None:
