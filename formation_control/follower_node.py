@@ -22,7 +22,9 @@ Parameters: see the README section ``follower_controller``. Bad parameters at st
 error line naming the parameter, exit code 2.
 """
 
+from array import array
 import math
+import re
 import sys
 import time
 
@@ -38,8 +40,35 @@ from formation_control.geometry import RobotMeasurement
 NODE_NAME = 'follower_controller'
 MODES = ('lockstep', 'realtime')
 FORMATION_TOPICS = ('measured', 'desired', 'error', 'sliding', 'disturbance_estimate')
+SATURATION_TOPIC = 'formation/saturation'
 # lockstep: a stamp of ours re-sent this many times without the leader's odometry → brake
 MAX_WAIT_REPEATS = 2
+# realtime: histogram of the control timer's periods, 0.1 ms bins up to 1 s (exit log p50/p99)
+PERIOD_BIN_NS = 100_000
+PERIOD_BINS = 10_000
+_NUMBER = re.compile(r'[0-9][0-9.e+-]*')
+
+
+def warning_key(reason):
+    """Return the throttling key of a braking reason: its text without the numbers."""
+    return _NUMBER.sub('#', reason)
+
+
+def period_percentiles(histogram, fractions, bin_ns=PERIOD_BIN_NS):
+    """Return the periods (s) at ``fractions`` of a histogram of periods (bin centres)."""
+    total = sum(histogram)
+    out = []
+    for fraction in fractions:
+        want = fraction * total
+        seen = 0
+        for index, count in enumerate(histogram):
+            seen += count
+            if count and seen >= want:
+                out.append((index + 0.5) * bin_ns / 1e9)
+                break
+        else:
+            out.append(math.nan)
+    return out
 
 
 def _odometry_type():
@@ -155,6 +184,13 @@ class FollowerNode(Node):
         self._cpu0 = None         # process CPU time at the first step
         self.steps = 0            # controller steps taken
         self.brakes = 0           # braking commands sent
+        self.commands_sent = 0    # cmd_accel messages published (steps, brakes, re-sends)
+        self.saturated = 0        # saturation messages published (= clipped controller steps)
+        self._sat_seen = 0        # the controller's saturation_count at the last step
+        self._lead_cmd_ns = None  # realtime: monotonic time of the leader's last command
+        self._silent = False      # realtime: stopped commanding (no odometry for long)
+        self._tick_ns = None      # realtime: monotonic time of the last timer tick
+        self._periods = array('L', bytes(array('L').itemsize * (PERIOD_BINS + 1)))
 
         # --- interfaces
         base = f'{robot}/base_link' if robot else 'base_link'
@@ -165,6 +201,9 @@ class FollowerNode(Node):
         self._formation_pubs = [
             self.create_publisher(Vector3Stamped, f'formation/{name}', conv.STATE_QOS)
             for name in FORMATION_TOPICS]
+        # one message per clipped controller step: x, y = 1 if a, β hit its limit, z = count
+        self._sat_pub = self.create_publisher(Vector3Stamped, SATURATION_TOPIC, conv.STATE_QOS)
+        self._sat_writer = conv.vector_writer('')
         odom = _odometry_type()
         if mode == 'lockstep':
             own_cb, lead_cb = self._on_own_lockstep, self._on_leader_lockstep
@@ -176,8 +215,14 @@ class FollowerNode(Node):
         self._stamp_clock = conv.StampClock.attach(self) \
             if mode == 'lockstep' and clock_from_odom else None
         self._timer = None
+        self._lead_cmd_sub = None
         if mode == 'realtime':
             self._timer = self.create_timer(self.period_ns / 1e9, self._on_timer)
+            # the leader's commands tell whether its controller is alive: a robot whose
+            # controller has died is not followed (see _on_timer)
+            self._lead_cmd_sub = self.create_subscription(
+                AccelStamped, f'/{leader}/cmd_accel', self._on_leader_command, conv.INPUT_QOS,
+                raw=True)
         self.add_pre_set_parameters_callback(lambda ps: conv.coerce_parameters(self, ps))
         self.add_on_set_parameters_callback(self._validate_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
@@ -208,17 +253,34 @@ class FollowerNode(Node):
         return list(zip(columns['t'], columns['l'], columns['psi']))
 
     def summary(self):
-        """Return the exit log line: steps, braking commands, CPU per step."""
-        text = f'{self.steps} controller steps, {self.brakes} braking commands'
+        """Return the exit log line: steps, brakes, saturation, CPU, periods, publications.
+
+        ``published:`` lists every topic with the number of messages this node published on
+        it (what a recorder of the run must hold).
+        """
+        text = (f'{self.steps} controller steps, {self.brakes} braking commands, '
+                f'{self.follower.controller.saturation_count} saturated steps')
         if self._cpu0 is not None and self.steps > 1:
             cpu = (time.process_time() - self._cpu0) / (self.steps - 1)
             text += f', {cpu * 1e6:.0f} µs process CPU per step'
-        return text
+        ticks = sum(self._periods)
+        if ticks:
+            p50, p99, p100 = period_percentiles(self._periods, (0.5, 0.99, 1.0))
+            text += (f', control period p50 {p50 * 1e3:.1f} ms, p99 {p99 * 1e3:.1f} ms, '
+                     f'max {p100 * 1e3:.1f} ms ({ticks} periods)')
+        ns = self.get_namespace().rstrip('/')
+        counts = [('cmd_accel', self.commands_sent)]
+        counts += [(f'formation/{name}', self.steps) for name in FORMATION_TOPICS]
+        counts.append((SATURATION_TOPIC, self.saturated))
+        return text + '; published: ' + ', '.join(f'{ns}/{topic} {n}' for topic, n in counts)
 
     # --- helpers ---------------------------------------------------------------------------
     def _warn(self, key, text):
         if self._throttle(key):
             self.get_logger().warning(text)
+
+    def _on_leader_command(self, data):
+        self._lead_cmd_ns = time.monotonic_ns()
 
     def _read(self, data, who):
         try:
@@ -234,10 +296,12 @@ class FollowerNode(Node):
     def _publish_command(self, stamp, a, b, cache=True):
         if cache:
             self._cached = (stamp, a, b)
+        self.commands_sent += 1
         self._cmd_pub.publish(self._accel.data(stamp, a, 0.0, 0.0, 0.0, 0.0, b))
 
     def _republish(self):
         stamp, a, b = self._cached
+        self.commands_sent += 1
         self._cmd_pub.publish(self._accel.data(stamp, a, 0.0, 0.0, 0.0, 0.0, b))
 
     def _brake(self, stamp, meas, reason, cache=True):
@@ -247,7 +311,7 @@ class FollowerNode(Node):
             a, b = self.follower.brake(meas)
         self.brakes += 1
         self._publish_command(stamp, a, b, cache)
-        self._warn(reason, f'braking: {reason}')
+        self._warn(warning_key(reason), f'braking: {reason}')
 
     def _step(self, stamp):
         """Step the controller with the held pair (both usable) and publish everything."""
@@ -268,6 +332,13 @@ class FollowerNode(Node):
         values = ((fs.l, fs.psi), (ref[0], ref[1]), ctrl.e, ctrl.s, ctrl.dhat)
         for pub, writer, (x, y) in zip(self._formation_pubs, self._vectors, values):
             pub.publish(writer.data(stamp, x, y, 0.0))
+        clipped = ctrl.saturation_count
+        if clipped != self._sat_seen:
+            self._sat_seen = clipped
+            self.saturated += 1
+            self._sat_pub.publish(self._sat_writer.data(
+                stamp, float(not -ctrl.a_max < a < ctrl.a_max),
+                float(not -ctrl.beta_max < b < ctrl.beta_max), float(clipped)))
 
     # --- lockstep ----------------------------------------------------------------------------
     def _on_own_lockstep(self, data):
@@ -358,6 +429,10 @@ class FollowerNode(Node):
             f'leader odometry frame_id {sample.frame_id!r} is not {self.world_frame!r}'
 
     def _on_timer(self):
+        tick = time.monotonic_ns()
+        if self._tick_ns is not None:
+            self._periods[min((tick - self._tick_ns) // PERIOD_BIN_NS, PERIOD_BINS)] += 1
+        self._tick_ns = tick
         own = self._own
         if own is None:
             if self._throttle('wait'):
@@ -368,10 +443,22 @@ class FollowerNode(Node):
         timeout = self._odom_timeout_ns
         if age > timeout:
             # Brake on the last known velocity for as long as that takes to stop (1/k s),
-            # then hold a zero command: a stale v must not drive the robot backwards.
-            meas = self._own_meas if age <= timeout + conv.NS_PER_S / conv.BRAKE_GAIN \
-                else None
-            self._brake(now, meas, f'own odometry is {age / 1e9:.3f} s old')
+            # then send one zero command and stop commanding until odometry comes back: a
+            # stale v must not drive the robot backwards, and nothing piles up for a
+            # simulator (or robot driver) that is gone.
+            if age <= timeout + conv.NS_PER_S / conv.BRAKE_GAIN:
+                self._brake(now, self._own_meas, f'own odometry is {age / 1e9:.3f} s old')
+            elif not self._silent:
+                self._silent = True
+                self._brake(now, None, f'no odometry for {age / 1e9:.3f} s: stopped '
+                                       f'commanding until {self._own_sub.topic_name} comes back')
+            return
+        self._silent = False
+        lead_cmd = self._lead_cmd_ns
+        if lead_cmd is not None and tick - lead_cmd > timeout:
+            self._brake(own.stamp_ns, self._own_meas,
+                        f'the leader /{self.leader} sent no command for '
+                        f'{(tick - lead_cmd) / 1e9:.3f} s (its controller is not running)')
             return
         if self._own_problem is not None:
             self._brake(own.stamp_ns, self._own_meas, self._own_problem)
