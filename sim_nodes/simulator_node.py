@@ -42,7 +42,6 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rcl_interfaces.msg import ParameterType
 import rclpy
 from rclpy.clock import Clock, ClockType
-from rclpy.duration import Duration
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
@@ -54,7 +53,7 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from std_msgs.msg import Float64
 from std_srvs.srv import Trigger
 
-from formation_control.conversions import STATE_QOS
+from formation_control.conversions import flush_publishers, STATE_QOS
 from sim_nodes.unicycle import Disturbance, draw_fluctuation, odom_fields, UnicycleRobot
 
 NODE_NAME = 'unicycle_sim'
@@ -464,7 +463,7 @@ class SimulatorNode(Node):
                                                       clock=self._steady)
         else:
             self._autostart_timer = None
-        self.create_timer(1.0, self._publish_min_distance, clock=self._steady)
+        self.create_timer(1.0, self._publish_min_distance_running, clock=self._steady)
         if lockstep:
             check = min(0.1, self.step_timeout / 5.0)
             self.create_timer(check, self._check_step_timeout, clock=self._steady)
@@ -763,6 +762,12 @@ class SimulatorNode(Node):
                     best = dist
         self.min_distance = best
 
+    def _publish_min_distance_running(self):
+        # from the start on: before it nobody (the recorder) need be listening, and
+        # every message published is one a recorder of the run must hold
+        if self.running or self.finished:
+            self._publish_min_distance()
+
     def _publish_min_distance(self):
         self._min_msg.data = self.min_distance
         self._min_pub.publish(self._min_msg)
@@ -791,7 +796,7 @@ class SimulatorNode(Node):
         """Publish the final minimum distance and log the run's summary."""
         if rclpy.ok(context=self.context):
             self._publish_min_distance()
-            self._min_pub.wait_for_all_acked(Duration(seconds=1.0))
+            flush_publishers(self)
         counts = [(f'/{r.name}/odom', r.published) for r in self.robots]
         if self._clock_pub is not None:
             counts.append(('/clock', self.clock_published))
