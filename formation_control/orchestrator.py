@@ -52,7 +52,7 @@ import time
 
 import yaml
 
-from formation_control import node_params
+from formation_control import hosts, node_params
 from formation_control.controllers import CONTROLLERS
 from formation_control.scenario import load_scenario, parse_scenario, ScenarioError
 
@@ -75,8 +75,11 @@ RECORDER_IDLE_TICKS = 2      # windows in a row (CPU clock ticks, usually 10 ms,
 RECORDER_CATCH_UP_TIMEOUT = 30.0
 FLUSH_TIMEOUT = 5.0          # s to wait for the last stamp's commands after the end
 RECORDER_GRACE = 0.5         # s between the other nodes' exit and the recorder's SIGINT
-STOP_TIMEOUTS = (5.0, 3.0, 2.0)           # SIGINT, SIGTERM, SIGKILL waits
+STOP_TIMEOUTS = (10.0, 3.0, 2.0)          # SIGINT (nodes flush up to 5 s), SIGTERM, SIGKILL waits
 RECORDER_STOP_TIMEOUTS = (20.0, 5.0, 2.0)
+# realtime: after a node died (without respawn), the others keep running this long plus the
+# largest odom_timeout, so the bag records how the formation reacts (followers braking)
+FAILURE_GRACE = 3.0
 LOG_TAIL_LINES = 15
 
 
@@ -141,6 +144,13 @@ def build_parser():
                         help='how long to wait for the nodes to connect (default: 60)')
     parser.add_argument('--compression', choices=('zstd', 'lz4', 'none'),
                         help="the recorder's MCAP chunk compression (default: the recorder's)")
+    parser.add_argument('--discovery-server', action='store_true',
+                        help="discover through Fast DDS's fast-discovery-server (on the "
+                             "scenario's network.discovery_server host, or 127.0.0.1) instead "
+                             'of multicast; see formation_control.hosts')
+    parser.add_argument('--followers-in-one-process', action='store_true',
+                        help='host every follower_controller in one process (follower_node '
+                             '--robots: one executor, one DDS participant)')
     return parser
 
 
@@ -460,7 +470,7 @@ def recorder_topics(scenario, mode):
     for name, robot in scenario.robots.items():
         topics += [f'/{name}/odom', f'/{name}/cmd_accel']
         if robot.leader is not None:
-            topics += [f'/{name}/formation/{t}' for t in FORMATION_TOPICS]
+            topics += [f'/{name}/formation/{t}' for t in FORMATION_TOPICS + ('saturation',)]
         else:
             topics.append(f'/{name}/path')
     topics.append(MIN_DISTANCE_TOPIC)
@@ -740,6 +750,36 @@ def node_command(spec, params_path):
     return cmd + ['--params-file', str(params_path)]
 
 
+def group_followers(procs, run_dir, env):
+    """Replace the follower processes by one ``follower_node --robots ...`` process.
+
+    Its params file ``params/followers_follower_controller.yaml`` holds every follower's
+    parameters keyed by its node (``/<robot>/follower_controller:``); each node behaves
+    exactly as when run alone (the lockstep run still reproduces the offline loop).
+    """
+    followers = [p for p in procs if p.spec.role == 'follower']
+    if len(followers) < 2:
+        return procs
+    run_dir = Path(run_dir)
+    label = f'followers_{node_params.FOLLOWER_NODE}'
+    params_path = run_dir / 'params' / f'{label}.yaml'
+    texts = []
+    for proc in followers:
+        text = node_params.params_file_text(proc.spec.params)
+        texts.append(f'{proc.spec.fqn}:' + text[len('/**:'):])
+    params_path.write_text(''.join(texts), encoding='utf-8')
+    robots = [p.spec.robot for p in followers]
+    spec = node_params.NodeSpec(label, 'follower', f'{node_params.FOLLOWER_NODE} (--robots '
+                                f'{" ".join(robots)})', {},
+                                respawn=any(p.spec.respawn for p in followers))
+    command = [sys.executable, '-m', spec.module, '--robots', *robots, '--ros-args',
+               '--params-file', str(params_path)]
+    group = NodeProcess(spec, command, run_dir / 'logs' / f'{label}.log', env, str(run_dir))
+    index = procs.index(followers[0])
+    rest = [p for p in procs if p.spec.role != 'follower']
+    return rest[:index] + [group] + rest[index:]
+
+
 def sim_report(log_path):
     """Return what the simulator logged: {'steps', 'missed_steps', 'resends'} when found.
 
@@ -780,6 +820,8 @@ class Orchestrator:
         self.stepping = None       # (wall start, wall end) of the stepping phase
         self.sim_end_ns = None
         self.domain_id = None
+        self.network = None        # formation_control.hosts.Placement of a multi-host run
+        self.failed_node = None    # {'node', 'fqn', 'role', 'exit', 'phase', 't', ...}
 
     # -- set-up ----------------------------------------------------------------------------
     def prepare(self):
@@ -815,6 +857,12 @@ class Orchestrator:
             if spec.role == 'recorder':
                 proc.niceness = RECORDER_NICENESS
             self.procs.append(proc)
+        if getattr(self.args, 'followers_in_one_process', False):
+            self.procs = group_followers(self.procs, self.run_dir, env)
+        try:
+            self.network = hosts.place(self, NodeProcess)   # hosts: namespaces, UDP, discovery
+        except hosts.HostError as exc:
+            raise RunError(f'cannot set up the hosts: {exc}') from None
 
     # -- watching ---------------------------------------------------------------------------
     def check_processes(self, phase):
@@ -828,15 +876,53 @@ class Orchestrator:
             code = proc.poll()
             if code is None:
                 continue
+            when, t_run = self.when()
             if proc.spec.respawn and proc.starts <= MAX_RESPAWNS:
                 self.progress.say(f'{proc.label} ({proc.spec.fqn}) {describe_exit(code)} '
-                                  f'{phase}; respawning it (respawn: true)')
+                                  f'{phase} {when}; respawning it (respawn: true)')
                 proc.respawn_at = now + RESPAWN_DELAY
                 continue
             more = ' (after {} respawns)'.format(proc.starts - 1) if proc.starts > 1 else ''
+            self.failed_node = {'node': proc.label, 'fqn': proc.spec.fqn, 'role': proc.spec.role,
+                                'exit': describe_exit(code), 'phase': phase, 't': t_run,
+                                'wall_clock': datetime.datetime.now().isoformat(
+                                    timespec='milliseconds')}
             raise RunError(f'node {proc.label} ({proc.spec.fqn}) {describe_exit(code)} '
-                           f'{phase}{more}; last lines of {proc.log_path}:\n'
+                           f'{phase}{more} {when}; last lines of {proc.log_path}:\n'
                            + _indent(proc.tail()))
+
+    def when(self):
+        """Return ('at t = ... s of the run (hh:mm:ss.sss)', t or None) for a message."""
+        clock = datetime.datetime.now().strftime('%H:%M:%S.%f')[:-3]
+        t_run = None
+        if self.stepping is not None:
+            if self.mode == 'lockstep':
+                clock_ns = self.monitor.clock_ns if self.monitor is not None else None
+                t_run = clock_ns / 1e9 if clock_ns is not None else 0.0
+            else:
+                t_run = time.monotonic() - self.stepping[0]
+        if t_run is None:
+            return f'at {clock}', None
+        return f'at t = {t_run:.3f} s of the run ({clock})', t_run
+
+    def keep_running_after_failure(self):
+        """Realtime: let the other nodes run on for a while after a node died.
+
+        The bag then shows how the rest of the formation reacted (followers braking on a
+        silent leader, controllers going quiet without odometry). Skipped when the recorder
+        itself died. At most until the end of the run's duration.
+        """
+        dead = self.failed_node
+        if dead is None or dead['role'] == 'recorder' or self.monitor is None:
+            return
+        grace = FAILURE_GRACE + max(r.odom_timeout for r in self.scenario.robots.values())
+        end = self.stepping[0] + self.scenario.duration
+        deadline = min(time.monotonic() + grace, max(end, time.monotonic()))
+        self.progress.say(f'node {dead["node"]} {dead["exit"]}: the other nodes keep running '
+                          f'for {max(0.0, deadline - time.monotonic()):.1f} s to record how the '
+                          'formation reacts, then the run stops')
+        while time.monotonic() < deadline:
+            self.monitor.spin(0.05)
 
     def wait_for_graph(self):
         """Poll the graph until every expected connection exists; RunError on timeout."""
@@ -931,7 +1017,11 @@ class Orchestrator:
             if elapsed >= duration:
                 break
             self.monitor.spin(min(0.05, max(0.001, duration - elapsed)))
-            self.check_processes('during the run')
+            try:
+                self.check_processes('during the run')
+            except RunError:
+                self.keep_running_after_failure()
+                raise
             self.progress.show(self.status_line(min(elapsed, duration)))
         self.stepping = (start, time.monotonic())
         self.progress.show(self.status_line(duration), force=True)
@@ -947,6 +1037,8 @@ class Orchestrator:
             self.stepping = (time.monotonic(), None)
             self.monitor.call_start()
             self.stepping = (time.monotonic(), None)
+            if self.network is not None:
+                self.network.started(self.stepping[0])    # scheduled link cuts
             if self.mode == 'lockstep':
                 self.run_lockstep()
             else:
@@ -1030,7 +1122,8 @@ def report(orch, summary_out=sys.stdout):
               'real_time_factor': (sc.duration / wall if wall else None),
               'missed_steps': sim.get('missed_steps'), 'resends': sim.get('resends'),
               'completed': orch.failure is None and not orch.interrupted,
-              'failure': orch.failure, 'interrupted': orch.interrupted}
+              'failure': orch.failure, 'failed_node': orch.failed_node,
+              'interrupted': orch.interrupted}
     run = None
     if orch.bag_dir.exists():
         try:
@@ -1041,7 +1134,12 @@ def report(orch, summary_out=sys.stdout):
         problems.append(f'the recorder wrote no bag ({orch.bag_dir} does not exist)')
     if run is not None:
         if run.truncated:
-            problems.append(f'the bag {orch.bag_dir} is not finalised: {run.truncated}')
+            ends = [s.t[-1] for s in run.robots.values() if len(s)]
+            held = (f'; it holds {sum(run.topic_counts.values())} readable messages'
+                    + (f', odometry up to t = {max(ends):.2f} s' if ends else ''))
+            problems.append(f'the bag {orch.bag_dir} is not finalised: {run.truncated}{held}')
+        if orch.mode == 'lockstep':
+            problems.extend(lockstep_gaps(run, sc))
         metrics = run.metrics()
         result.update({'metrics': metrics, 'min_distance': run.min_distance(),
                        'min_distance_sim': run.min_distance_sim,
@@ -1062,11 +1160,34 @@ def report(orch, summary_out=sys.stdout):
             lines.append('missed lockstep steps: '
                          + (str(missed) if missed is not None else 'not reported'))
         print('\n'.join(lines), file=summary_out)
+    hosts.report(orch, run, result, summary_out)
     print(f'bag: {orch.bag_dir}', file=summary_out)
     result['problems'] = problems
     write_metrics_json(orch, result)
     summary_out.flush()
     return problems
+
+
+SERIES_KEYS = ('e_l', 'e_psi', 'l', 'psi', 's_l', 's_psi', 'dhat_l', 'dhat_psi', 'a', 'beta')
+
+
+def lockstep_gaps(run, sc):
+    """Return a problem line per follower whose control steps are not all in the bag.
+
+    In lockstep every step's command and formation topics exist (the simulator waited for
+    them), so a missing or partial step was lost between the nodes and the recorder.
+    """
+    import numpy as np
+    lines = []
+    for name, series in run.followers.items():
+        partial = np.zeros(len(series.t), dtype=bool)
+        for key in SERIES_KEYS:
+            partial |= np.isnan(np.asarray(getattr(series, key), dtype=float))
+        missing = sc.steps - len(series.t) + int(partial.sum())
+        if missing:
+            lines.append(f'the bag lacks data of {missing} of the {sc.steps} control steps of '
+                         f'{name} (messages lost between the nodes and the recorder)')
+    return lines
 
 
 def write_metrics_json(orch, result):
@@ -1127,6 +1248,7 @@ def main(argv=None):
         return code
     finally:
         kill_all(orch.procs)
+        hosts.teardown(orch.network)
         signal.signal(signal.SIGTERM, old_term)
 
 
