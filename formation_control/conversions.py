@@ -457,6 +457,21 @@ def limit(name, value):
 
 # --- running a node ----------------------------------------------------------------------
 
+def flush_publishers(node, timeout=5.0):
+    """Wait, at most ``timeout`` s in all, until every reader acknowledged all we published.
+
+    Called before a node is destroyed: a reliable reader that lags (the recorder on a busy
+    machine) still gets the last messages instead of losing them with the writer.
+    """
+    from rclpy.duration import Duration
+    deadline = time.monotonic() + timeout
+    for pub in node.publishers:
+        left = deadline - time.monotonic()
+        if left <= 0.0:
+            break
+        pub.wait_for_all_acked(Duration(seconds=left))
+
+
 def spin(nodes, stop=None):
     """Drive ``nodes`` with one EventsExecutor until shutdown or until ``stop`` is non-empty."""
     from rclpy.experimental import EventsExecutor
@@ -517,6 +532,8 @@ def run(factories, args=None, name='node', shutdown_timeout=10.0):
                 summary = getattr(node, 'summary', None)
                 if code == 0 and summary is not None and rclpy.ok():
                     node.get_logger().info(f'exiting: {summary()}')
+                if code == 0 and rclpy.ok():
+                    flush_publishers(node)
                 node.destroy_node()
             rclpy.try_shutdown()
         finally:
