@@ -31,9 +31,25 @@ before anything starts. Angles may be written as numbers or as simple expression
         controller: dit_smc_ndob
         disturbance: {amplitude: [0.2, 0.2, 0.2], frequency: 0.5}
     record: {topics: []}        # empty: every topic
+
+Optional hosts (formation_control.hosts, README "Running across hosts"): ``host: NAME`` per
+robot (default ``local``: this machine's own network) and, at the top level::
+
+    hosts:                      # network namespaces the run creates, one per host
+      base: {address: 10.201.0.1}   # address optional: the subnet's first free ones, in order
+      pc2: {}
+    network:
+      subnet: 10.201.0.0/24     # the bridge between the hosts
+      simulator: base           # host of unicycle_sim (default: the first leader's)
+      recorder: base            # default: the simulator's host
+      discovery: multicast      # multicast | peers (ROS_STATIC_PEERS) | server
+      discovery_server: base    # host of fast-discovery-server (default: the simulator's)
+      multicast: true           # the bridge forwards multicast (default: only for multicast)
+      partitions: [{host: pc2, at: 6.0, duration: 2.0}]   # link cuts, wall-clock s from start
 """
 
 import ast
+import ipaddress
 import math
 import operator
 
@@ -135,6 +151,7 @@ class RobotSpec:
         self.respawn = False
         self.schedule = []            # [(t, l_d, psi_d)] formation changes
         self.transition_time = 3.0    # s, minimum-jerk transition to a new target
+        self.host = 'local'           # the host its controller runs on (formation_control.hosts)
 
 
 class Scenario:
@@ -154,6 +171,8 @@ class Scenario:
         self.controllers = {}
         self.robots = {}
         self.record_topics = []
+        self.hosts = {}               # host name -> IPv4 address (network namespaces)
+        self.network = {}             # the hosts' network: see _parse_hosts
         self.source = None
 
     @property
@@ -221,10 +240,10 @@ class _UniqueKeyLoader(yaml.SafeLoader):
 
 _TOP = {'name', 'description', 'duration', 'control_period', 'integration_step', 'time_mode',
         'seed', 'fluctuation_range', 'robot_radius', 'slip', 'world_frame', 'controllers',
-        'robots', 'record'}
+        'robots', 'record', 'hosts', 'network'}
 _ROBOT = {'leader', 'trajectory', 'tracking_gains', 'pose', 'initial', 'velocity', 'desired',
           'controller', 'gains', 'limits', 'disturbance', 'fluctuation', 'odom_timeout',
-          'respawn', 'schedule', 'transition_time'}
+          'respawn', 'schedule', 'transition_time', 'host'}
 
 
 def load_scenario(path):
@@ -314,7 +333,117 @@ def parse_scenario(data):
                                                for t in topics):
         raise ScenarioError('record.topics', 'must be a list of absolute topic names')
     sc.record_topics = topics
+    _parse_hosts(sc, data, robots)
     return sc
+
+
+LOCAL_HOST = 'local'
+DISCOVERY_MODES = ('multicast', 'peers', 'server')
+DEFAULT_SUBNET = '10.201.0.0/24'
+_NETWORK = {'subnet', 'simulator', 'recorder', 'discovery', 'discovery_server', 'multicast',
+            'partitions'}
+
+
+def _host_name(value, key, hosts, allow_local=False):
+    if allow_local and value == LOCAL_HOST:
+        return value
+    if not isinstance(value, str) or value not in hosts:
+        known = ', '.join(([LOCAL_HOST] if allow_local else []) + list(hosts)) or 'none'
+        raise ScenarioError(key, f'unknown host {value!r} (hosts: {known})')
+    return value
+
+
+def _parse_hosts(sc, data, robots):
+    """Read ``hosts:``, ``network:`` and each robot's ``host:`` into sc.hosts / sc.network.
+
+    Without ``hosts`` every node runs locally. With them every robot names its host: the
+    hosts' network (a bridge between namespaces) is not reachable from the local one.
+    """
+    hosts = _mapping(data.get('hosts', {}) or {}, 'hosts')
+    net = _mapping(data.get('network', {}) or {}, 'network')
+    _only(net, _NETWORK, 'network')
+    for name, rdata in robots.items():
+        if 'host' in rdata:
+            sc.robots[name].host = _host_name(rdata['host'], f'robots.{name}.host', hosts,
+                                              allow_local=True)
+    if not hosts:
+        if net:
+            raise ScenarioError('network', 'needs hosts: (the network joins them)')
+        return
+    subnet_text = net.get('subnet', DEFAULT_SUBNET)
+    try:
+        subnet = ipaddress.IPv4Network(str(subnet_text))
+    except ValueError as exc:
+        raise ScenarioError('network.subnet', f'not an IPv4 network: {exc}') from None
+    if not 16 <= subnet.prefixlen <= 29:
+        raise ScenarioError('network.subnet', f'prefix length must be 16..29, got '
+                                              f'/{subnet.prefixlen}')
+    given = {}
+    for name, hdata in hosts.items():
+        key = f'hosts.{name}'
+        if not isinstance(name, str) or not name.isidentifier() or len(name) > 40:
+            raise ScenarioError(key, 'host names must be identifiers (at most 40 characters)')
+        if name == LOCAL_HOST:
+            raise ScenarioError(key, f'{LOCAL_HOST!r} is this machine; name the host otherwise')
+        hdata = _mapping(hdata or {}, key)
+        _only(hdata, {'address'}, key)
+        if 'address' in hdata:
+            try:
+                address = ipaddress.IPv4Address(str(hdata['address']))
+            except ValueError as exc:
+                raise ScenarioError(f'{key}.address', f'not an IPv4 address: {exc}') from None
+            if address not in subnet or address in (subnet.network_address,
+                                                    subnet.broadcast_address):
+                raise ScenarioError(f'{key}.address', f'{address} is not a host address of '
+                                                      f'network.subnet {subnet}')
+            if address in given.values():
+                raise ScenarioError(f'{key}.address', f'{address} is taken by another host')
+            given[name] = address
+    free = (a for a in subnet.hosts() if a not in given.values())
+    for name in hosts:
+        if name not in given:
+            try:
+                given[name] = next(free)
+            except StopIteration:
+                raise ScenarioError('hosts', f'more hosts than addresses in {subnet}') from None
+    sc.hosts = {name: str(given[name]) for name in hosts}
+    for name, spec in sc.robots.items():
+        if spec.host == LOCAL_HOST:
+            raise ScenarioError(f'robots.{name}.host', 'missing: with hosts every robot names '
+                                                       'its host (local nodes cannot reach '
+                                                       'their network)')
+    first_leader = sc.robots[sc.leaders[0]].host
+    simulator = _host_name(net.get('simulator', first_leader), 'network.simulator', hosts)
+    discovery = net.get('discovery', 'multicast')
+    if discovery not in DISCOVERY_MODES:
+        raise ScenarioError('network.discovery', f'must be one of {", ".join(DISCOVERY_MODES)}'
+                                                 f', got {discovery!r}')
+    multicast = net.get('multicast')
+    if multicast is not None and not isinstance(multicast, bool):
+        raise ScenarioError('network.multicast', f'must be true or false, got {multicast!r}')
+    if multicast is False and discovery == 'multicast':
+        raise ScenarioError('network.multicast', 'false needs discovery: peers or server')
+    partitions = net.get('partitions', []) or []
+    if not isinstance(partitions, list):
+        raise ScenarioError('network.partitions', 'must be a list of {host, at, duration}')
+    cuts = []
+    for i, entry in enumerate(partitions):
+        pkey = f'network.partitions[{i}]'
+        entry = _mapping(entry, pkey)
+        _only(entry, {'host', 'at', 'duration'}, pkey)
+        for k in ('host', 'at', 'duration'):
+            if k not in entry:
+                raise ScenarioError(f'{pkey}.{k}', 'missing')
+        cuts.append((_host_name(entry['host'], f'{pkey}.host', hosts),
+                     number(entry['at'], f'{pkey}.at', 0.0, allow_equal=True),
+                     number(entry['duration'], f'{pkey}.duration', 0.0)))
+    sc.network = {
+        'subnet': str(subnet), 'simulator': simulator,
+        'recorder': _host_name(net.get('recorder', simulator), 'network.recorder', hosts),
+        'discovery': discovery,
+        'discovery_server': _host_name(net.get('discovery_server', simulator),
+                                       'network.discovery_server', hosts),
+        'multicast': multicast, 'partitions': cuts}
 
 
 def _parse_controllers(sc, table):

@@ -1,0 +1,801 @@
+"""Hosts: a formation's nodes on separate network stacks, talking DDS over UDP.
+
+On real robots every robot is its own computer. For tests and demos, formation-run makes the
+hosts a scenario names (``hosts:``, ``network:``, ``host:`` per robot; see
+formation_control.scenario) out of Linux network namespaces it creates itself::
+
+    namespace fc<pid>-switch       bridge br0, one port p<i> per host (no address at all)
+    namespace fc<pid>-<host>       lo, eth0 = <address>/<prefix>, the other end of p<i>
+
+Every address lives inside those namespaces: nothing is added to, or sent to, the machine's
+own network. Each node runs as ``ip netns exec fc<pid>-<host> python -m ...``; the
+orchestrator's own node (graph checks, the start call, progress) joins the simulator's host
+(``setns`` of its main thread). Between namespaces Fast DDS only has UDPv4
+(``FASTDDS_BUILTIN_TRANSPORTS=UDPv4``, ``ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET``: LOCALHOST
+would keep discovery on ``lo``). Discovery is one of
+
+* ``multicast`` — SPDP multicast on the bridge (the default);
+* ``peers`` — ``ROS_STATIC_PEERS`` = every host's address, the bridge forwards no multicast;
+* ``server`` — ``fast-discovery-server`` on one host (``network.discovery_server``) and
+  ``ROS_DISCOVERY_SERVER=<address>:11811`` on every node; the recorder and the orchestrator,
+  which need the whole graph, are super clients (``ROS_SUPER_CLIENT=TRUE``). The bridge
+  forwards no multicast (its ports have ``mcast_flood off`` and there is no IGMP querier), so
+  the run shows that nothing needs it. ``formation-run --discovery-server`` selects it.
+
+Without ``hosts:`` everything stays local, as before; ``--discovery-server`` then runs the
+server on 127.0.0.1 (port 5100 + domain id).
+
+Link faults: ``network.partitions`` cuts a host's link (its bridge port down) ``at`` seconds
+after the start call for ``duration`` seconds. The summary then reports, from the bag, each
+follower's gap in controller steps, its braking commands, and the time it took to re-converge
+after the link came back.
+
+Teardown always runs: formation-run calls ``teardown`` in a ``finally`` (also after Ctrl-C or
+SIGTERM); a reaper process (``python -m formation_control.hosts reap fc<pid>-``) that waits
+on a pipe from the orchestrator deletes the namespaces (and any process left in them) if the
+orchestrator itself is killed.
+"""
+
+import ctypes
+import ipaddress
+import os
+from pathlib import Path
+import shlex
+import shutil
+import signal
+import struct
+import subprocess
+import sys
+import threading
+import time
+
+LOCAL = 'local'
+PREFIX = 'fc'
+SWITCH = 'switch'
+BRIDGE = 'br0'
+HOST_IFACE = 'eth0'
+SERVER_PORT = 11811            # fast-discovery-server in the hosts' network
+LOCAL_SERVER_PORT_BASE = 5100  # local runs: 5100 + domain id (below every DDS port)
+SERVER_LABEL = 'discovery_server'
+CLONE_NEWNET = 0x40000000
+REAPER_GRACE = 3.0             # s the reaper lets nodes (SIGTERM'd by PDEATHSIG) exit alone
+GAP_PERIODS = 5                # a follower gap: more than this many periods without a step
+IP_TIMEOUT = 10.0
+PROFILE_VARIABLES = ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE')
+DDS_VARIABLES = ('ROS_STATIC_PEERS', 'ROS_DISCOVERY_SERVER', 'ROS_SUPER_CLIENT')
+
+
+class HostError(RuntimeError):
+    """The hosts could not be set up (no ``ip``, no permission, a failing command)."""
+
+
+# --- plain facts -------------------------------------------------------------------------
+
+def ip_command():
+    """Return the path of iproute2's ``ip`` (HostError if there is none)."""
+    found = shutil.which('ip') or next(
+        (p for p in ('/usr/sbin/ip', '/sbin/ip', '/usr/bin/ip', '/bin/ip') if os.path.exists(p)),
+        None)
+    if found is None:
+        raise HostError('iproute2 (the ip command) is not installed')
+    return found
+
+
+def _ip(*args, check=True, timeout=IP_TIMEOUT):
+    cmd = [ip_command(), *args]
+    try:
+        done = subprocess.run(cmd, stdin=subprocess.DEVNULL, capture_output=True, text=True,
+                              timeout=timeout)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        raise HostError(f'{" ".join(cmd)}: {exc}') from None
+    if check and done.returncode != 0:
+        raise HostError(f'{" ".join(cmd)}: {done.stderr.strip() or done.returncode}')
+    return done
+
+
+def netns_support():
+    """Return (True, '') if network namespaces can be created here, else (False, reason).
+
+    Tries what a run does: create a namespace, give it a veth pair and a bridge, delete it.
+    """
+    name = f'{PREFIX}probe{os.getpid()}'
+    try:
+        _ip('netns', 'add', name)
+    except HostError as exc:
+        return False, f'cannot create a network namespace: {exc}'
+    try:
+        _ip('-n', name, 'link', 'add', BRIDGE, 'type', 'bridge')
+        _ip('-n', name, 'link', 'add', 'p0', 'type', 'veth', 'peer', 'name', 'p1')
+        _ip('-n', name, 'link', 'set', 'p0', 'master', BRIDGE)
+    except HostError as exc:
+        return False, f'no veth pairs or bridges in a network namespace: {exc}'
+    finally:
+        _ip('netns', 'del', name, check=False)
+    return True, ''
+
+
+def namespaces(prefix=PREFIX):
+    """Return the names of the network namespaces starting with ``prefix``."""
+    try:
+        out = _ip('netns', 'list', check=False).stdout
+    except HostError:
+        return []
+    names = [line.split()[0] for line in out.splitlines() if line.strip()]
+    return [n for n in names if n.startswith(prefix)]
+
+
+def namespace_pids(name):
+    """Return the pids of the processes in network namespace ``name``."""
+    try:
+        out = _ip('netns', 'pids', name, check=False).stdout
+    except HostError:
+        return []
+    return [int(p) for p in out.split() if p.isdigit()]
+
+
+def _alive(pid):
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:
+        with open(f'/proc/{pid}/stat', 'rb') as stream:
+            return stream.read().rsplit(b')', 1)[1].split()[0] != b'Z'
+    except OSError:
+        return False
+
+
+def remove_namespace(name, grace=0.0, spare=()):
+    """Kill what still runs in namespace ``name`` (after ``grace`` s) and delete it.
+
+    Every process in the namespace was started in it by this run; ``spare`` pids are skipped
+    (the orchestrator itself, a reaper). Returns the pids that had to be killed.
+    """
+    spare = set(spare) | {os.getpid()}
+    pids = [p for p in namespace_pids(name) if p not in spare]
+    deadline = time.monotonic() + grace
+    while pids and time.monotonic() < deadline:
+        time.sleep(0.05)
+        pids = [p for p in pids if _alive(p)]
+    for pid in pids:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except OSError:
+            pass
+    _ip('netns', 'del', name, check=False)
+    return pids
+
+
+def sweep(prefix, grace=0.0):
+    """Remove every namespace whose name starts with ``prefix`` (hosts first, the switch last)."""
+    names = namespaces(prefix)
+    names.sort(key=lambda n: n.endswith(SWITCH))
+    for name in names:
+        remove_namespace(name, grace)
+    return names
+
+
+# --- entering a namespace (this thread) -----------------------------------------------------
+
+_libc = None
+
+
+def _setns(fd):
+    global _libc
+    if _libc is None:
+        _libc = ctypes.CDLL(None, use_errno=True)
+    if _libc.setns(fd, CLONE_NEWNET) != 0:
+        err = ctypes.get_errno()
+        raise HostError(f'setns: {os.strerror(err)}')
+
+
+# --- the plan: which node runs where, with which DDS settings (pure) ----------------------
+
+class HostPlan:
+    """Where each process of a run goes and how DDS finds the others (no side effects).
+
+    ``hosts`` {name: address} (empty: everything local); ``discovery`` multicast | peers |
+    server; ``multicast`` whether the bridge forwards multicast; ``server`` (host, address,
+    port) of the discovery server or None.
+    """
+
+    def __init__(self, scenario, discovery_server=False, domain_id=0):
+        net = scenario.network or {}
+        self.scenario = scenario
+        self.hosts = dict(scenario.hosts)
+        self.subnet = ipaddress.IPv4Network(net.get('subnet', '10.201.0.0/24'))
+        self.discovery = 'server' if discovery_server else net.get('discovery', 'multicast')
+        self.multicast = net.get('multicast')
+        if self.multicast is None:
+            self.multicast = self.discovery == 'multicast'
+        self.partitions = list(net.get('partitions', []))
+        self.simulator = net.get('simulator', LOCAL)
+        self.recorder = net.get('recorder', LOCAL)
+        self.server = None
+        if self.discovery == 'server':
+            if self.hosts:
+                host = net.get('discovery_server', self.simulator)
+                self.server = (host, self.hosts[host], SERVER_PORT)
+            else:
+                self.server = (LOCAL, '127.0.0.1', LOCAL_SERVER_PORT_BASE + int(domain_id))
+
+    @property
+    def active(self):
+        """Whether the run differs from a plain local run at all."""
+        return bool(self.hosts) or self.server is not None
+
+    def host_of(self, spec):
+        """Return the host a node (a node_params.NodeSpec, or the server) runs on."""
+        if not self.hosts:
+            return LOCAL
+        if spec.role == 'sim':
+            return self.simulator
+        if spec.role == 'recorder':
+            return self.recorder
+        if spec.role == SERVER_LABEL:
+            return self.server[0]
+        if spec.robot is None:        # several followers in one process: one host for all
+            found = {self.scenario.robots[f].host for f in self.scenario.followers}
+            if len(found) != 1:
+                raise HostError('followers on different hosts cannot share one process')
+            return found.pop()
+        return self.scenario.robots[spec.robot].host
+
+    @property
+    def monitor_host(self):
+        """The host of the orchestrator's own node: the simulator's."""
+        return self.simulator if self.hosts else LOCAL
+
+    def environment(self, env, role, discovery_range='LOCALHOST'):
+        """Return ``env`` with the DDS settings of a process of ``role`` on this plan.
+
+        ``role`` is a node role (sim, leader, follower, recorder), ``monitor`` for the
+        orchestrator's node or the server's. The run's shared-memory profile is dropped:
+        between hosts only UDPv4 exists.
+        """
+        env = dict(env)
+        for variable in DDS_VARIABLES:
+            env.pop(variable, None)
+        if self.hosts:
+            env['FASTDDS_BUILTIN_TRANSPORTS'] = 'UDPv4'
+            for variable in PROFILE_VARIABLES:
+                env.pop(variable, None)
+            env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = ('SUBNET' if discovery_range == 'LOCALHOST'
+                                                    else discovery_range)
+        if self.discovery == 'peers' and self.hosts:
+            env['ROS_STATIC_PEERS'] = ';'.join(self.hosts.values())
+        if self.server is not None:
+            _, address, port = self.server
+            env['ROS_DISCOVERY_SERVER'] = f'{address}:{port}'
+            if role in ('recorder', 'monitor'):
+                env['ROS_SUPER_CLIENT'] = 'TRUE'   # they need every endpoint of the graph
+        return env
+
+    def describe(self):
+        """Return one line naming the hosts, their addresses and the discovery."""
+        if not self.hosts:
+            _, address, port = self.server
+            return f'discovery server on {address}:{port} (local run)'
+        if self.discovery == 'server':
+            how = 'discovery server on {}:{}'.format(*self.server[1:])
+        else:
+            how = {'multicast': 'multicast discovery', 'peers': 'static peers'}[self.discovery]
+        return (f'{len(self.hosts)} hosts (network namespaces) on {self.subnet}, UDPv4 only, '
+                f'{how}' + ('' if self.multicast else ', no multicast on the bridge'))
+
+
+# --- the network (side effects) ------------------------------------------------------------
+
+class Network:
+    """The namespaces of one run: create, run commands in them, cut links, tear down."""
+
+    def __init__(self, hosts, subnet, multicast=True, prefix=None):
+        self.hosts = dict(hosts)                 # name -> address
+        self.subnet = ipaddress.IPv4Network(subnet)
+        self.multicast = multicast
+        self.prefix = prefix or f'{PREFIX}{os.getpid()}-'
+        self.switch = self.prefix + SWITCH
+        self.namespace = {h: self.prefix + h for h in self.hosts}
+        self.port = {h: f'p{i}' for i, h in enumerate(self.hosts)}
+        self.created = []
+        self.events = []                         # link changes: dicts (host, up, wall_ns)
+        self._home = None                        # this thread's own netns while entered
+        self._reaper = None
+        self._faults = None
+        self._stop = threading.Event()
+
+    # -- creation ---------------------------------------------------------------------------
+    def create(self):
+        """Create the switch, one namespace per host, veth pairs and addresses."""
+        self._start_reaper()
+        sw = self.switch
+        _ip('netns', 'add', sw)
+        self.created.append(sw)
+        _ip('-n', sw, 'link', 'add', BRIDGE, 'type', 'bridge')
+        _ip('-n', sw, 'link', 'set', BRIDGE, 'up')
+        for host, address in self.hosts.items():
+            ns, port = self.namespace[host], self.port[host]
+            _ip('netns', 'add', ns)
+            self.created.append(ns)
+            # both ends are created in their namespaces: nothing touches this machine's own
+            _ip('-n', sw, 'link', 'add', port, 'type', 'veth', 'peer', 'name', HOST_IFACE,
+                'netns', ns)
+            _ip('-n', sw, 'link', 'set', port, 'master', BRIDGE)
+            if not self.multicast:
+                _ip('netns', 'exec', sw, 'bridge', 'link', 'set', 'dev', port, 'mcast_flood',
+                    'off', 'mcast_router', '0')
+            _ip('-n', sw, 'link', 'set', port, 'up')
+            _ip('-n', ns, 'addr', 'add', f'{address}/{self.subnet.prefixlen}', 'dev',
+                HOST_IFACE)
+            _ip('-n', ns, 'link', 'set', 'lo', 'up')
+            _ip('-n', ns, 'link', 'set', HOST_IFACE, 'up')
+        return self
+
+    def _start_reaper(self):
+        package_root = str(Path(__file__).resolve().parents[1])
+        env = dict(os.environ)
+        env['PYTHONPATH'] = os.pathsep.join([package_root] + [
+            p for p in env.get('PYTHONPATH', '').split(os.pathsep) if p])
+        self._reaper = subprocess.Popen(
+            [sys.executable, '-m', 'formation_control.hosts', 'reap', self.prefix],
+            stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            env=env, start_new_session=True)
+
+    # -- use --------------------------------------------------------------------------------
+    def exec_prefix(self, host):
+        """Return the argv prefix that runs a command on ``host``."""
+        return [ip_command(), 'netns', 'exec', self.namespace[host]]
+
+    def run(self, host, argv, **kwargs):
+        """Run ``argv`` on ``host`` to completion (subprocess.run keywords)."""
+        return subprocess.run(self.exec_prefix(host) + list(argv), **kwargs)
+
+    def set_link(self, host, up):
+        """Bring ``host``'s link to the bridge up or down; record the change."""
+        _ip('-n', self.switch, 'link', 'set', self.port[host], 'up' if up else 'down')
+        self.events.append({'host': host, 'up': bool(up), 'wall_ns': time.time_ns(),
+                            'monotonic': time.monotonic()})
+
+    def enter(self, host):
+        """Move this thread (the caller's) into ``host``'s namespace until ``leave``.
+
+        Sockets and threads created meanwhile belong to that namespace: the orchestrator's
+        rclpy node, created after this, talks to the hosts.
+        """
+        if self._home is not None:
+            raise HostError('already inside a host namespace')
+        home = os.open('/proc/thread-self/ns/net', os.O_RDONLY)
+        fd = os.open(f'/run/netns/{self.namespace[host]}', os.O_RDONLY)
+        try:
+            _setns(fd)
+        except HostError:
+            os.close(home)
+            raise
+        finally:
+            os.close(fd)
+        self._home = home
+
+    def leave(self):
+        """Return this thread to the namespace it was in before ``enter``."""
+        if self._home is None:
+            return
+        try:
+            _setns(self._home)
+        finally:
+            os.close(self._home)
+            self._home = None
+
+    def schedule(self, partitions, start):
+        """Cut and restore links: [(host, at, duration)] seconds after monotonic ``start``."""
+        steps = sorted([(start + at, host, False) for host, at, _ in partitions]
+                       + [(start + at + d, host, True) for host, at, d in partitions])
+        if not steps:
+            return
+
+        def run():
+            for when, host, up in steps:
+                if self._stop.wait(max(0.0, when - time.monotonic())):
+                    return
+                try:
+                    self.set_link(host, up)
+                except HostError as exc:
+                    self.events.append({'host': host, 'up': up, 'error': str(exc),
+                                        'wall_ns': time.time_ns(),
+                                        'monotonic': time.monotonic()})
+        self._faults = threading.Thread(target=run, name='link-faults', daemon=True)
+        self._faults.start()
+
+    # -- teardown ---------------------------------------------------------------------------
+    def teardown(self):
+        """Delete every namespace of the run (killing what still runs there); idempotent.
+
+        Interrupts (a second Ctrl-C) do not stop it halfway.
+        """
+        steps = [self._stop.set, self._join_faults, self.leave]
+        steps += [lambda ns=ns: remove_namespace(ns, spare=self._spare())
+                  for ns in sorted(self.created, key=lambda n: n == self.switch)]
+        steps.append(self._stop_reaper)
+        for step in steps:
+            for _ in range(3):
+                try:
+                    step()
+                    break
+                except KeyboardInterrupt:
+                    continue
+                except (HostError, OSError):
+                    break
+        self.created = [n for n in self.created if n in namespaces(self.prefix)]
+
+    def _spare(self):
+        return [self._reaper.pid] if self._reaper is not None else []
+
+    def _join_faults(self):
+        if self._faults is not None:
+            self._faults.join(timeout=5.0)
+
+    def _stop_reaper(self):
+        if self._reaper is None:
+            return
+        try:
+            self._reaper.stdin.close()
+        except OSError:
+            pass
+        try:
+            self._reaper.wait(timeout=5.0)
+        except subprocess.TimeoutExpired:
+            self._reaper.kill()
+            self._reaper.wait()
+        self._reaper = None
+
+
+def reap(prefix):
+    """Run the reaper: wait for EOF on stdin (the orchestrator's end), then sweep ``prefix``."""
+    for sig in (signal.SIGINT, signal.SIGHUP, signal.SIGPIPE):
+        signal.signal(sig, signal.SIG_IGN)
+    try:
+        while sys.stdin.buffer.read(4096):
+            pass
+    except OSError:
+        pass
+    sweep(prefix, grace=REAPER_GRACE)
+
+
+# --- formation-run glue -------------------------------------------------------------------
+
+class ServerSpec:
+    """The discovery server as a process of the run (the NodeSpec attributes it needs)."""
+
+    label = SERVER_LABEL
+    role = SERVER_LABEL
+    robot = None
+    namespace = ''
+    node_name = 'fast-discovery-server'
+    fqn = 'fast-discovery-server'
+    respawn = False
+
+
+def discovery_server_executable():
+    """Return the path of ``fast-discovery-server`` (next to the Python, else on PATH)."""
+    beside = Path(sys.executable).parent / 'fast-discovery-server'
+    if beside.exists():
+        return str(beside)
+    found = shutil.which('fast-discovery-server')
+    if found is None:
+        raise HostError('fast-discovery-server not found (it comes with the Jazzy wheels, in '
+                        "the venv's bin/)")
+    return found
+
+
+class Placement:
+    """What ``place`` set up for one run: the plan, the network (or None), the server."""
+
+    def __init__(self, plan, network):
+        self.plan = plan
+        self.network = network
+        self.server_proc = None
+        self.nodes = {}            # host -> [labels]
+        self.commands = {}         # label -> the command without the host's prefix
+
+    def started(self, start):
+        """Schedule the link faults: the run started stepping at monotonic ``start``."""
+        if self.network is not None and self.plan.partitions:
+            self.network.schedule(self.plan.partitions, start)
+
+    def teardown(self):
+        if self.network is not None:
+            self.network.teardown()
+
+
+def place(orch, process_class):
+    """Put the run's processes on their hosts; return a Placement, or None for a local run.
+
+    Called at the end of Orchestrator.prepare: creates the namespaces, prefixes every node's
+    command with its host, sets each process's DDS environment (and the orchestrator's own),
+    adds the discovery server as the first process, writes ``hosts/<host>.sh`` (how to start
+    that host's nodes by hand) and moves the orchestrator's thread into the simulator's host.
+    """
+    sc = orch.scenario
+    plan = HostPlan(sc, getattr(orch.args, 'discovery_server', False), orch.domain_id)
+    if not plan.active:
+        return None
+    placement = Placement(plan, None)
+    orch.network = placement          # torn down by the orchestrator even if creation fails
+    discovery_range = getattr(orch.args, 'discovery_range', 'LOCALHOST')
+    if plan.hosts:
+        placement.network = Network(plan.hosts, plan.subnet, plan.multicast,
+                                    prefix=f'{PREFIX}{os.getpid()}-')
+        placement.network.create()    # a partial network is torn down all the same
+        profile = orch.run_dir / 'fastdds.xml'
+        if profile.exists():
+            profile.unlink()          # the shared-memory profile has no use between hosts
+    for proc in orch.procs:
+        proc.env = plan.environment(proc.env, proc.spec.role, discovery_range)
+    if plan.server is not None:
+        host, address, port = plan.server
+        env = plan.environment(orch.procs[0].env, 'monitor', discovery_range)
+        env.pop('ROS_DISCOVERY_SERVER', None)
+        command = [discovery_server_executable(), '-i', '0', '-l', address, '-p', str(port)]
+        server = process_class(ServerSpec(), command, orch.run_dir / 'logs' /
+                               f'{SERVER_LABEL}.log', env, str(orch.run_dir))
+        orch.procs.insert(0, server)
+        placement.server_proc = server
+    for proc in orch.procs:
+        host = plan.host_of(proc.spec)
+        placement.nodes.setdefault(host, []).append(proc.label)
+        placement.commands[proc.label] = list(proc.command)
+        if placement.network is not None:
+            proc.command = placement.network.exec_prefix(host) + proc.command
+    own = plan.environment(os.environ, 'monitor', discovery_range)
+    for variable in set(os.environ) - set(own):
+        del os.environ[variable]
+    os.environ.update(own)
+    write_host_scripts(orch, placement)
+    if placement.network is not None:
+        placement.network.enter(plan.monitor_host)
+    if not orch.args.quiet:
+        orch.progress.say(plan.describe())
+        for host, labels in placement.nodes.items():
+            where = f'{host} ({plan.hosts[host]})' if host in plan.hosts else host
+            orch.progress.say(f'  {where}: {", ".join(labels)}')
+    return placement
+
+
+def write_host_scripts(orch, placement):
+    """Write ``hosts/<host>.sh``: the environment and commands of that host's processes.
+
+    Each is what a real machine of that name would run (paths are those of this run).
+    """
+    folder = orch.run_dir / 'hosts'
+    folder.mkdir(exist_ok=True)
+    keys = ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE', 'FASTDDS_BUILTIN_TRANSPORTS',
+            'ROS_STATIC_PEERS', 'ROS_DISCOVERY_SERVER', 'ROS_SUPER_CLIENT') + PROFILE_VARIABLES
+    for host, labels in placement.nodes.items():
+        lines = ['#!/bin/sh',
+                 f'# Host {host} of run {orch.run_dir.name} ({placement.plan.describe()}).',
+                 '# What formation-run started there; on a real machine run the same from',
+                 '# the run directory (copy params/ along).',
+                 f'cd {shlex.quote(str(orch.run_dir))}']
+        for proc in orch.procs:
+            if proc.label not in labels:
+                continue
+            env = ' '.join(f'{k}={shlex.quote(proc.env[k])}' for k in keys if k in proc.env)
+            argv = placement.commands[proc.label]
+            lines.append(f'env {env} {" ".join(shlex.quote(a) for a in argv)} &')
+        lines.append('wait')
+        (folder / f'{host}.sh').write_text('\n'.join(lines) + '\n', encoding='utf-8')
+
+
+def teardown(placement):
+    """Tear down what ``place`` set up (None: nothing); safe to call more than once."""
+    if placement is not None:
+        placement.teardown()
+
+
+# --- what the run shows: gaps, braking, re-convergence, loop timing ------------------------
+
+def _header_stamp(raw):
+    fmt = '<iI' if raw[1] == 1 else '>iI'
+    sec, nanosec = struct.unpack_from(fmt, raw, 4)
+    return sec * 1_000_000_000 + nanosec
+
+
+def loop_timing(bag_dir, robots):
+    """Return per robot the timing of its cmd_accel as recorded (realtime runs).
+
+    ``period_p50/p99`` (s): intervals between arrivals at the recorder; ``latency_p50/p99``
+    (s): arrival time minus the command's stamp (the odometry it answers, stamped by the
+    simulator on the same clock): odometry out → command back, the network both ways
+    included. ``count``: commands recorded.
+    """
+    import numpy as np
+    from formation_control.bag import open_bag
+    out = {}
+    with open_bag(bag_dir) as bag:
+        for robot in robots:
+            log, lat = [], []
+            for msg in bag.messages([f'/{robot}/cmd_accel']):
+                log.append(msg.log_time_ns)
+                lat.append(msg.log_time_ns - _header_stamp(msg.data))
+            if len(log) < 3:
+                out[robot] = None
+                continue
+            periods = np.diff(np.array(log, dtype=np.int64)) / 1e9
+            latency = np.array(lat, dtype=np.int64) / 1e9
+            p50, p99 = np.percentile(periods, [50, 99])
+            l50, l99 = np.percentile(latency, [50, 99])
+            out[robot] = {'count': len(log), 'period_p50': float(p50), 'period_p99': float(p99),
+                          'latency_p50': float(l50), 'latency_p99': float(l99)}
+    return out
+
+
+def _band_exit(t, e, band):
+    import numpy as np
+    outside = np.abs(e) > band
+    return float(t[np.flatnonzero(outside)[-1]]) if outside.any() else None
+
+
+def partition_effects(run, cut_t, restore_t, period):
+    """Return, per follower, what a link cut from ``cut_t`` to ``restore_t`` (run time) did.
+
+    For each follower whose controller steps have a gap (more than GAP_PERIODS periods)
+    overlapping the cut: the gap (last step before, first step after), the braking commands
+    recorded inside it (commands whose stamp has no formation output: Follower.brake), and the
+    re-convergence: the time after ``restore_t`` from which |e_l| and |e_ψ| stay inside the
+    band they held in the 2 s before the cut (or 2 % of their peak after it, if larger).
+    """
+    import numpy as np
+    effects = {}
+    for name, s in run.followers.items():
+        if len(s) < 2:
+            continue
+        gaps = np.flatnonzero(np.diff(s.t) > GAP_PERIODS * period)
+        hit = [i for i in gaps if s.t[i + 1] >= cut_t and s.t[i] <= restore_t + 1.0]
+        if not hit:
+            continue
+        i = max(hit, key=lambda k: s.t[k + 1] - s.t[k])
+        start, end = float(s.t[i]), float(s.t[i + 1])
+        steps = set(int(x) for x in s.stamps_ns)
+        cmds = run.commands.get(name)
+        braking = []
+        if cmds is not None and len(cmds):
+            braking = [float(t) for t, st in zip(cmds.t, cmds.stamps_ns)
+                       if start < t < end and int(st) not in steps]
+        before = (s.t >= cut_t - 2.0) & (s.t < cut_t)
+        after = s.t >= end
+        entry = {'gap_start': start, 'gap_end': end, 'gap': end - start,
+                 'braking_commands': len(braking),
+                 'braking_start': braking[0] if braking else None,
+                 'braking_end': braking[-1] if braking else None,
+                 'peak_e_l': None, 'peak_e_psi': None, 'reconverged_after': None}
+        if after.any():
+            t_after = s.t[after]
+            exits = []
+            for field in ('e_l', 'e_psi'):
+                e = getattr(s, field)
+                peak = float(np.nanmax(np.abs(e[after])))
+                entry[f'peak_{field}'] = peak
+                held = float(np.nanmax(np.abs(e[before]))) if before.any() else 0.0
+                exits.append(_band_exit(t_after, e[after], max(held, 0.02 * peak)))
+            last_out = max((x for x in exits if x is not None), default=float(t_after[0]))
+            settled = last_out < float(t_after[-1])
+            entry['reconverged_after'] = (max(0.0, last_out - restore_t) if settled else None)
+        effects[name] = entry
+    return effects
+
+
+def _follower_log_brakes(orch, follower):
+    """Return (braking warnings, braking commands at exit) from a follower's log."""
+    import re
+    path = orch.run_dir / 'logs' / f'{follower}_follower_controller.log'
+    try:
+        text = path.read_text(encoding='utf-8', errors='replace')
+    except OSError:
+        return None, None
+    warnings = len(re.findall(r'braking: ', text))
+    found = re.findall(r'(\d+) braking commands', text)
+    return warnings, (int(found[-1]) if found else None)
+
+
+def report(orch, run, result, out):
+    """Add the network section to the run's summary and metrics.json (no-op when local)."""
+    placement = getattr(orch, 'network', None)
+    if placement is None:
+        return
+    plan = placement.plan
+    section = {'discovery': plan.discovery, 'multicast': plan.multicast,
+               'hosts': {h: {'address': plan.hosts.get(h), 'nodes': labels,
+                             'namespace': (placement.network.namespace.get(h)
+                                           if placement.network else None)}
+                         for h, labels in placement.nodes.items()}}
+    if placement.network is not None:
+        section['switch'] = placement.network.switch
+    lines = [f'network: {plan.describe()}']
+    for host, info in section['hosts'].items():
+        lines.append(f'  {host} {info["address"] or ""}: {", ".join(info["nodes"])}'
+                     .replace('  :', ':'))
+    sc = orch.scenario
+    events = list(placement.network.events) if placement.network is not None else []
+    cuts = []
+    for host, at, duration in plan.partitions:
+        down = next((e for e in events if e['host'] == host and not e['up']
+                     and 'error' not in e and e['monotonic'] >= orch.stepping[0] + at - 0.5),
+                    None)
+        up = next((e for e in events if e['host'] == host and e['up'] and down is not None
+                   and e['monotonic'] >= down['monotonic']), None)
+        cut = {'host': host, 'at': at, 'duration': duration, 'effects': {}}
+        if down is None:
+            cut['done'] = False
+            lines.append(f'partition of {host} at {at:g} s: not done (the run ended first)')
+            cuts.append(cut)
+            continue
+        cut['done'] = True
+        cut['down_wall_ns'] = down['wall_ns']
+        cut['up_wall_ns'] = up['wall_ns'] if up else None
+        if run is not None and run.mode == 'realtime':
+            cut_t = (down['wall_ns'] - run.origin_ns) / 1e9
+            restore_t = ((up['wall_ns'] - run.origin_ns) / 1e9 if up
+                         else cut_t + duration)
+            cut['down_t'], cut['up_t'] = cut_t, restore_t
+            lines.append(f'partition: link of {host} down at t = {cut_t:.2f} s, up at '
+                         f't = {restore_t:.2f} s')
+            effects = partition_effects(run, cut_t, restore_t, sc.control_period)
+            for name, eff in effects.items():
+                warnings, total = _follower_log_brakes(orch, name)
+                eff['braking_warnings_in_log'] = warnings
+                eff['braking_commands_at_exit'] = total
+                brake = (f'{eff["braking_commands"]} braking commands recorded '
+                         f'(t = {eff["braking_start"]:.2f}-{eff["braking_end"]:.2f} s)'
+                         if eff['braking_commands'] else 'no braking command recorded')
+                again = (f're-converged {eff["reconverged_after"]:.2f} s after the link came '
+                         'back' if eff['reconverged_after'] is not None
+                         else 'NOT re-converged by the end')
+                peak = (f' (peak |e_l| {eff["peak_e_l"]:.3f} m, |e_psi| '
+                        f'{eff["peak_e_psi"]:.3f} rad)' if eff['peak_e_l'] is not None else '')
+                lines.append(f'  {name}: no controller step for {eff["gap"]:.2f} s (t = '
+                             f'{eff["gap_start"]:.2f}-{eff["gap_end"]:.2f} s), {brake}; '
+                             f'{again}{peak}')
+            if not effects:
+                lines.append('  no follower lost a controller step')
+            cut['effects'] = effects
+        else:
+            lines.append(f'partition: link of {host} down for {duration:g} s at {at:g} s '
+                         '(wall clock; lockstep waits for the link)')
+        cuts.append(cut)
+    section['partitions'] = cuts
+    if run is not None and run.mode == 'realtime':
+        timing = loop_timing(orch.bag_dir, list(sc.robots))
+        section['loop_timing'] = timing
+        for robot, t in timing.items():
+            if t is None:
+                continue
+            lines.append(f'  {robot} cmd_accel at the recorder: period p50 '
+                         f'{t["period_p50"] * 1e3:.1f} ms, p99 {t["period_p99"] * 1e3:.1f} ms;'
+                         f' odometry-to-command latency p50 {t["latency_p50"] * 1e3:.1f} ms, '
+                         f'p99 {t["latency_p99"] * 1e3:.1f} ms')
+    result['network'] = section
+    print('\n'.join(lines), file=out)
+
+
+def main(argv=None):
+    """``python -m formation_control.hosts reap PREFIX`` | ``check`` | ``sweep PREFIX``."""
+    argv = sys.argv[1:] if argv is None else argv
+    if len(argv) == 2 and argv[0] == 'reap':
+        reap(argv[1])
+        return 0
+    if len(argv) == 2 and argv[0] == 'sweep':
+        for name in sweep(argv[1]):
+            print(f'removed {name}')
+        return 0
+    if argv == ['check']:
+        ok, reason = netns_support()
+        print('network namespaces: ' + ('available' if ok else reason))
+        return 0 if ok else 1
+    print('usage: python -m formation_control.hosts check | sweep PREFIX | reap PREFIX',
+          file=sys.stderr)
+    return 2
+
+
+if __name__ == '__main__':
+    sys.exit(main())
