@@ -1,19 +1,27 @@
 """A recorded run's bag → per-follower time series → the formation metrics.
 
-``load_run(bag, scenario=None)`` reads a bag written by the recorder (formation_control.bag)
-and returns a ``RunData`` holding
+``load_run(bag, scenario=None)`` reads a bag written by the recorder (formation_control.bag),
+or any rosbag2/MCAP bag holding the same topics, and returns a ``RunData`` holding
 
 * per robot its odometry (one sample per stamp: x, y, q_z, q_w, v, v_lat, ω and θ),
 * per robot its cmd_accel (a, β) per stamp,
 * per follower the series at each control stamp t_n < duration: e_l, e_ψ (formation/error),
-  l, ψ (formation/measured), s (formation/sliding), d̂ (formation/disturbance_estimate), the
-  follower's command (a, β) and, with the scenario and an observer, the NDOB estimation
-  error e_d = d_ℓ − d̂.
+  l, ψ (formation/measured), l_d, ψ_d (formation/desired), s (formation/sliding), d̂
+  (formation/disturbance_estimate), the follower's command (a, β) and, with the scenario and
+  an observer, the NDOB estimation error e_d = d_ℓ − d̂.
 
-Re-sent duplicates (the same stamp published twice, e.g. after a lockstep re-send) are
-dropped: the first message of each stamp is kept. Times: t = (stamp_ns − origin_ns) / 1e9 with
-origin 0 in lockstep (so t_n = n·T_ns / 1e9 exactly as in the offline loop) and the first
-odometry stamp in realtime.
+Every series also keeps the log time (the recorder's receipt time) of each kept message in
+``log_ns``. Re-sent duplicates (the same stamp published twice, e.g. after a lockstep
+re-send) are dropped: the first message of each stamp is kept; ``duplicates`` counts them per
+topic. Times: t = (stamp_ns − origin_ns) / 1e9 with origin 0 in lockstep (so t_n = n·T_ns / 1e9
+exactly as in the offline loop) and the first odometry stamp in realtime.
+
+Reading streams the bag one chunk at a time and decodes only the topics the series use,
+straight from their CDR bytes (the few fields needed, copied bit for bit; other encodings go
+through rclpy's deserialization): memory holds the series, not the messages. What cannot be
+read (a cut or damaged file, undecodable messages, a topic of a type not installed here, a
+topic with an unexpected type) is listed in ``problems``; ``notes`` holds what is unusual but
+loses nothing (a directory without metadata.yaml).
 
 The true lumped disturbance d_ℓ is computed exactly as formation_control.closed_loop does:
 ``lumped_disturbance`` with the FormationState of the recorded odometry (built through
@@ -26,34 +34,151 @@ e_d there is an approximation.
 The scenario is the run's ``scenario.yaml`` next to the bag when not given.
 """
 
-import bisect
+from array import array
 from pathlib import Path
+import struct
 
 import numpy as np
 
-from formation_control.bag import deserialize, open_bag
+from formation_control.bag import deserialize, message_definition, open_bag
 from formation_control.geometry import FormationState, RobotMeasurement
 from formation_control.metrics import follower_metrics, format_metric, METRIC_KEYS
 
 ODOM_TYPE = 'nav_msgs/msg/Odometry'
 ACCEL_TYPE = 'geometry_msgs/msg/AccelStamped'
 VECTOR_TYPE = 'geometry_msgs/msg/Vector3Stamped'
+CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
+FLOAT64_TYPE = 'std_msgs/msg/Float64'
+MIN_DISTANCE_TOPIC = '/unicycle_sim/min_distance'
 ODOM_FIELDS = ('x', 'y', 'qz', 'qw', 'v', 'v_lat', 'omega')
 FORMATION_TOPICS = {'error': ('e_l', 'e_psi'), 'measured': ('l', 'psi'),
-                    'sliding': ('s_l', 's_psi'), 'disturbance_estimate': ('dhat_l', 'dhat_psi')}
+                    'desired': ('l_d', 'psi_d'), 'sliding': ('s_l', 's_psi'),
+                    'disturbance_estimate': ('dhat_l', 'dhat_psi')}
+NS_PER_S = 1_000_000_000
 
 
-def _stamp(msg):
-    return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+# --- CDR decoding of the few fields the series need ------------------------------------------
 
+_ENDIAN = {b'\x00\x01': '<', b'\x00\x00': '>'}      # plain CDR, little / big endian
+_HEAD = {e: struct.Struct(e + 'iII') for e in '<>'}   # stamp sec, nanosec, frame_id length
+_U32 = {e: struct.Struct(e + 'I') for e in '<>'}
+# Odometry from pose.pose.position.x: x, y, (z, q_x, q_y), q_z, q_w, (pose covariance 36 d),
+# twist.linear.x, .y, (.z, angular.x, .y), angular.z
+_ODOM = {e: struct.Struct(e + '2d24x2d288x2d24xd') for e in '<>'}
+_ACCEL = {e: struct.Struct(e + 'd32xd') for e in '<>'}    # accel.linear.x, accel.angular.z
+_VECTOR = {e: struct.Struct(e + '2d') for e in '<>'}      # vector.x, vector.y
+_CLOCK = {e: struct.Struct(e + 'iI') for e in '<>'}
+_DOUBLE = {e: struct.Struct(e + 'd') for e in '<>'}
+
+
+def _decode_odom(data):
+    e = _ENDIAN[data[:2]]
+    sec, nsec, n = _HEAD[e].unpack_from(data, 4)
+    off = 16 + n
+    off += -(off - 4) & 3
+    off += 4 + _U32[e].unpack_from(data, off)[0]
+    off += -(off - 4) & 7
+    return sec * NS_PER_S + nsec, _ODOM[e].unpack_from(data, off)
+
+
+def _stamped_decoder(structs):
+    def decode(data):
+        e = _ENDIAN[data[:2]]
+        sec, nsec, n = _HEAD[e].unpack_from(data, 4)
+        off = 16 + n
+        off += -(off - 4) & 7
+        return sec * NS_PER_S + nsec, structs[e].unpack_from(data, off)
+    return decode
+
+
+def _decode_clock(data):
+    sec, nsec = _CLOCK[_ENDIAN[data[:2]]].unpack_from(data, 4)
+    return sec * NS_PER_S + nsec, ()
+
+
+def _decode_float64(data):
+    return 0, _DOUBLE[_ENDIAN[data[:2]]].unpack_from(data, 4)
+
+
+def _stamp(stamp):
+    return stamp.sec * NS_PER_S + stamp.nanosec
+
+
+def _slow_fields(type_name, msg):
+    """Return (stamp, fields) of a deserialized message (for non-plain CDR encodings)."""
+    if type_name == ODOM_TYPE:
+        p, q, tw = msg.pose.pose.position, msg.pose.pose.orientation, msg.twist.twist
+        return _stamp(msg.header.stamp), (p.x, p.y, q.z, q.w, tw.linear.x, tw.linear.y,
+                                          tw.angular.z)
+    if type_name == ACCEL_TYPE:
+        return _stamp(msg.header.stamp), (msg.accel.linear.x, msg.accel.angular.z)
+    if type_name == VECTOR_TYPE:
+        return _stamp(msg.header.stamp), (msg.vector.x, msg.vector.y)
+    if type_name == CLOCK_TYPE:
+        return _stamp(msg.clock), ()
+    return 0, (float(msg.data),)
+
+
+DECODERS = {ODOM_TYPE: (_decode_odom, 7), ACCEL_TYPE: (_stamped_decoder(_ACCEL), 2),
+            VECTOR_TYPE: (_stamped_decoder(_VECTOR), 2), CLOCK_TYPE: (_decode_clock, 0),
+            FLOAT64_TYPE: (_decode_float64, 1)}
+
+
+def decode(type_name, data):
+    """Return (stamp_ns, fields) of one serialized message of a type in ``DECODERS``.
+
+    Plain CDR is unpacked directly; any other encoding is deserialized by rclpy. Raises
+    ValueError when the bytes are not a message of that type.
+    """
+    fast, _ = DECODERS[type_name]
+    try:
+        return fast(data)
+    except KeyError:        # not plain CDR: let rclpy deserialize it
+        pass
+    except struct.error as exc:
+        raise ValueError(f'truncated or malformed {type_name} message ({exc})') from None
+    try:
+        return _slow_fields(type_name, deserialize(bytes(data), type_name))
+    except Exception as exc:  # noqa: BLE001 - rclpy raises plain exceptions here
+        raise ValueError(f'cannot deserialize {type_name} ({exc})') from None
+
+
+class _Sink:
+    """Every decoded message of one topic, in compact arrays (stamps, log times, values)."""
+
+    __slots__ = ('type', 'width', 'stamps', 'logs', 'values', 'bad', 'first_error')
+
+    def __init__(self, type_name):
+        self.type = type_name
+        self.width = DECODERS[type_name][1]
+        self.stamps = array('q')
+        self.logs = array('q')
+        self.values = array('d')
+        self.bad = 0
+        self.first_error = None
+
+    def first_per_stamp(self):
+        """Return (stamps, log times, values (n, width), duplicates), first message per stamp."""
+        stamps = np.frombuffer(self.stamps, dtype=np.int64) if len(self.stamps) else \
+            np.zeros(0, dtype=np.int64)
+        logs = np.frombuffer(self.logs, dtype=np.int64) if len(self.logs) else \
+            np.zeros(0, dtype=np.int64)
+        values = (np.frombuffer(self.values, dtype=float) if len(self.values) else
+                  np.zeros(0)).reshape(len(stamps), self.width)
+        unique, index = np.unique(stamps, return_index=True)
+        return unique, logs[index], values[index], len(stamps) - len(unique)
+
+
+# --- results --------------------------------------------------------------------------------
 
 class Series:
-    """Samples per stamp: ``stamps_ns`` (int64), ``t`` (s) and one float array per field."""
+    """Samples per stamp: ``stamps_ns`` (int64), ``t`` (s), ``log_ns`` and arrays per field."""
 
-    def __init__(self, stamps_ns, t, fields):
+    def __init__(self, stamps_ns, t, fields, log_ns=None):
         self.stamps_ns = stamps_ns
         self.t = t
         self.fields = fields
+        self.log_ns = log_ns
 
     def __getattr__(self, name):
         try:
@@ -68,6 +193,13 @@ class Series:
         """Return {field: value} of the last sample."""
         return {k: float(v[-1]) for k, v in self.fields.items()}
 
+    def nbytes(self):
+        """Return the bytes held by the series' arrays."""
+        arrays = [self.stamps_ns, self.t] + list(self.fields.values())
+        if self.log_ns is not None:
+            arrays.append(self.log_ns)
+        return sum(a.nbytes for a in arrays)
+
 
 def find_scenario(bag_path):
     """Return the run's scenario.yaml next to ``bag_path`` (a run directory's bag/), or None."""
@@ -75,32 +207,6 @@ def find_scenario(bag_path):
     for candidate in (path.parent / 'scenario.yaml', path / 'scenario.yaml'):
         if candidate.is_file():
             return candidate
-    return None
-
-
-class _Collector:
-    """First message per (topic, stamp), decoded to the few fields needed."""
-
-    def __init__(self):
-        self.data = {}      # topic -> {stamp: tuple}
-
-    def add(self, topic, stamp, values):
-        per = self.data.setdefault(topic, {})
-        if stamp not in per:
-            per[stamp] = values
-            return True
-        return False
-
-
-def _decode(type_name, raw):
-    msg = deserialize(raw, type_name)
-    if type_name == ODOM_TYPE:
-        p, q, tw = msg.pose.pose.position, msg.pose.pose.orientation, msg.twist.twist
-        return _stamp(msg), (p.x, p.y, q.z, q.w, tw.linear.x, tw.linear.y, tw.angular.z)
-    if type_name == ACCEL_TYPE:
-        return _stamp(msg), (msg.accel.linear.x, msg.accel.angular.z)
-    if type_name == VECTOR_TYPE:
-        return _stamp(msg), (msg.vector.x, msg.vector.y)
     return None
 
 
@@ -115,7 +221,9 @@ class RunData:
         self.end_ns = None
         self.robots = {}           # name -> Series of odometry
         self.commands = {}         # name -> Series (a, beta)
-        self.followers = {}        # name -> Series (e_l, e_psi, l, psi, s_*, dhat_*, a, beta)
+        self.followers = {}        # name -> Series (e_l, e_psi, l, psi, l_d, psi_d, s_*, dhat_*,
+        #                            a, beta)
+        self.leaders_of = {}       # follower -> leader (None when unknown)
         self.disturbance_error = {}  # follower -> (ed_l, ed_psi) arrays, or None
         self.topic_counts = {}     # topic -> messages in the bag
         self.topic_types = {}
@@ -123,6 +231,8 @@ class RunData:
         self.min_distance_sim = None
         self.clock_end_ns = None
         self.truncated = None      # None, or why the bag is incomplete
+        self.problems = []         # what could not be read or analysed
+        self.notes = []            # unusual but harmless
 
     # -- results --------------------------------------------------------------------------
     def metrics(self):
@@ -158,9 +268,67 @@ class RunData:
         last = self.robots[robot].last()
         return RobotMeasurement.from_odom_fields(*(last[k] for k in ODOM_FIELDS))
 
+    def nbytes(self):
+        """Return the bytes held by every series array (the output of the analysis)."""
+        total = sum(s.nbytes() for group in (self.robots, self.commands, self.followers)
+                    for s in group.values())
+        for ed in self.disturbance_error.values():
+            if ed is not None:
+                total += ed[0].nbytes + ed[1].nbytes
+        return total
+
+
+# --- reading --------------------------------------------------------------------------------
+
+def _robot_names(scenario, types):
+    if scenario is not None:
+        return list(scenario.robots)
+    return sorted(t.split('/')[1] for t, ty in types.items()
+                  if t.endswith('/odom') and t.count('/') == 2)
+
+
+def _follower_names(scenario, types):
+    if scenario is not None:
+        return {f: scenario.robots[f].leader for f in scenario.followers}
+    out = {}
+    for topic in sorted(types):
+        parts = topic.split('/')
+        if len(parts) == 4 and parts[2:] == ['formation', 'error']:
+            out[parts[1]] = None
+    return out
+
+
+def _type_installed(type_name):
+    if not type_name:
+        return False
+    try:
+        message_definition(type_name)
+    except (LookupError, ValueError):
+        return False
+    return True
+
+
+def _wanted_topics(run, robots, followers):
+    """Return {topic: expected type} of the topics the series are made of."""
+    wanted = {}
+    for r in robots:
+        wanted[f'/{r}/odom'] = ODOM_TYPE
+        wanted[f'/{r}/cmd_accel'] = ACCEL_TYPE
+    for f in followers:
+        for name in FORMATION_TOPICS:
+            wanted[f'/{f}/formation/{name}'] = VECTOR_TYPE
+    wanted[MIN_DISTANCE_TOPIC] = FLOAT64_TYPE
+    if run.scenario is None:
+        wanted['/clock'] = CLOCK_TYPE   # the end of a lockstep run without its scenario
+    return wanted
+
 
 def load_run(bag_path, scenario=None):
-    """Read a run's bag; ``scenario`` is a Scenario, a path, or None (scenario.yaml if found)."""
+    """Read a run's bag; ``scenario`` is a Scenario, a path, or None (scenario.yaml if found).
+
+    Raises formation_control.bag.BagError when there is no readable bag at ``bag_path``; a
+    damaged bag loads what can be read and says what could not in ``problems``.
+    """
     from formation_control.scenario import load_scenario
     if scenario is None:
         found = find_scenario(bag_path)
@@ -168,39 +336,67 @@ def load_run(bag_path, scenario=None):
     elif isinstance(scenario, (str, Path)):
         scenario = load_scenario(scenario)
     run = RunData(bag_path, scenario)
-    collector = _Collector()
+    sinks = {}
     with open_bag(bag_path) as reader:
-        if reader.truncated:
-            run.truncated = reader.truncation_reason or 'truncated'
+        if reader.path.is_dir() and reader.metadata is None:
+            run.notes.append(f"'{reader.path}' has no metadata.yaml: its .mcap files were read "
+                             'directly')
         for info in reader.topics():
             run.topic_counts[info.name] = info.count
             run.topic_types[info.name] = info.type
-        # only what the series need (formation/desired is not used; /clock only gives the
-        # end of a lockstep run without its scenario)
-        wanted = [name for name, type_name in run.topic_types.items()
-                  if (type_name in (ODOM_TYPE, ACCEL_TYPE, VECTOR_TYPE)
-                      and not name.endswith('/formation/desired'))
-                  or name == '/unicycle_sim/min_distance'
-                  or (name == '/clock' and scenario is None)]
-        for topic, type_name, _, raw in reader.messages(wanted):
-            if topic == '/clock':
-                msg = deserialize(raw, type_name)
-                stamp = msg.clock.sec * 1_000_000_000 + msg.clock.nanosec
-                run.clock_end_ns = max(stamp, run.clock_end_ns or 0)
+        robots = _robot_names(scenario, run.topic_types)
+        followers = _follower_names(scenario, run.topic_types)
+        run.leaders_of = followers
+        for topic, type_name in run.topic_types.items():
+            if not _type_installed(type_name):
+                run.problems.append(
+                    f"topic '{topic}': unknown message type "
+                    f"'{type_name or '(no schema)'}' (not installed here): its "
+                    f'{run.topic_counts[topic]} messages are not analysed')
+        for topic, expected in _wanted_topics(run, robots, followers).items():
+            found = run.topic_types.get(topic)
+            if found is None:
                 continue
-            if topic == '/unicycle_sim/min_distance':
-                run.min_distance_sim = float(deserialize(raw, type_name).data)
+            if found != expected:
+                run.problems.append(f"topic '{topic}' has type '{found}', not '{expected}': "
+                                    'it is not analysed')
                 continue
-            decoded = _decode(type_name, raw)
-            if decoded is None:
-                continue
-            if not collector.add(topic, *decoded):
-                run.duplicates[topic] = run.duplicates.get(topic, 0) + 1
-    _build(run, collector.data)
+            sinks[topic] = _Sink(expected)
+        _read(reader, sinks)
+        run.problems[:0] = reader.problems
+        if reader.truncated:
+            run.truncated = reader.truncation_reason or 'truncated'
+    for topic, sink in sinks.items():
+        if sink.bad:
+            run.problems.append(f"topic '{topic}': {sink.bad} messages could not be decoded "
+                                f'({sink.first_error})')
+    _build(run, sinks, robots, followers)
     return run
 
 
-def _time_frame(run, odom):
+def _read(reader, sinks):
+    """Stream the messages of the sinks' topics into them."""
+    table = {topic: (sink, DECODERS[sink.type][0]) for topic, sink in sinks.items()}
+    for topic, type_name, log_ns, data in reader.messages(list(sinks)):
+        sink, fast = table[topic]
+        try:
+            try:
+                stamp, values = fast(data)
+            except KeyError:
+                stamp, values = decode(type_name, data)
+            except struct.error as exc:
+                raise ValueError(f'truncated or malformed {type_name} message ({exc})') from None
+        except ValueError as exc:
+            sink.bad += 1
+            if sink.first_error is None:
+                sink.first_error = str(exc)
+            continue
+        sink.stamps.append(stamp)
+        sink.logs.append(log_ns)
+        sink.values.extend(values)
+
+
+def _time_frame(run, first_odom_stamps):
     """Set run.mode, origin_ns and end_ns (samples with stamp − origin < end are kept)."""
     sc = run.scenario
     mode = sc.time_mode if sc is not None else ('lockstep' if run.clock_end_ns is not None
@@ -213,75 +409,84 @@ def _time_frame(run, odom):
         else:
             run.end_ns = run.clock_end_ns
     else:
-        stamps = [min(per) for per in odom.values() if per]
-        run.origin_ns = min(stamps) if stamps else 0
+        run.origin_ns = min(first_odom_stamps) if first_odom_stamps else 0
         run.end_ns = int(round(sc.duration * 1e9)) if sc is not None else None
 
 
-def _series(per_stamp, names, origin_ns, end_ns=None):
-    stamps = sorted(s for s in per_stamp if end_ns is None or s - origin_ns < end_ns)
-    arr = np.array([per_stamp[s] for s in stamps], dtype=float).reshape(len(stamps), len(names))
-    stamps_ns = np.array(stamps, dtype=np.int64)
-    t = np.array([(s - origin_ns) / 1e9 for s in stamps], dtype=float)
-    return Series(stamps_ns, t, {n: arr[:, i].copy() for i, n in enumerate(names)})
+def _empty(width):
+    return (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros((0, width)), 0)
 
 
-def _robot_names(run, data):
-    if run.scenario is not None:
-        return list(run.scenario.robots)
-    return sorted(t.split('/')[1] for t, ty in run.topic_types.items()
-                  if ty == ODOM_TYPE and t.endswith('/odom') and t.count('/') == 2)
-
-
-def _follower_names(run):
-    if run.scenario is not None:
-        return {f: run.scenario.robots[f].leader for f in run.scenario.followers}
-    out = {}
-    for topic in run.topic_types:
-        parts = topic.split('/')
-        if len(parts) == 4 and parts[2:] == ['formation', 'error']:
-            out[parts[1]] = None
+def _align(src_stamps, src_values, stamps):
+    """Return the rows of ``src_values`` at exactly ``stamps`` (NaN where there is none)."""
+    out = np.full((len(stamps), src_values.shape[1]), np.nan)
+    if len(src_stamps) and len(stamps):
+        idx = np.minimum(np.searchsorted(src_stamps, stamps), len(src_stamps) - 1)
+        ok = src_stamps[idx] == stamps
+        out[ok] = src_values[idx[ok]]
     return out
 
 
-def _build(run, data):
-    robots = _robot_names(run, data)
-    odom = {r: data.get(f'/{r}/odom', {}) for r in robots}
-    _time_frame(run, odom)
+def _build(run, sinks, robots, followers):
+    tables = {}
+    for topic, sink in sinks.items():
+        stamps, logs, values, dup = sink.first_per_stamp()
+        tables[topic] = (stamps, logs, values, dup)
+        if dup:
+            run.duplicates[topic] = dup
+    if '/clock' in tables and len(tables['/clock'][0]):
+        run.clock_end_ns = int(tables['/clock'][0][-1])
+    if MIN_DISTANCE_TOPIC in sinks and len(sinks[MIN_DISTANCE_TOPIC].values):
+        run.min_distance_sim = float(sinks[MIN_DISTANCE_TOPIC].values[-1])
+    odom = {r: tables.get(f'/{r}/odom', _empty(7)) for r in robots}
+    _time_frame(run, [int(o[0][0]) for o in odom.values() if len(o[0])])
+    origin = run.origin_ns
     for r in robots:
-        run.robots[r] = _series(odom[r], ODOM_FIELDS, run.origin_ns)
-        s = run.robots[r]
-        s.fields['theta'] = np.arctan2(2.0 * s.qw * s.qz, 1.0 - 2.0 * s.qz * s.qz) \
-            if len(s) else np.zeros(0)
-        run.commands[r] = _series(data.get(f'/{r}/cmd_accel', {}), ('a', 'beta'),
-                                  run.origin_ns)
-    for f, leader in _follower_names(run).items():
-        error = data.get(f'/{f}/formation/error', {})
-        stamps = sorted(s for s in error if run.end_ns is None
-                        or s - run.origin_ns < run.end_ns)
+        stamps, logs, values, _ = odom[r]
+        fields = {n: values[:, i].copy() for i, n in enumerate(ODOM_FIELDS)}
+        fields['theta'] = np.arctan2(2.0 * fields['qw'] * fields['qz'],
+                                     1.0 - 2.0 * fields['qz'] * fields['qz'])
+        run.robots[r] = Series(stamps, (stamps - origin) / 1e9, fields, logs)
+        stamps, logs, values, _ = tables.get(f'/{r}/cmd_accel', _empty(2))
+        run.commands[r] = Series(stamps, (stamps - origin) / 1e9,
+                                 {'a': values[:, 0].copy(), 'beta': values[:, 1].copy()}, logs)
+    for f, leader in followers.items():
+        stamps, logs, _, _ = tables.get(f'/{f}/formation/error', _empty(2))
+        if run.end_ns is not None:
+            keep = stamps - origin < run.end_ns
+            stamps, logs = stamps[keep], logs[keep]
         fields = {}
-        sources = dict(FORMATION_TOPICS, cmd_accel=('a', 'beta'))
+        sources = {f'/{f}/formation/{name}': names for name, names in FORMATION_TOPICS.items()}
+        sources[f'/{f}/cmd_accel'] = ('a', 'beta')
         for topic, names in sources.items():
-            per = data.get(f'/{f}/{topic}' if topic == 'cmd_accel'
-                           else f'/{f}/formation/{topic}', {})
-            nan = (float('nan'),) * 2
-            values = np.array([per.get(s, nan) for s in stamps], dtype=float).reshape(-1, 2)
+            src = tables.get(topic, _empty(2))
+            values = _align(src[0], src[2], stamps)
             fields[names[0]], fields[names[1]] = values[:, 0].copy(), values[:, 1].copy()
-        t = np.array([(s - run.origin_ns) / 1e9 for s in stamps], dtype=float)
-        run.followers[f] = Series(np.array(stamps, dtype=np.int64), t, fields)
-        run.disturbance_error[f] = _disturbance_error(run, f, leader, stamps, data)
+        run.followers[f] = Series(stamps, (stamps - origin) / 1e9, fields, logs)
+        if not len(stamps):
+            run.problems.append(f"follower '{f}': no formation/error messages: no metrics")
+        run.disturbance_error[f] = _disturbance_error(run, f, leader, stamps, tables)
 
 
-def _at_or_before(per_stamp, sorted_stamps, stamp, exact):
-    if stamp in per_stamp:
-        return per_stamp[stamp]
+def _rows(table, stamps, exact):
+    """Return per stamp the row of ``table`` at it (or at or before it) as tuples, or None."""
+    src_stamps, _, values, _ = table
+    out = [None] * len(stamps)
+    if not len(src_stamps):
+        return out
     if exact:
-        return None
-    i = bisect.bisect_right(sorted_stamps, stamp)
-    return per_stamp[sorted_stamps[i - 1]] if i else None
+        idx = np.minimum(np.searchsorted(src_stamps, stamps), len(src_stamps) - 1)
+        ok = src_stamps[idx] == stamps
+    else:
+        idx = np.searchsorted(src_stamps, stamps, side='right') - 1
+        ok = idx >= 0
+    rows = values.tolist()
+    for n in np.flatnonzero(ok):
+        out[n] = rows[idx[n]]
+    return out
 
 
-def _disturbance_error(run, follower, leader, stamps, data):
+def _disturbance_error(run, follower, leader, stamps, tables):
     """Return (ed_l, ed_psi) = d_ℓ − d̂ per stamp, or None without scenario or observer."""
     sc = run.scenario
     if sc is None or leader is None:
@@ -292,24 +497,23 @@ def _disturbance_error(run, follower, leader, stamps, data):
         return None
     robot_k, robot_i = build_robot(sc, follower), build_robot(sc, leader)
     exact = run.mode == 'lockstep'
-    odom_k, odom_i = data.get(f'/{follower}/odom', {}), data.get(f'/{leader}/odom', {})
-    cmd_k, cmd_i = data.get(f'/{follower}/cmd_accel', {}), data.get(f'/{leader}/cmd_accel', {})
-    dhat = data.get(f'/{follower}/formation/disturbance_estimate', {})
-    sorted_i = sorted(odom_i)
-    sorted_cmd_i = sorted(cmd_i)
+    empty2, empty7 = _empty(2), _empty(7)
+    odom_k = _rows(tables.get(f'/{follower}/odom', empty7), stamps, True)
+    odom_i = _rows(tables.get(f'/{leader}/odom', empty7), stamps, exact)
+    cmd_k = _rows(tables.get(f'/{follower}/cmd_accel', empty2), stamps, True)
+    cmd_i = _rows(tables.get(f'/{leader}/cmd_accel', empty2), stamps, exact)
+    dhat = _rows(tables.get(f'/{follower}/formation/disturbance_estimate', empty2), stamps,
+                 True)
     ed = np.full((len(stamps), 2), np.nan)
-    for n, stamp in enumerate(stamps):
-        fk = odom_k.get(stamp)
-        fi = _at_or_before(odom_i, sorted_i, stamp, exact)
-        uk = cmd_k.get(stamp)
-        ui = _at_or_before(cmd_i, sorted_cmd_i, stamp, exact)
-        dh = dhat.get(stamp)
+    stamp_list = stamps.tolist()
+    for n, stamp in enumerate(stamp_list):
+        fk, fi, uk, ui, dh = odom_k[n], odom_i[n], cmd_k[n], cmd_i[n], dhat[n]
         if fk is None or fi is None or uk is None or ui is None or dh is None:
             continue
         fs = FormationState(RobotMeasurement.from_odom_fields(*fi),
                             RobotMeasurement.from_odom_fields(*fk), sc.robot_radius)
         t = (stamp - run.origin_ns) / 1e9
-        d1, d2 = lumped_disturbance(fs, uk, ui, robot_k, robot_i, t)
+        d1, d2 = lumped_disturbance(fs, tuple(uk), tuple(ui), robot_k, robot_i, t)
         ed[n] = (d1 - dh[0], d2 - dh[1])
     return ed[:, 0].copy(), ed[:, 1].copy()
 
