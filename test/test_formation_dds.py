@@ -1,8 +1,9 @@
-"""Beyond the paper, through DDS: a formation change in a 5-robot leader tree, in lockstep.
+"""Beyond the paper, through DDS, in lockstep: each run must give the offline loop's metrics.
 
-The wedge5 scenario (column to wedge at t = 10 s along minimum-jerk references, robot4 and
-robot5 following followers, the smooth DIT-SMC + NDOB) run by formation-run must give the same
-metrics as the offline loop of the same scenario, exactly as the paper scenario does.
+* The wedge5 scenario: a formation change (column to wedge at t = 10 s along minimum-jerk
+  references) in a 5-robot leader tree (robot4 and robot5 follow followers), with the smooth
+  DIT-SMC + NDOB.
+* The paper scenario with every follower on ``smooth_dit_smc_ndob`` (``--controller``).
 """
 
 import copy
@@ -19,30 +20,47 @@ pytest.importorskip('rclpy', reason='the DDS tests need rclpy')
 
 from test_orchestrator import assert_nothing_left, Orchestrator  # noqa: E402
 
-WEDGE = Path(__file__).resolve().parents[1] / 'config' / 'scenarios' / 'wedge5.yaml'
+SCENARIOS = Path(__file__).resolve().parents[1] / 'config' / 'scenarios'
+WEDGE = SCENARIOS / 'wedge5.yaml'
+PAPER = SCENARIOS / 'paper_circle.yaml'
 DURATION = 14.0   # the change at 10 s and its 3 s transition
 
 
-def test_wedge_formation_change_through_dds_equals_offline(tmp_path):
-    out_dir = tmp_path / 'runs'
-    orch = Orchestrator([WEDGE, '--duration', DURATION, '--domain-id', 108, '--quiet'], out_dir)
+def _run_and_offline(args, scenario, duration, out_dir):
+    """Run formation-run with ``args``; return (its metrics.json metrics, the offline Run)."""
+    orch = Orchestrator(args + ['--duration', duration, '--quiet'], out_dir)
     try:
         code, out, err = orch.wait(timeout=400)
     finally:
         orch.kill()
     assert code == 0, f'{out}\n{err}'
     dds = json.loads((orch.run_dir() / 'metrics.json').read_text())['metrics']
-    sc = copy.deepcopy(load_scenario(WEDGE))
-    sc.duration = DURATION
+    sc = copy.deepcopy(scenario)
+    sc.duration = duration
     offline = closed_loop.simulate(sc)
     expected = offline.metrics()
-    assert set(dds) == set(expected) == {'robot2', 'robot3', 'robot4', 'robot5'}
+    assert set(dds) == set(expected)
     for follower, want in expected.items():
         for key in METRIC_KEYS:
             if want[key] is None:
                 assert dds[follower][key] is None, (follower, key)
             else:
                 assert dds[follower][key] == pytest.approx(want[key], abs=1e-9), (follower, key)
+    assert_nothing_left(out_dir)
+    return dds, offline
+
+
+def test_wedge_formation_change_through_dds_equals_offline(tmp_path):
+    dds, offline = _run_and_offline([WEDGE, '--domain-id', 108], load_scenario(WEDGE), 14.0,
+                                    tmp_path / 'runs')   # 14 s: the change at 10 s, 3 s long
+    assert set(dds) == {'robot2', 'robot3', 'robot4', 'robot5'}
     # the change really happened: robot3 ends at its wedge place, not its column place
     assert offline.followers['robot3']['l'][-1] == pytest.approx(0.5, abs=5e-3)
-    assert_nothing_left(out_dir)
+
+
+def test_smooth_controller_through_dds_equals_offline(tmp_path):
+    scenario = load_scenario(PAPER).with_controller('smooth_dit_smc_ndob')
+    dds, _ = _run_and_offline([PAPER, '--controller', 'smooth_dit_smc_ndob', '--domain-id', 109],
+                              scenario, 9.0, tmp_path / 'runs')
+    for follower in ('robot2', 'robot3'):    # it settles (DERIVATION §5: about 3.5 s)
+        assert 3.0 < dds[follower]['settling_time_2pct'] < 4.0, dds[follower]
