@@ -10,8 +10,12 @@ Rows:
 2. offline closed loop (control steps/s) of the paper scenario at 1 ms, against the bare cost
    of the calls it is made of (3 RK4 robot steps + 2 controller steps + 3 odometry round trips
    per control step) timed alone.
-Further rows (DDS lockstep and realtime loops, recorder, analysis) are added by the modules
-that own those parts through ``ROWS``.
+3.-5. lockstep and realtime formations over DDS and the recorder (formation_control.bench_dds);
+6. ``formation-analyze metrics`` against rosbags' AnyReader (formation_control.analyze).
+
+    formation-bench [--quick] [--rows GROUP ...] [--json FILE] [--followers N ...]
+
+``--quick`` runs the DDS rows for 2 and 10 followers only, with shorter runs.
 """
 
 import argparse
@@ -104,7 +108,37 @@ def offline_rows(scenario_path, steps=5000, repeat=3):
                 target='≥ 20,000 steps/s')]
 
 
-ROWS = [('controller', controller_rows), ('offline', offline_rows)]
+def _controller_group(args, domains, work):
+    return controller_rows(repeat=args.repeat, number=args.number)
+
+
+def _offline_group(args, domains, work):
+    return offline_rows(args.scenario, steps=args.steps, repeat=args.repeat)
+
+
+def _lockstep_group(args, domains, work):
+    from formation_control.bench_dds import lockstep_rows
+    return lockstep_rows(args.scenario, domains, work, followers=args.followers,
+                         duration=args.lockstep_duration, one_process=args.one_process)
+
+
+def _realtime_group(args, domains, work):
+    from formation_control.bench_dds import realtime_rows
+    return realtime_rows(args.scenario, domains, work, followers=args.followers,
+                         duration=args.realtime_duration, one_process=args.one_process)
+
+
+def _analysis_group(args, domains, work):
+    from formation_control.analyze import bench_rows
+    return bench_rows(args.scenario, steps=args.analysis_steps, repeat=args.repeat)
+
+
+# group name: (rows, function); realtime also gives the recorder row (5)
+ROWS = {'controller': ('1', _controller_group), 'offline': ('2', _offline_group),
+        'lockstep': ('3', _lockstep_group), 'realtime': ('4, 5', _realtime_group),
+        'analysis': ('6', _analysis_group)}
+QUICK = {'followers': [2, 10], 'one_process': [10], 'lockstep_duration': 5.0,
+         'realtime_duration': 4.0}
 
 
 def format_table(rows):
@@ -118,26 +152,84 @@ def format_table(rows):
     return '\n'.join(lines)
 
 
-def main(argv=None):
-    """Run the benchmarks, print the table and write the JSON."""
+def build_parser():
+    """Return the argument parser of formation-bench."""
     parser = argparse.ArgumentParser(prog='formation-bench', description=__doc__.splitlines()[0])
     parser.add_argument('--scenario', default=None, help='scenario file (default: paper_circle)')
     parser.add_argument('--json', default='out/bench/bench.json', help='JSON output file')
-    parser.add_argument('--only', nargs='*', default=None,
-                        help=f'run only these groups ({", ".join(n for n, _ in ROWS)})')
+    parser.add_argument('--rows', nargs='+', default=None, choices=list(ROWS), metavar='GROUP',
+                        help='run only these groups: ' + ', '.join(
+                            f'{name} (row {rows})' for name, (rows, _) in ROWS.items()))
+    parser.add_argument('--quick', action='store_true',
+                        help='DDS rows for 2 and 10 followers only, shorter runs (about 2 '
+                             'minutes in all)')
+    parser.add_argument('--followers', nargs='+', type=int, default=[2, 5, 10, 20],
+                        help='formation sizes of the DDS rows (2 is the paper scenario)')
+    parser.add_argument('--one-process', nargs='*', type=int, default=None,
+                        help='sizes also run with every follower in one process (default: 10 '
+                             'in lockstep, every size in realtime)')
+    parser.add_argument('--lockstep-duration', type=float, default=10.0, metavar='S')
+    parser.add_argument('--realtime-duration', type=float, default=6.0, metavar='S')
+    parser.add_argument('--repeat', type=int, default=5, help='repeats of the in-process rows')
+    parser.add_argument('--number', type=int, default=20000, help='controller steps per repeat')
+    parser.add_argument('--steps', type=int, default=5000, help='offline steps per repeat')
+    parser.add_argument('--analysis-steps', type=int, default=None,
+                        help="steps of the analysis row's bag (default: the scenario's)")
+    parser.add_argument('--work', default=None, help='directory for the runs (default: a '
+                                                     'temporary one, removed at the end)')
+    return parser
+
+
+def _check(parser, args):
+    if args.quick:
+        for key, value in QUICK.items():
+            if parser.get_default(key) == getattr(args, key):
+                setattr(args, key, value)
+    for name in ('repeat', 'number', 'steps'):
+        if getattr(args, name) < 1:
+            parser.error(f'--{name}: must be >= 1, got {getattr(args, name)}')
+    for name in ('lockstep_duration', 'realtime_duration'):
+        if not getattr(args, name) > 0.0:
+            parser.error(f'--{name.replace("_", "-")}: must be > 0, got {getattr(args, name)}')
+    if any(n < 1 for n in args.followers):
+        parser.error(f'--followers: must be >= 1, got {args.followers}')
+    args.scenario = args.scenario or default_scenario()
+    if not os.path.exists(args.scenario):
+        parser.error(f'--scenario: no such file: {args.scenario}')
+
+
+def main(argv=None):
+    """Run the benchmarks, print the table and write the JSON."""
+    import tempfile
+    from formation_control.bench_dds import Domains
+    parser = build_parser()
     args = parser.parse_args(argv)
-    scenario = args.scenario or default_scenario()
+    _check(parser, args)
+    groups = args.rows or list(ROWS)
     rows = []
-    for name, fn in ROWS:
-        if args.only and name not in args.only:
-            continue
-        print(f'[formation-bench] {name} ...', file=sys.stderr, flush=True)
-        rows.extend(fn(scenario) if name != 'controller' else fn())
+    start = time.monotonic()
+    with tempfile.TemporaryDirectory(prefix='formation-bench-') as tmp:
+        work = args.work or tmp
+        os.makedirs(work, exist_ok=True)
+        domains = Domains()
+        for name in groups:
+            one = args.one_process
+            if one is None:
+                args.one_process = [10] if name == 'lockstep' else list(args.followers)
+            print(f'[formation-bench] {name} (row {ROWS[name][0]}) ...', file=sys.stderr,
+                  flush=True)
+            rows.extend(ROWS[name][1](args, domains, work))
+            args.one_process = one
     print(format_table(rows))
     os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
     with open(args.json, 'w') as f:
-        json.dump({'rows': rows, 'python': sys.version.split()[0],
+        json.dump({'rows': rows, 'python': sys.version.split()[0], 'command': sys.argv,
+                   'load_average': os.getloadavg(), 'cpus': os.cpu_count(),
+                   'seconds': time.monotonic() - start,
                    'time': time.strftime('%Y-%m-%dT%H:%M:%S')}, f, indent=1)
+    print(f'[formation-bench] {len(rows)} rows in {time.monotonic() - start:.0f} s, load '
+          f'average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs; JSON: {args.json}',
+          file=sys.stderr)
     return 0
 
 

@@ -1,0 +1,510 @@
+"""formation-bench's DDS rows: lockstep and realtime formations, their floors, the recorder.
+
+Rows (each figure beside a baseline measured in the same run):
+
+3. lockstep over DDS: the real-time factor of ``formation-run`` (the real orchestrator, every
+   node its own process, the recorder recording every topic) for the paper scenario (2
+   followers) and for V formations of 5, 10 and 20 followers (``load_test.scenario_data``),
+   against the offline closed loop of the same scenario (``closed_loop.simulate``) timed in
+   the same run; 10 followers also with every follower in one process;
+4. realtime 100 Hz: achieved command rate, period error |Δt − T| p50/p99/max and
+   odometry-to-command latency p50/p99 of ``formation-run --mode realtime`` with 2, 5, 10 and
+   20 followers, each follower its own process and all followers in one process, from the
+   recorded bag (the recorder's receive time of every ``cmd_accel`` and the odometry stamp it
+   carries); against the floor measured alone just before: a bare timer in an empty node
+   (rate, period error) and a ping-pong of the same messages (Odometry out, AccelStamped
+   back) between two processes (latency);
+5. recorder: the messages/s the recorder took without loss in the largest realtime run
+   (published counts from the nodes' exit logs against the bag), against the mcap-level
+   ``BagWriter`` alone writing the same raw messages.
+
+Every process is started in its own session with its own ROS_DOMAIN_ID (170-189), every wait
+is bounded and every process group started is killed in a ``finally``. The child roles are
+this module's command line: ``python -m formation_control.bench_dds {timer,echo,ping} ...``
+(each prints one JSON line on stdout at its end).
+"""
+
+import argparse
+import json
+import math
+import os
+from pathlib import Path
+import signal
+import statistics
+import struct
+import subprocess
+import sys
+import tempfile
+import time
+
+DOMAIN_IDS = range(170, 200)
+NS = 1_000_000_000
+PING_TOPIC = '/bench/odom'
+PONG_TOPIC = '/bench/cmd_accel'
+
+
+# --- statistics ----------------------------------------------------------------------------
+
+def percentile(values, fraction):
+    """Return the ``fraction`` quantile of ``values`` (nearest rank; nan when empty)."""
+    if not values:
+        return math.nan
+    ordered = sorted(values)
+    index = min(len(ordered) - 1, max(0, int(math.ceil(fraction * len(ordered))) - 1))
+    return ordered[index]
+
+
+def period_stats(times_ns, period_ns):
+    """Return rate (Hz) and period error |Δt − T| p50/p99/max (s) of event times (ns)."""
+    if len(times_ns) < 3:
+        return {'rate': math.nan, 'err_p50': math.nan, 'err_p99': math.nan,
+                'err_max': math.nan, 'count': len(times_ns)}
+    errors = [abs(b - a - period_ns) / NS for a, b in zip(times_ns, times_ns[1:])]
+    return {'rate': (len(times_ns) - 1) * NS / (times_ns[-1] - times_ns[0]),
+            'err_p50': percentile(errors, 0.5), 'err_p99': percentile(errors, 0.99),
+            'err_max': max(errors), 'count': len(times_ns)}
+
+
+# --- child roles (each a small rclpy process) ------------------------------------------------
+
+class _Child:
+    """rclpy set-up of a child role: one context, one node, one EventsExecutor, a deadline."""
+
+    def __init__(self, name):
+        import rclpy
+        from rclpy.experimental import EventsExecutor
+        from rclpy.signals import SignalHandlerOptions
+        self.rclpy = rclpy
+        self.stop = []
+        rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(signum, lambda s, f: self.stop.append(s))
+        self.node = rclpy.create_node(name, start_parameter_services=False)
+        self.executor = EventsExecutor()
+        self.executor.add_node(self.node)
+
+    def spin_until(self, done, timeout):
+        """Spin until ``done()`` is true, a signal or ``timeout`` s; return done()."""
+        deadline = time.monotonic() + timeout
+        while not self.stop and not done() and time.monotonic() < deadline:
+            self.executor.spin_once(timeout_sec=0.05)
+        return done()
+
+    def close(self, result):
+        """Print the JSON result line and shut rclpy down."""
+        print(json.dumps(result), flush=True)
+        try:
+            self.executor.shutdown(timeout_sec=1.0)
+            self.node.destroy_node()
+        finally:
+            self.rclpy.try_shutdown()
+
+
+def _odometry_template():
+    """Return (buffer, packers): the simulator's pre-serialized Odometry."""
+    from nav_msgs.msg import Odometry
+    from sim_nodes.simulator_node import ODOM_FIELDS, RawTemplate
+    msg = Odometry()
+    msg.header.frame_id = 'world'
+    msg.child_frame_id = 'robot2/base_link'
+    template = RawTemplate(msg, ODOM_FIELDS)
+    return template.buffer, template.packers
+
+
+def role_timer(args):
+    """Record the callback times of a bare timer in an empty node for ``duration`` s."""
+    child = _Child('bench_timer')
+    times = []
+    period_ns = int(round(args.period * NS))
+    cpu0 = time.process_time()
+    child.node.create_timer(args.period, lambda: times.append(time.monotonic_ns()))
+    end = time.monotonic() + args.duration
+    child.spin_until(lambda: time.monotonic() >= end, args.duration + 1.0)
+    result = period_stats(times, period_ns)
+    result['cpu_per_tick_us'] = (time.process_time() - cpu0) / max(1, len(times)) * 1e6
+    child.close(result)
+
+
+def role_echo(args):
+    """Answer every Odometry on /bench/odom with an AccelStamped of its stamp (a follower)."""
+    from geometry_msgs.msg import AccelStamped
+    from nav_msgs.msg import Odometry
+    from formation_control import conversions as conv
+    child = _Child('bench_echo')
+    reader = conv.OdometryReader('world')
+    writer = conv.accel_writer('robot2/base_link')
+    pub = child.node.create_publisher(AccelStamped, PONG_TOPIC, conv.STATE_QOS)
+    count = [0, None]
+
+    def on_odom(data):
+        sample = reader.read(data)
+        pub.publish(writer.data(sample.stamp_ns, sample.fields[0], 0.0, 0.0, 0.0, 0.0, 0.0))
+        if count[1] is None:
+            count[1] = time.process_time()
+        count[0] += 1
+    child.node.create_subscription(Odometry, PING_TOPIC, on_odom, conv.INPUT_QOS, raw=True)
+    child.spin_until(lambda: False, args.duration)
+    cpu = time.process_time() - count[1] if count[1] is not None else math.nan
+    child.close({'echoed': count[0], 'cpu_per_echo_us': cpu / max(1, count[0] - 1) * 1e6})
+
+
+def role_ping(args):
+    """Send Odometry to the echo and time the AccelStamped answers (RTT, CPU per round)."""
+    from geometry_msgs.msg import AccelStamped
+    from nav_msgs.msg import Odometry
+    from formation_control import conversions as conv
+    child = _Child('bench_ping')
+    node = child.node
+    buf, packers = _odometry_template()
+    (pack_sec, off_sec), (pack_nsec, off_nsec) = packers[0], packers[1]
+    pub = node.create_publisher(Odometry, PING_TOPIC, conv.STATE_QOS)
+    rtts = []
+    state = {'sent': None, 'rounds': 0, 'chain': False}
+    stamp_of = struct.Struct('<iI').unpack_from
+
+    def send():
+        now = time.time_ns()
+        sec, nsec = divmod(now, NS)
+        pack_sec(buf, off_sec, sec)
+        pack_nsec(buf, off_nsec, nsec)
+        state['sent'] = now
+        pub.publish(bytes(buf))
+
+    def on_pong(data):
+        now = time.time_ns()
+        sec, nsec = stamp_of(data, 4)
+        rtts.append(now - (sec * NS + nsec))
+        state['rounds'] += 1
+        if state['chain'] and state['rounds'] < args.rounds:
+            send()
+    node.create_subscription(AccelStamped, PONG_TOPIC, on_pong, conv.INPUT_QOS, raw=True)
+    matched = child.spin_until(lambda: pub.get_subscription_count() > 0
+                               and node.count_publishers(PONG_TOPIC) > 0, args.timeout)
+    if not matched:
+        child.close({'error': 'the echo did not connect'})
+        return 1
+    # a few warm-up rounds, then the measurement
+    for _ in range(20):
+        before = state['rounds']
+        send()
+        child.spin_until(lambda: state['rounds'] > before, 1.0)
+    rtts.clear()
+    state['rounds'] = 0
+    start, cpu0 = time.monotonic(), time.process_time()
+    if args.rate == 0:
+        state['chain'] = True
+        send()
+        child.spin_until(lambda: state['rounds'] >= args.rounds, args.timeout)
+    else:
+        node.create_timer(1.0 / args.rate, send)
+        child.spin_until(lambda: time.monotonic() - start >= args.duration, args.timeout)
+    wall, cpu = time.monotonic() - start, time.process_time() - cpu0
+    lat = [r / NS for r in rtts]
+    child.close({'rounds': state['rounds'], 'wall': wall,
+                 'rounds_per_s': state['rounds'] / wall if wall else math.nan,
+                 'cpu_per_round_us': cpu / max(1, state['rounds']) * 1e6,
+                 'rtt_p50': percentile(lat, 0.5), 'rtt_p99': percentile(lat, 0.99),
+                 'rtt_max': max(lat) if lat else math.nan})
+    return 0
+
+
+# --- the parent: processes, runs, rows -------------------------------------------------------
+
+class Domains:
+    """Hand out ROS_DOMAIN_IDs from ``ids`` in turn (a run's id is free again after its run)."""
+
+    def __init__(self, ids=range(170, 190)):
+        self.ids = list(ids)
+        self.next = 0
+
+    def take(self):
+        """Return the next domain id."""
+        value = self.ids[self.next % len(self.ids)]
+        self.next += 1
+        return value
+
+
+def _environment(domain_id):
+    env = dict(os.environ)
+    env['ROS_DOMAIN_ID'] = str(domain_id)
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    env['PYTHONUNBUFFERED'] = '1'
+    return env
+
+
+def _start(cmd, env, log=None):
+    out = subprocess.PIPE if log is None else open(log, 'w', encoding='utf-8')
+    return subprocess.Popen(cmd, env=env, stdout=out, stderr=subprocess.STDOUT if log else
+                            subprocess.DEVNULL, start_new_session=True, text=True)
+
+
+def _stop(procs, timeout=10.0):
+    """SIGINT each process group, then SIGKILL whatever is left after ``timeout``."""
+    for proc in procs:
+        if proc.poll() is None:
+            try:
+                os.killpg(proc.pid, signal.SIGINT)
+            except ProcessLookupError:
+                pass
+    deadline = time.monotonic() + timeout
+    for proc in procs:
+        try:
+            proc.wait(max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            try:
+                os.killpg(proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            proc.wait(5.0)
+
+
+def _json_line(text):
+    for line in reversed((text or '').splitlines()):
+        if line.startswith('{'):
+            return json.loads(line)
+    raise RuntimeError(f'no result line in the output: {(text or "")[-300:]!r}')
+
+
+def _child(role, args, domain_id, timeout):
+    """Run one child role alone; return its JSON result."""
+    cmd = [sys.executable, '-m', 'formation_control.bench_dds', role] + [str(a) for a in args]
+    proc = _start(cmd, _environment(domain_id))
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+    finally:
+        _stop([proc])
+    return _json_line(out)
+
+
+def timer_floor(domains, period=0.01, duration=5.0):
+    """Return the bare timer's period statistics (an empty node on the EventsExecutor)."""
+    return _child('timer', ['--period', period, '--duration', duration], domains.take(),
+                  duration + 30.0)
+
+
+def ping_pong(domains, rate=100.0, duration=5.0):
+    """Return the ping-pong RTT statistics at ``rate`` Hz (and, at rate 0, rounds/s)."""
+    domain = domains.take()
+    echo = _start([sys.executable, '-m', 'formation_control.bench_dds', 'echo', '--duration',
+                   str(duration + 40.0)], _environment(domain))
+    try:
+        return _child('ping', ['--rate', rate, '--duration', duration, '--rounds', 2000,
+                               '--timeout', duration + 30.0], domain, duration + 40.0)
+    finally:
+        _stop([echo])
+
+
+def formation_scenario(base, followers, mode, duration, work):
+    """Write the scenario of a bench run; return its path.
+
+    2 followers: the paper scenario ``base``; more: a V of ``followers`` (load_test) with the
+    paper's controller, no input limits.
+    """
+    import yaml
+    from formation_control.load_test import scenario_data
+    if followers == 2:
+        return base
+    data = scenario_data(followers, duration, 0.01, controller='dit_smc_ndob', limits=None)
+    data['time_mode'] = mode
+    path = Path(work) / f'v{followers}-{mode}.yaml'
+    path.write_text(yaml.safe_dump(data, sort_keys=False), encoding='utf-8')
+    return str(path)
+
+
+def run_formation(scenario, mode, duration, domain_id, work, one_process=False,
+                  timeout=None):
+    """Run formation-run; return (metrics.json data, run directory)."""
+    out = Path(tempfile.mkdtemp(prefix=f'{mode}-', dir=work))
+    cmd = [sys.executable, '-m', 'formation_control.orchestrator', str(scenario), '--mode', mode,
+           '--duration', str(duration), '--out', str(out), '--domain-id', str(domain_id),
+           '--quiet']
+    if one_process:
+        cmd.append('--followers-in-one-process')
+    proc = _start(cmd, _environment(domain_id), log=out / 'formation-run.txt')
+    try:
+        proc.wait(timeout or 120.0 + 5.0 * duration)
+    except subprocess.TimeoutExpired:
+        pass
+    finally:
+        _stop([proc], timeout=30.0)
+    found = sorted(out.glob('*/metrics.json'))
+    if not found:
+        raise RuntimeError(f'formation-run wrote no metrics.json: see {out}/formation-run.txt')
+    data = json.loads(found[-1].read_text(encoding='utf-8'))
+    if data.get('failure'):
+        raise RuntimeError(f'formation-run failed: {data["failure"]} (see {found[-1].parent})')
+    return data, found[-1].parent
+
+
+def offline_rtf(scenario, duration):
+    """Return the offline closed loop's real-time factor for ``scenario`` over ``duration``."""
+    from formation_control.closed_loop import simulate
+    from formation_control.scenario import load_scenario
+    sc = load_scenario(scenario)
+    steps = int(round(duration / (sc.period_ns / 1e9)))
+    start = time.perf_counter()
+    simulate(sc, steps=steps)
+    return duration / (time.perf_counter() - start)
+
+
+def _label(followers, one_process):
+    where = 'all in one process' if one_process else 'a process each'
+    return f'{followers} followers, {where}'
+
+
+def lockstep_rows(scenario, domains, work, followers=(2, 5, 10, 20), duration=10.0,
+                  one_process=(10,)):
+    """Row 3: lockstep real-time factor over DDS against the offline loop."""
+    from formation_control.bench import row
+    rows = []
+    configs = [(n, False) for n in followers] + [(n, True) for n in one_process
+                                                 if n in followers]
+    for n, single in configs:
+        path = formation_scenario(scenario, n, 'lockstep', duration, work)
+        base = offline_rtf(path, duration)
+        data, _ = run_formation(path, 'lockstep', duration, domains.take(), work, single)
+        target = {2: '≥ 20', 10: '≥ 5'}.get(n)
+        rows.append(row(f'lockstep over DDS, RTF at 10 ms, {_label(n, single)}',
+                        data['real_time_factor'], '× real time',
+                        'offline closed loop of the same scenario', base, target=target))
+    return rows
+
+
+def command_timing(bag_dir, period, leaders):
+    """Return rate, period error and latency statistics of the followers' ``cmd_accel``.
+
+    From the recorder's receive time (system clock) of each command and the odometry stamp
+    it carries (system clock in realtime); a follower that re-sends the last command keeps
+    its stamp, so the latency counts each stamp's first command only.
+    """
+    from formation_control.bag import open_bag
+    period_ns = int(round(period * NS))
+    times, first = {}, {}
+    stamp_of = struct.Struct('<iI').unpack_from
+    with open_bag(bag_dir) as bag:
+        topics = [t.name for t in bag.topics() if t.name.endswith('/cmd_accel')]
+        for topic, _, log_ns, data in bag.messages(topics=topics):
+            times.setdefault(topic, []).append(log_ns)
+            sec, nsec = stamp_of(data, 4)
+            first.setdefault((topic, sec, nsec), log_ns - (sec * NS + nsec))
+    # the leaders' commands are not the followers' control loop
+    skip = {f'/{name}/cmd_accel' for name in leaders}
+    rates, errors = [], []
+    for topic, ts in times.items():
+        if topic in skip or len(ts) < 3:
+            continue
+        ts = ts[len(ts) // 10:]       # skip the start-up second(s)
+        stats = period_stats(ts, period_ns)
+        rates.append(stats['rate'])
+        errors.extend(abs(b - a - period_ns) / NS for a, b in zip(ts, ts[1:]))
+    latency = [v / NS for (topic, _, _), v in first.items() if topic not in skip]
+    return {'rate': statistics.median(rates) if rates else math.nan,
+            'err_p50': percentile(errors, 0.5), 'err_p99': percentile(errors, 0.99),
+            'err_max': max(errors) if errors else math.nan,
+            'lat_p50': percentile(latency, 0.5), 'lat_p99': percentile(latency, 0.99)}
+
+
+def recorder_loss(run_dir):
+    """Return (messages recorded, messages published, {topic: lost}) of a run."""
+    from formation_control.load_test import bag_counts, published_counts
+    published = published_counts(Path(run_dir) / 'logs')
+    recorded, _ = bag_counts(Path(run_dir) / 'bag')
+    lost = {t: n - recorded.get(t, 0) for t, n in published.items() if n > recorded.get(t, 0)}
+    return sum(recorded.values()), sum(published.values()), lost
+
+
+def writer_rate(bag_dir, repeat=3):
+    """Return (messages/s of BagWriter alone rewriting ``bag_dir``, the bag's sustained rate).
+
+    The sustained rate is the median count of the 1 s bins of log time that hold at least half
+    the busiest bin's messages (the run proper, not its start and end).
+    """
+    from formation_control.bag import BagWriter, open_bag
+    with open_bag(bag_dir) as bag:
+        topics = [(t.name, t.type) for t in bag.topics()]
+        messages = [(m.topic, m.data, m.log_time_ns) for m in bag.messages()]
+    times = []
+    with tempfile.TemporaryDirectory(prefix='bench-writer-') as tmp:
+        for k in range(repeat):
+            start = time.perf_counter()
+            with BagWriter(Path(tmp) / f'b{k}') as writer:
+                for name, type_name in topics:
+                    writer.add_topic(name, type_name)
+                write = writer.write
+                for topic, data, log_ns in messages:
+                    write(topic, data, log_ns)
+            times.append(time.perf_counter() - start)
+    bins = {}
+    for _, _, log_ns in messages:
+        bins[log_ns // NS] = bins.get(log_ns // NS, 0) + 1
+    busy = [n for n in bins.values() if n >= 0.5 * max(bins.values())] if bins else [math.nan]
+    return len(messages) / statistics.median(times), statistics.median(busy)
+
+
+def realtime_rows(scenario, domains, work, followers=(2, 5, 10, 20), duration=6.0,
+                  one_process=(2, 5, 10, 20)):
+    """Rows 4 and 5: realtime 100 Hz against the bare timer and the ping-pong; the recorder."""
+    from formation_control.bench import row
+    from formation_control.scenario import load_scenario
+    rows = []
+    pong = ping_pong(domains)
+    configs = [(n, False) for n in followers] + [(n, True) for n in one_process
+                                                 if n in followers]
+    largest = None
+    for n, single in configs:
+        floor = timer_floor(domains)
+        path = formation_scenario(scenario, n, 'realtime', duration, work)
+        data, run_dir = run_formation(path, 'realtime', duration, domains.take(), work, single)
+        leaders = load_scenario(run_dir / 'scenario.yaml').leaders
+        timing = command_timing(run_dir / 'bag', 0.01, leaders)
+        label = _label(n, single)
+        target = n == 10
+        rows.append(row(f'realtime 100 Hz, command rate, {label}', timing['rate'], 'Hz',
+                        'bare timer in an empty node', floor['rate'],
+                        target='≥ 0.99×' if target else None))
+        rows.append(row(f'realtime 100 Hz, period error p99, {label} (p50 '
+                        f'{timing["err_p50"] * 1e3:.2f} ms, max {timing["err_max"] * 1e3:.1f} '
+                        f'ms; timer p50 {floor["err_p50"] * 1e3:.2f}, max '
+                        f'{floor["err_max"] * 1e3:.1f})', timing['err_p99'] * 1e3, 'ms',
+                        'bare timer in an empty node', floor['err_p99'] * 1e3,
+                        target='≤ 2×' if target else None, higher_is_better=False))
+        rows.append(row(f'realtime 100 Hz, odometry-to-command latency p99, {label} (p50 '
+                        f'{timing["lat_p50"] * 1e3:.2f} ms; ping-pong p50 '
+                        f'{pong["rtt_p50"] * 1e3:.2f} ms)', timing['lat_p99'] * 1e3, 'ms',
+                        'ping-pong Odometry → AccelStamped, p99', pong['rtt_p99'] * 1e3,
+                        higher_is_better=False))
+        if largest is None or n >= largest[0]:
+            largest = (n, single, run_dir)
+    if largest is not None:
+        n, single, run_dir = largest
+        recorded, published, lost = recorder_loss(run_dir)
+        capacity, sustained = writer_rate(run_dir / 'bag')
+        lost_text = 'no loss' if not lost else f'LOST {sum(lost.values())} on {len(lost)} topics'
+        rows.append(row(f'recorder: messages/s recorded, {_label(n, single)} realtime, every '
+                        f'topic ({recorded} of {published} published: {lost_text})',
+                        sustained, 'msg/s', 'BagWriter alone, the same messages',
+                        capacity,
+                        target='no loss at 10 followers × 100 Hz'))
+    return rows
+
+
+def child_main(argv=None):
+    """Command line of the child roles."""
+    parser = argparse.ArgumentParser(prog='python -m formation_control.bench_dds')
+    sub = parser.add_subparsers(dest='role', required=True)
+    p = sub.add_parser('timer')
+    p.add_argument('--period', type=float, default=0.01)
+    p.add_argument('--duration', type=float, default=5.0)
+    p = sub.add_parser('echo')
+    p.add_argument('--duration', type=float, default=60.0)
+    p = sub.add_parser('ping')
+    p.add_argument('--rate', type=float, default=0.0, help='Hz; 0: closed loop, no pause')
+    p.add_argument('--rounds', type=int, default=2000)
+    p.add_argument('--duration', type=float, default=5.0)
+    p.add_argument('--timeout', type=float, default=30.0)
+    args = parser.parse_args(argv)
+    return {'timer': role_timer, 'echo': role_echo, 'ping': role_ping}[args.role](args) or 0
+
+
+if __name__ == '__main__':
+    sys.exit(child_main())
