@@ -7,6 +7,7 @@ Sub-commands (each also a function of this module)::
     formation-analyze plot BAG --out DIR            (and: plot --compare BAG BAG ... --out DIR)
     formation-analyze export BAG --csv DIR
     formation-analyze report BAG [BAG ...] --out FILE.html
+    formation-analyze bench [--scenario FILE] [--durations S S ...]
 
 A BAG is a rosbag2 directory (metadata.yaml + .mcap), a directory of .mcap files or one bare
 .mcap file; the run's scenario.yaml next to the bag (a formation-run directory) is used when
@@ -37,7 +38,6 @@ import operator
 import os
 from pathlib import Path
 import re
-import shutil
 import statistics
 import struct
 import sys
@@ -145,7 +145,7 @@ def info(bag):
                             'file_format': meta.get('compression_format') or '',
                             'file_mode': meta.get('compression_mode') or ''},
             'topics': entries, 'metadata': reader.metadata is not None,
-            'problems': list(reader.problems)}
+            'problems': run_analysis.bag_problems(reader)}
     return out
 
 
@@ -323,7 +323,7 @@ def compute_metrics(run):
         'mode': run.mode, 'duration': float(max(times)) if times else None,
         'messages': sum(run.topic_counts.values()),
         'metrics': table, 'robots': robots, 'run': run_entry,
-        'problems': list(run.problems), 'notes': list(run.notes)}
+        'problems': list(run.problems)}
 
 
 def metrics(bag, scenario=None):
@@ -338,7 +338,7 @@ def metrics(bag, scenario=None):
     only); ``run``: ``min_distance`` (m, recorded odometry), ``min_distance_sim``,
     ``missed_steps`` (re-published odometry in a lockstep bag), ``missing_steps`` (steps
     without odometry), ``missed_steps_logged`` (the run's metrics.json) and the worst timing
-    over the followers; ``problems`` and ``notes``.
+    over the followers; ``problems`` (what could not be read).
     """
     return compute_metrics(_as_run(bag, scenario))
 
@@ -642,7 +642,7 @@ def compare_specs(views):
         followers = names if followers is None else [f for f in followers if f in names]
     if not followers:
         raise UsageError('the bags compared have no follower in common')
-    runs = {label: _restrict(view, followers) for label, view in views.items()}
+    runs = {label: _Restricted(view, followers) for label, view in views.items()}
     what = ', '.join(views)
     specs = [('compare_formation.png', 'formation_figure', (runs,),
               {'title': f'Formation outputs l and ψ: {what}'})]
@@ -653,13 +653,11 @@ def compare_specs(views):
 
 
 class _Restricted:
+    """A RunView showing only some of its followers (the ones every compared run has)."""
+
     def __init__(self, view, followers):
         self.t, self.states, self.commands = view.t, view.states, view.commands
         self.followers = {f: view.followers[f] for f in followers}
-
-
-def _restrict(view, followers):
-    return _Restricted(view, followers)
 
 
 def render(specs, out_dir=None):
@@ -925,7 +923,7 @@ def offline_topics(scenario):
     return topics
 
 
-def offline_messages(scenario, steps=None):
+def offline_messages(scenario):
     """Yield (topic, type, log_time_ns, CDR bytes) of the offline run of ``scenario``.
 
     The messages and their order are those of a lockstep run (closed_loop.simulate computes
@@ -935,7 +933,7 @@ def offline_messages(scenario, steps=None):
     """
     from formation_control.closed_loop import min_distance, simulate
     from sim_nodes.unicycle import odom_fields
-    run = simulate(scenario, steps=steps)
+    run = simulate(scenario)
     period_ns = scenario.period_ns
     names = list(scenario.robots)
     frame = scenario.world_frame
@@ -969,41 +967,37 @@ def offline_messages(scenario, steps=None):
            cdr_float64(min_distance(run)))
 
 
-def write_offline_bag(path, scenario, steps=None, compression='zstd', scenario_file=None,
+def write_offline_bag(run_dir, scenario_path, duration=None, compression='zstd',
                       chunk_size=None):
-    """Write the offline run of ``scenario`` as a rosbag2/MCAP bag at ``path``; return count.
+    """Write the offline run of a scenario file as a formation-run directory; return it.
 
-    With ``scenario_file`` it is copied to ``scenario.yaml`` beside the bag, as in a
-    formation-run directory.
+    ``run_dir`` gets ``scenario.yaml`` (the effective scenario, with ``duration`` if given,
+    as formation-run writes it) and ``bag/`` (a rosbag2/MCAP bag of the messages of
+    ``offline_messages``, in the recorder's layout). Returns (Scenario, bag path, count).
     """
     from formation_control.bag import BagWriter, qos_profile, qos_profiles_yaml
+    from formation_control.orchestrator import effective_scenario, scenario_file_text
+    scenario, data, overrides = effective_scenario(scenario_path, duration=duration)
+    run_dir = Path(run_dir)
+    bag = run_dir / 'bag'
     qos = qos_profiles_yaml([qos_profile(history='keep_last', depth=1000,
                                          reliability='reliable', durability='volatile')])
     count = 0
     options = {'chunk_size': chunk_size} if chunk_size else {}
-    with BagWriter(path, compression=compression, **options) as writer:
+    with BagWriter(bag, compression=compression, **options) as writer:
         for topic, type_name in offline_topics(scenario).items():
             writer.add_topic(topic, type_name, qos)
-        for topic, _, log_ns, data in offline_messages(scenario, steps):
-            writer.write(topic, data, log_ns, log_ns)
+        for topic, _, log_ns, data_bytes in offline_messages(scenario):
+            writer.write(topic, data_bytes, log_ns, log_ns)
             count += 1
-    if scenario_file is not None:
-        shutil.copyfile(scenario_file, Path(path).parent / 'scenario.yaml')
-    return count
+    (run_dir / 'scenario.yaml').write_text(
+        scenario_file_text(scenario_path, data, overrides), encoding='utf-8')
+    return scenario, bag, count
 
 
 # --------------------------------------------------------------------------------------------
-# Benchmark row (formation-bench)
+# Benchmark: throughput against rosbags' AnyReader, memory against the bag's length
 # --------------------------------------------------------------------------------------------
-
-def _median_seconds(fn, repeat):
-    times = []
-    for _ in range(repeat):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
-
 
 def anyreader_pass(bag):
     """Read and deserialise every message of ``bag`` with rosbags' AnyReader; return count."""
@@ -1016,33 +1010,116 @@ def anyreader_pass(bag):
     return count
 
 
+def _best_seconds(fn, repeat):
+    """Return the median wall time of ``repeat`` calls of ``fn``."""
+    times = []
+    for _ in range(repeat):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def throughput(bag, count, repeat=3):
+    """Return (messages/s of ``metrics``, messages/s of AnyReader) on the same bag.
+
+    ``metrics`` reads the whole bag (decoding the topics the series use), builds the series,
+    the NDOB error and every metric; AnyReader reads and deserialises every message. Both are
+    warmed up once, then timed alternately (medians of ``repeat``).
+    """
+    metrics(bag)
+    anyreader_pass(bag)
+    ours, theirs = [], []
+    for _ in range(repeat):
+        ours.append(_best_seconds(lambda: metrics(bag), 1))
+        theirs.append(_best_seconds(lambda: anyreader_pass(bag), 1))
+    return count / statistics.median(ours), count / statistics.median(theirs)
+
+
+def memory_of_load(bag):
+    """Return (tracemalloc peak of ``load_run`` + metrics in bytes, bytes of its output arrays).
+
+    The peak counts every Python allocation made while reading, decoding and computing; the
+    output is ``RunData.nbytes()`` (every series array). Streaming means peak − output does
+    not grow with the bag's length.
+    """
+    import tracemalloc
+    metrics(bag)           # imports and caches outside the measurement
+    tracemalloc.start()
+    try:
+        run = run_analysis.load_run(bag)
+        compute_metrics(run)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    return peak, run.nbytes()
+
+
+def _child_peak_rss(bag):
+    """Return the peak RSS (bytes) of a fresh process that runs ``metrics`` on ``bag``."""
+    import subprocess
+    code = ('import resource, sys; from formation_control import analyze; '
+            'analyze.metrics(sys.argv[1]); '
+            'print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)')
+    out = subprocess.run([sys.executable, '-c', code, str(bag)], check=True,
+                         capture_output=True, text=True, timeout=600).stdout
+    return int(out.split()[-1]) * 1024
+
+
+def bench(scenario_path, durations=(30.0, 120.0), repeat=3):
+    """Measure throughput and memory on offline bags of the scenario; return result dicts.
+
+    One dict per duration: duration, messages, bag bytes, msg/s of ``metrics`` and of
+    AnyReader, tracemalloc peak, output bytes and peak − output, and the peak RSS of a fresh
+    process running ``metrics`` (the interpreter and libraries included).
+    """
+    results = []
+    with tempfile.TemporaryDirectory(prefix='formation-analyze-bench-') as tmp:
+        for duration in durations:
+            _, bag, count = write_offline_bag(Path(tmp) / f'run{duration:g}', scenario_path,
+                                              duration=duration)
+            ours, theirs = throughput(bag, count, repeat)
+            peak, output = memory_of_load(bag)
+            results.append({
+                'duration_s': duration, 'messages': count,
+                'bag_bytes': sum(f.stat().st_size for f in bag.iterdir()),
+                'metrics_msg_per_s': ours, 'anyreader_msg_per_s': theirs,
+                'tracemalloc_peak': peak, 'output_bytes': output,
+                'peak_minus_output': peak - output, 'peak_rss': _child_peak_rss(bag)})
+    return results
+
+
+def format_bench(results):
+    """Return the bench results as a plain text table."""
+    mib = 1 << 20
+    lines = ['duration  messages   bag MiB  metrics msg/s  AnyReader msg/s  ratio  '
+             'peak MiB  output MiB  peak-output MiB  RSS MiB']
+    for r in results:
+        lines.append(
+            f"{r['duration_s']:>6g} s  {r['messages']:>8}  {r['bag_bytes'] / mib:>8.2f}  "
+            f"{r['metrics_msg_per_s']:>13,.0f}  {r['anyreader_msg_per_s']:>15,.0f}  "
+            f"{r['metrics_msg_per_s'] / r['anyreader_msg_per_s']:>5.2f}  "
+            f"{r['tracemalloc_peak'] / mib:>8.2f}  {r['output_bytes'] / mib:>10.2f}  "
+            f"{r['peak_minus_output'] / mib:>15.2f}  {r['peak_rss'] / mib:>7.1f}")
+    return '\n'.join(lines)
+
+
 def bench_rows(scenario_path, steps=None, repeat=3):
     """Return the formation-bench row: metrics throughput against AnyReader on one bag.
 
-    The bag is the offline run of the scenario in the recorder's layout (with its
-    scenario.yaml beside it, as in a run directory). Messages/s of ``metrics`` (reading,
-    decoding the needed topics, series, metrics, timing, saturation) against rosbags'
-    AnyReader reading and deserialising every message of the same bag, timed alternately in
-    the same run (medians of ``repeat``).
+    The bag is the offline run of the scenario (``steps`` control periods, default its
+    duration) in the recorder's layout, with its scenario.yaml beside it as in a run
+    directory; see :func:`throughput`.
     """
     from formation_control.bench import row
     from formation_control.scenario import load_scenario
-    from rosbags.highlevel import AnyReader  # noqa: F401 - fail early if rosbags is missing
-    scenario = load_scenario(scenario_path)
+    duration = None if steps is None else steps * load_scenario(scenario_path).control_period
     with tempfile.TemporaryDirectory(prefix='formation-analyze-bench-') as tmp:
-        bag = Path(tmp) / 'bag'
-        count = write_offline_bag(bag, scenario, steps, scenario_file=scenario_path)
-        metrics(bag)               # warm caches (imports, definitions) for both sides
-        anyreader_pass(bag)
-        ours, theirs = [], []
-        for _ in range(repeat):
-            ours.append(_median_seconds(lambda: metrics(bag), 1))
-            theirs.append(_median_seconds(lambda: anyreader_pass(bag), 1))
-    rate = count / statistics.median(ours)
-    baseline = count / statistics.median(theirs)
+        scenario, bag, count = write_offline_bag(tmp, scenario_path, duration=duration)
+        ours, theirs = throughput(bag, count, repeat)
     return [row(f'analysis: formation-analyze metrics, {scenario.name} bag ({count} messages)',
-                rate, 'msg/s', 'rosbags AnyReader reading + deserialising the same bag',
-                baseline, target='≥ 0.5× the baseline')]
+                ours, 'msg/s', 'rosbags AnyReader reading + deserialising the same bag',
+                theirs, target='≥ 0.5× the baseline')]
 
 
 # --------------------------------------------------------------------------------------------
@@ -1086,6 +1163,13 @@ def build_parser():
     p.add_argument('bag', nargs='+')
     p.add_argument('--labels', nargs='+', metavar='NAME', help='one label per bag')
     p.add_argument('--out', required=True, metavar='FILE.html')
+    p = sub.add_parser('bench', help='throughput against rosbags AnyReader and memory against '
+                                     "the bag's length, on offline bags of a scenario")
+    p.add_argument('--scenario', metavar='FILE', help='scenario (default: paper_circle)')
+    p.add_argument('--durations', nargs='+', type=float, default=[30.0, 120.0], metavar='S',
+                   help='bag lengths in simulated seconds (default: 30 120)')
+    p.add_argument('--repeat', type=int, default=3, help='timed repeats (median)')
+    p.add_argument('--json', metavar='FILE', help='also write the results as JSON')
     return parser
 
 
@@ -1094,18 +1178,12 @@ def _problems(lines, stream=sys.stderr):
         print(f'{PROG}: not analysed: {line}', file=stream)
 
 
-def _notes(lines, stream=sys.stderr):
-    for line in lines:
-        print(f'{PROG}: note: {line}', file=stream)
-
-
 def _run_problems(runs):
-    problems, notes = [], []
+    problems = []
     for run in runs:
         prefix = f'{_bag_name(run.bag_path)}: ' if len(runs) > 1 else ''
         problems += [prefix + p for p in run.problems]
-        notes += [prefix + n for n in run.notes]
-    return problems, notes
+    return problems
 
 
 def _cmd_info(args):
@@ -1117,8 +1195,6 @@ def _cmd_info(args):
         if args.json:
             _write_json(args.json, data)
     _problems(data['problems'])
-    if data['path'] and Path(data['path']).is_dir() and not data['metadata']:
-        _notes([f"'{data['path']}' has no metadata.yaml: its .mcap files were read directly"])
     return 3 if data['problems'] else 0
 
 
@@ -1150,7 +1226,6 @@ def _cmd_metrics(args):
         if not ok:
             failed += 1
             print(f'{PROG}: requirement not met: {text} (value {shown})', file=sys.stderr)
-    _notes(data['notes'])
     _problems(data['problems'])
     if data['problems']:
         return 3
@@ -1165,8 +1240,7 @@ def _cmd_plot(args):
     paths = plot(runs, args.out, labels=args.labels)
     for p in paths:
         print(f'{PROG}: wrote {p}', file=sys.stderr)
-    problems, notes = _run_problems(runs)
-    _notes(notes)
+    problems = _run_problems(runs)
     _problems(problems)
     return 3 if problems else 0
 
@@ -1175,7 +1249,6 @@ def _cmd_export(args):
     run = load(args.bag, args.scenario)
     for p in export_csv(run, args.csv):
         print(f'{PROG}: wrote {p}', file=sys.stderr)
-    _notes(run.notes)
     _problems(run.problems)
     return 3 if run.problems else 0
 
@@ -1184,14 +1257,27 @@ def _cmd_report(args):
     runs = [load(b) for b in args.bag]
     path = report(runs, args.out, labels=args.labels)
     print(f'{PROG}: wrote {path}', file=sys.stderr)
-    problems, notes = _run_problems(runs)
-    _notes(notes)
+    problems = _run_problems(runs)
     _problems(problems)
     return 3 if problems else 0
 
 
+def _cmd_bench(args):
+    from formation_control.bench import default_scenario
+    if any(not d > 0 for d in args.durations) or args.repeat < 1:
+        raise UsageError('bench: --durations must be positive and --repeat at least 1')
+    scenario = args.scenario or default_scenario()
+    if not Path(scenario).is_file():
+        raise UsageError(f"bench: no scenario file '{scenario}'")
+    results = bench(scenario, args.durations, args.repeat)
+    print(format_bench(results))
+    if args.json:
+        _write_json(args.json, {'scenario': str(scenario), 'results': results})
+    return 0
+
+
 COMMANDS = {'info': _cmd_info, 'metrics': _cmd_metrics, 'plot': _cmd_plot,
-            'export': _cmd_export, 'report': _cmd_report}
+            'export': _cmd_export, 'report': _cmd_report, 'bench': _cmd_bench}
 
 
 def main(argv=None):

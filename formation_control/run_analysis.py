@@ -20,8 +20,8 @@ Reading streams the bag one chunk at a time and decodes only the topics the seri
 straight from their CDR bytes (the few fields needed, copied bit for bit; other encodings go
 through rclpy's deserialization): memory holds the series, not the messages. What cannot be
 read (a cut or damaged file, undecodable messages, a topic of a type not installed here, a
-topic with an unexpected type) is listed in ``problems``; ``notes`` holds what is unusual but
-loses nothing (a directory without metadata.yaml).
+topic with an unexpected type, a bag directory without its metadata.yaml) is listed in
+``problems`` (``bag_problems`` for what the bag itself lacks).
 
 The true lumped disturbance d_ℓ is computed exactly as formation_control.closed_loop does:
 ``lumped_disturbance`` with the FormationState of the recorded odometry (built through
@@ -158,13 +158,19 @@ class _Sink:
         self.first_error = None
 
     def first_per_stamp(self):
-        """Return (stamps, log times, values (n, width), duplicates), first message per stamp."""
+        """Return (stamps, log times, values (n, width), duplicates), first message per stamp.
+
+        When the stamps are strictly increasing (no re-sends) the arrays are views of the
+        sink's own buffers: nothing is copied.
+        """
         stamps = np.frombuffer(self.stamps, dtype=np.int64) if len(self.stamps) else \
             np.zeros(0, dtype=np.int64)
         logs = np.frombuffer(self.logs, dtype=np.int64) if len(self.logs) else \
             np.zeros(0, dtype=np.int64)
         values = (np.frombuffer(self.values, dtype=float) if len(self.values) else
                   np.zeros(0)).reshape(len(stamps), self.width)
+        if len(stamps) < 2 or bool(np.all(stamps[1:] > stamps[:-1])):
+            return stamps, logs, values, 0
         unique, index = np.unique(stamps, return_index=True)
         return unique, logs[index], values[index], len(stamps) - len(unique)
 
@@ -232,7 +238,6 @@ class RunData:
         self.clock_end_ns = None
         self.truncated = None      # None, or why the bag is incomplete
         self.problems = []         # what could not be read or analysed
-        self.notes = []            # unusual but harmless
 
     # -- results --------------------------------------------------------------------------
     def metrics(self):
@@ -323,6 +328,16 @@ def _wanted_topics(run, robots, followers):
     return wanted
 
 
+def bag_problems(reader):
+    """Return what an opened bag lacks: damaged files, a directory without metadata.yaml."""
+    problems = list(reader.problems)
+    if reader.path.is_dir() and reader.metadata is None:
+        problems.append(f"'{reader.path}': no metadata.yaml (the rosbag2 bag information: "
+                        'ROS distro, file list, message counts); the .mcap files '
+                        f"{', '.join(f.name for f in reader.files)} were read without it")
+    return problems
+
+
 def load_run(bag_path, scenario=None):
     """Read a run's bag; ``scenario`` is a Scenario, a path, or None (scenario.yaml if found).
 
@@ -338,9 +353,6 @@ def load_run(bag_path, scenario=None):
     run = RunData(bag_path, scenario)
     sinks = {}
     with open_bag(bag_path) as reader:
-        if reader.path.is_dir() and reader.metadata is None:
-            run.notes.append(f"'{reader.path}' has no metadata.yaml: its .mcap files were read "
-                             'directly')
         for info in reader.topics():
             run.topic_counts[info.name] = info.count
             run.topic_types[info.name] = info.type
@@ -363,7 +375,7 @@ def load_run(bag_path, scenario=None):
                 continue
             sinks[topic] = _Sink(expected)
         _read(reader, sinks)
-        run.problems[:0] = reader.problems
+        run.problems[:0] = bag_problems(reader)
         if reader.truncated:
             run.truncated = reader.truncation_reason or 'truncated'
     for topic, sink in sinks.items():
@@ -376,16 +388,10 @@ def load_run(bag_path, scenario=None):
 
 def _read(reader, sinks):
     """Stream the messages of the sinks' topics into them."""
-    table = {topic: (sink, DECODERS[sink.type][0]) for topic, sink in sinks.items()}
     for topic, type_name, log_ns, data in reader.messages(list(sinks)):
-        sink, fast = table[topic]
+        sink = sinks[topic]
         try:
-            try:
-                stamp, values = fast(data)
-            except KeyError:
-                stamp, values = decode(type_name, data)
-            except struct.error as exc:
-                raise ValueError(f'truncated or malformed {type_name} message ({exc})') from None
+            stamp, values = decode(sink.type, data)
         except ValueError as exc:
             sink.bad += 1
             if sink.first_error is None:
@@ -418,7 +424,12 @@ def _empty(width):
 
 
 def _align(src_stamps, src_values, stamps):
-    """Return the rows of ``src_values`` at exactly ``stamps`` (NaN where there is none)."""
+    """Return the rows of ``src_values`` at exactly ``stamps`` (NaN where there is none).
+
+    When the source has exactly these stamps its values are returned as they are (no copy).
+    """
+    if len(src_stamps) == len(stamps) and np.array_equal(src_stamps, stamps):
+        return src_values
     out = np.full((len(stamps), src_values.shape[1]), np.nan)
     if len(src_stamps) and len(stamps):
         idx = np.minimum(np.searchsorted(src_stamps, stamps), len(src_stamps) - 1)
@@ -428,6 +439,7 @@ def _align(src_stamps, src_values, stamps):
 
 
 def _build(run, sinks, robots, followers):
+    """Turn the sinks into the run's series (columns are views of one table per topic)."""
     tables = {}
     for topic, sink in sinks.items():
         stamps, logs, values, dup = sink.first_per_stamp()
@@ -443,47 +455,42 @@ def _build(run, sinks, robots, followers):
     origin = run.origin_ns
     for r in robots:
         stamps, logs, values, _ = odom[r]
-        fields = {n: values[:, i].copy() for i, n in enumerate(ODOM_FIELDS)}
+        fields = {n: values[:, i] for i, n in enumerate(ODOM_FIELDS)}
         fields['theta'] = np.arctan2(2.0 * fields['qw'] * fields['qz'],
                                      1.0 - 2.0 * fields['qz'] * fields['qz'])
         run.robots[r] = Series(stamps, (stamps - origin) / 1e9, fields, logs)
         stamps, logs, values, _ = tables.get(f'/{r}/cmd_accel', _empty(2))
         run.commands[r] = Series(stamps, (stamps - origin) / 1e9,
-                                 {'a': values[:, 0].copy(), 'beta': values[:, 1].copy()}, logs)
+                                 {'a': values[:, 0], 'beta': values[:, 1]}, logs)
     for f, leader in followers.items():
         stamps, logs, _, _ = tables.get(f'/{f}/formation/error', _empty(2))
         if run.end_ns is not None:
             keep = stamps - origin < run.end_ns
-            stamps, logs = stamps[keep], logs[keep]
+            if not keep.all():
+                stamps, logs = stamps[keep], logs[keep]
         fields = {}
         sources = {f'/{f}/formation/{name}': names for name, names in FORMATION_TOPICS.items()}
         sources[f'/{f}/cmd_accel'] = ('a', 'beta')
         for topic, names in sources.items():
             src = tables.get(topic, _empty(2))
             values = _align(src[0], src[2], stamps)
-            fields[names[0]], fields[names[1]] = values[:, 0].copy(), values[:, 1].copy()
+            fields[names[0]], fields[names[1]] = values[:, 0], values[:, 1]
         run.followers[f] = Series(stamps, (stamps - origin) / 1e9, fields, logs)
         if not len(stamps):
             run.problems.append(f"follower '{f}': no formation/error messages: no metrics")
         run.disturbance_error[f] = _disturbance_error(run, f, leader, stamps, tables)
 
 
-def _rows(table, stamps, exact):
-    """Return per stamp the row of ``table`` at it (or at or before it) as tuples, or None."""
-    src_stamps, _, values, _ = table
-    out = [None] * len(stamps)
+def _index(table, stamps, exact):
+    """Return (rows of ``table`` at ``stamps`` (or the latest at or before), found mask)."""
+    src_stamps = table[0]
     if not len(src_stamps):
-        return out
+        return np.zeros(len(stamps), dtype=np.intp), np.zeros(len(stamps), dtype=bool)
     if exact:
         idx = np.minimum(np.searchsorted(src_stamps, stamps), len(src_stamps) - 1)
-        ok = src_stamps[idx] == stamps
-    else:
-        idx = np.searchsorted(src_stamps, stamps, side='right') - 1
-        ok = idx >= 0
-    rows = values.tolist()
-    for n in np.flatnonzero(ok):
-        out[n] = rows[idx[n]]
-    return out
+        return idx, src_stamps[idx] == stamps
+    idx = np.searchsorted(src_stamps, stamps, side='right') - 1
+    return np.maximum(idx, 0), idx >= 0
 
 
 def _disturbance_error(run, follower, leader, stamps, tables):
@@ -498,24 +505,27 @@ def _disturbance_error(run, follower, leader, stamps, tables):
     robot_k, robot_i = build_robot(sc, follower), build_robot(sc, leader)
     exact = run.mode == 'lockstep'
     empty2, empty7 = _empty(2), _empty(7)
-    odom_k = _rows(tables.get(f'/{follower}/odom', empty7), stamps, True)
-    odom_i = _rows(tables.get(f'/{leader}/odom', empty7), stamps, exact)
-    cmd_k = _rows(tables.get(f'/{follower}/cmd_accel', empty2), stamps, True)
-    cmd_i = _rows(tables.get(f'/{leader}/cmd_accel', empty2), stamps, exact)
-    dhat = _rows(tables.get(f'/{follower}/formation/disturbance_estimate', empty2), stamps,
-                 True)
+    # per source: its values table, the row of each stamp and whether it exists
+    sources = [(tables.get(f'/{follower}/odom', empty7), True),
+               (tables.get(f'/{leader}/odom', empty7), exact),
+               (tables.get(f'/{follower}/cmd_accel', empty2), True),
+               (tables.get(f'/{leader}/cmd_accel', empty2), exact),
+               (tables.get(f'/{follower}/formation/disturbance_estimate', empty2), True)]
+    found = np.ones(len(stamps), dtype=bool)
+    rows = []
+    for table, exact_match in sources:
+        idx, ok = _index(table, stamps, exact_match)
+        rows.append((table[2], idx))
+        found &= ok
     ed = np.full((len(stamps), 2), np.nan)
-    stamp_list = stamps.tolist()
-    for n, stamp in enumerate(stamp_list):
-        fk, fi, uk, ui, dh = odom_k[n], odom_i[n], cmd_k[n], cmd_i[n], dhat[n]
-        if fk is None or fi is None or uk is None or ui is None or dh is None:
-            continue
+    for n in np.flatnonzero(found).tolist():   # one stamp at a time: no per-stamp lists
+        fk, fi, uk, ui, dh = (values[idx[n]].tolist() for values, idx in rows)
         fs = FormationState(RobotMeasurement.from_odom_fields(*fi),
                             RobotMeasurement.from_odom_fields(*fk), sc.robot_radius)
-        t = (stamp - run.origin_ns) / 1e9
+        t = (int(stamps[n]) - run.origin_ns) / 1e9
         d1, d2 = lumped_disturbance(fs, tuple(uk), tuple(ui), robot_k, robot_i, t)
         ed[n] = (d1 - dh[0], d2 - dh[1])
-    return ed[:, 0].copy(), ed[:, 1].copy()
+    return ed[:, 0], ed[:, 1]
 
 
 # --- the table --------------------------------------------------------------------------
