@@ -14,6 +14,7 @@ Times are computed from integer nanoseconds, t_n = n·T_ns / 1e9, as the nodes d
 """
 
 import math
+from math import atan2, cos, sin
 
 import numpy as np
 
@@ -22,7 +23,7 @@ from formation_control.follower import Follower
 from formation_control.geometry import RobotMeasurement
 from formation_control.metrics import follower_metrics
 from formation_control.trajectories import LeaderController, TRAJECTORIES
-from sim_nodes.unicycle import Disturbance, draw_fluctuation, odom_fields, UnicycleRobot
+from sim_nodes.unicycle import Disturbance, draw_fluctuation, UnicycleRobot
 
 
 def build_robot(scenario, name):
@@ -66,16 +67,59 @@ def build_follower(scenario, name):
 
 
 def measure(state):
-    """Return what a controller sees of ``state``: the Odometry round trip."""
-    return RobotMeasurement.from_odom_fields(*odom_fields(state))
+    """Return what a controller sees of ``state``: the Odometry round trip.
+
+    ``RobotMeasurement.from_odom_fields(*odom_fields(state))`` with the same operations in
+    the same order (so bit-identical), without the intermediate tuple and calls.
+    """
+    x, y, th, vx, vy, w = state
+    c, s = cos(th), sin(th)
+    qz, qw = sin(0.5 * th), cos(0.5 * th)
+    return RobotMeasurement(x, y, atan2(2.0 * qw * qz, 1.0 - 2.0 * qz * qz),
+                            vx * c + vy * s, -vx * s + vy * c, w)
 
 
 def lumped_disturbance(fs, u_k, u_i, robot_k, robot_i, t):
-    """Return the true d_ℓ = ÿ − G u_k = G Δ_k u_k + L̃ ũ_i + F + P at time t (DERIVATION §7)."""
-    y1, y2 = fs.output_acceleration(robot_k.effective_input(u_k), robot_i.effective_input(u_i),
-                                    robot_i.disturbance(t), robot_k.disturbance(t))
-    g1, g2 = fs.apply_decoupling(*u_k)
-    return y1 - g1, y2 - g2
+    """Return the true d_ℓ = ÿ − G u_k = G Δ_k u_k + L̃ ũ_i + F + P at time t (DERIVATION §7).
+
+    ``fs.output_acceleration(ũ_k, ũ_i, π_i(t), π_k(t)) − fs.apply_decoupling(*u_k)``, inlined
+    with the same operations in the same order (bit-identical; the offline loop's hot path).
+    """
+    ek, fk = robot_k.fluctuation
+    ei = robot_i.fluctuation[0]
+    uk1 = (1.0 + ek) * u_k[0]
+    uk2 = (1.0 + fk) * u_k[1]
+    ui1 = (1.0 + ei) * u_i[0]
+    ui2 = (1.0 + robot_i.fluctuation[1]) * u_i[1]
+    pi_x, pi_y, pi_t = robot_i.disturbance(t)
+    pk_x, pk_y, pk_t = robot_k.disturbance(t)
+    cg, sg, r, length = fs.cos_gamma, fs.sin_gamma, fs.r, fs.l
+    ca, sa = fs.cos_alpha, fs.sin_alpha
+    # G ũ_k
+    g1 = cg * uk1 + r * sg * uk2
+    g2 = (-sg * uk1 + r * cg * uk2) / length
+    # L̃ = ((−cos ψ, 0), (sin ψ / l, −1))
+    psi = fs.psi
+    l11 = -cos(psi)
+    l21 = sin(psi) / length
+    # F (velocity products)
+    lead, fol = fs.leader, fs.follower
+    dcx = -fol.omega * fol.vy + lead.omega * lead.vy
+    dcy = fol.omega * fol.vx - lead.omega * lead.vx
+    wk2 = fol.omega * fol.omega
+    ad = fs.alpha_dot
+    f1 = length * ad * ad + dcx * ca + dcy * sa - r * wk2 * cg
+    f2 = (-dcx * sa + dcy * ca + r * wk2 * sg - 2.0 * fs.l_dot * ad) / length
+    # P (disturbances)
+    dx = pk_x - pi_x
+    dy = pk_y - pi_y
+    p1 = dx * ca + dy * sa + r * pk_t * sg
+    p2 = (-dx * sa + dy * ca + r * pk_t * cg) / length - pi_t
+    y1 = g1 + l11 * ui1 + f1 + p1
+    y2 = g2 + l21 * ui1 + -1.0 * ui2 + f2 + p2
+    # G u_k
+    a, b = u_k
+    return y1 - (cg * a + r * sg * b), y2 - (-sg * a + r * cg * b) / length
 
 
 class Run:
@@ -116,38 +160,53 @@ def simulate(scenario, steps=None):
     logs = {n: {k: [] for k in ('l', 'psi', 'e_l', 'e_psi', 's_l', 's_psi', 'dhat_l',
                                 'dhat_psi', 'ed_l', 'ed_psi', 'braking')} for n in followers}
     t_log = []
+    # the loop works on lists and bound methods (no dict look-ups per step)
+    robot_list = [robots[name] for name in names]
+    index = {name: k for k, name in enumerate(names)}
+    leader_list = [(index[name], law.step) for name, law in leaders.items()]
+    follower_list = []
+    for name, fol in followers.items():
+        log = logs[name]
+        keys = ('braking', 'l', 'psi', 'e_l', 'e_psi', 's_l', 's_psi', 'dhat_l', 'dhat_psi')
+        appends = tuple(log[k].append for k in keys)
+        observed = (log['ed_l'].append, log['ed_psi'].append) \
+            if fol.controller.uses_observer else None
+        follower_list.append((index[name], index[lead_of[name]], fol, fol.controller, appends,
+                              observed))
+    steppers = [(robot, states[name].append, commands[name].append)
+                for robot, name in zip(robot_list, names)]
+    nan = math.nan
     for n in range(steps):
         t = n * period_ns / 1e9
-        meas = {name: measure(robots[name].state) for name in names}
-        u = {}
-        for name, law in leaders.items():
-            u[name] = law.step(meas[name], t)
-        for name, fol in followers.items():
-            a, b, problem = fol.command(meas[lead_of[name]], meas[name], t)
-            u[name] = (a, b)
-            log = logs[name]
-            ctrl = fol.controller
-            log['braking'].append(problem is not None)
-            log['l'].append(fol.state.l if fol.state is not None else math.nan)
-            log['psi'].append(fol.state.psi if fol.state is not None else math.nan)
-            log['e_l'].append(ctrl.e[0])
-            log['e_psi'].append(ctrl.e[1])
-            log['s_l'].append(ctrl.s[0])
-            log['s_psi'].append(ctrl.s[1])
-            log['dhat_l'].append(ctrl.dhat[0])
-            log['dhat_psi'].append(ctrl.dhat[1])
-        for name, fol in followers.items():
-            if not fol.controller.uses_observer:
+        meas = [measure(robot.state) for robot in robot_list]
+        u = [None] * len(robot_list)
+        for k, law_step in leader_list:
+            u[k] = law_step(meas[k], t)
+        for k, lead, fol, ctrl, appends, _ in follower_list:
+            a, b, problem = fol.command(meas[lead], meas[k], t)
+            u[k] = (a, b)
+            fs = fol.state
+            appends[0](problem is not None)
+            appends[1](fs.l if fs is not None else nan)
+            appends[2](fs.psi if fs is not None else nan)
+            e, sv, dhat = ctrl.e, ctrl.s, ctrl.dhat
+            appends[3](e[0])
+            appends[4](e[1])
+            appends[5](sv[0])
+            appends[6](sv[1])
+            appends[7](dhat[0])
+            appends[8](dhat[1])
+        for k, lead, fol, ctrl, _, observed in follower_list:
+            if observed is None:
                 continue
-            lead = lead_of[name]
-            d1, d2 = lumped_disturbance(fol.state, u[name], u[lead], robots[name],
-                                        robots[lead], t)
-            logs[name]['ed_l'].append(d1 - fol.controller.dhat[0])
-            logs[name]['ed_psi'].append(d2 - fol.controller.dhat[1])
-        for name in names:
-            robots[name].step(u[name], t, period, substeps)
-            states[name].append(robots[name].state)
-            commands[name].append(u[name])
+            d1, d2 = lumped_disturbance(fol.state, u[k], u[lead], robot_list[k],
+                                        robot_list[lead], t)
+            observed[0](d1 - ctrl.dhat[0])
+            observed[1](d2 - ctrl.dhat[1])
+        for (robot, add_state, add_command), command in zip(steppers, u):
+            robot.step(command, t, period, substeps)
+            add_state(robot.state)
+            add_command(command)
         t_log.append(t)
     fol_arrays = {}
     for name, log in logs.items():

@@ -29,7 +29,7 @@ class Disturbance:
     equal on all three axes. Units: m/s² (x, y) and rad/s² (θ).
     """
 
-    __slots__ = ('amplitude', 'frequency', 'phase', 'offset')
+    __slots__ = ('amplitude', 'frequency', 'phase', 'offset', 'coefficients')
 
     def __init__(self, amplitude=(0.0, 0.0, 0.0), frequency=0.0, phase=0.0,
                  offset=(0.0, 0.0, 0.0)):
@@ -37,6 +37,10 @@ class Disturbance:
         self.frequency = float(frequency)
         self.phase = float(phase)
         self.offset = tuple(float(o) for o in offset)
+        # (2π f, phase, a_x, a_y, a_θ, o_x, o_y, o_θ) for inlined evaluations (the RK4 loop);
+        # 2π f t is evaluated as (2π f) t either way, so both give the same bits
+        self.coefficients = ((TWO_PI * self.frequency, self.phase) + self.amplitude
+                             + self.offset)
 
     def __call__(self, t):
         """Return (π_x, π_y, π_θ) at time t (s)."""
@@ -130,20 +134,22 @@ class UnicycleRobot:
         ẍ = ã cos θ − ω ẏ + π_x, ÿ = ã sin θ + ω ẋ + π_y, ω̇ = β̃ + π_θ.
         """
         x, y, th, vx, vy, w = state
-        dist = self.disturbance
+        # π(t) = o + a sin(2π f t + phase) evaluated inline (Disturbance.__call__, same bits)
+        wd, ph, dax, day, dat, dox, doy, dot = self.disturbance.coefficients
         cos, sin = math.cos, math.sin
         half = 0.5 * h
         sixth = h / 6.0
-        end = dist(t0)
+        sd = sin(wd * t0 + ph)
         for j in range(substeps):
             t = t0 + j * h
-            px, py, pt = end              # π(t): the previous substep's π(t + h)
-            ax1 = a * cos(th) - w * vy + px
-            ay1 = a * sin(th) + w * vx + py
-            aw1 = b + pt
+            # π(t): the previous substep's π(t + h)
+            ax1 = a * cos(th) - w * vy + (dox + dax * sd)
+            ay1 = a * sin(th) + w * vx + (doy + day * sd)
+            aw1 = b + (dot + dat * sd)
             # stage 2 at t + h/2 with state + h/2 k1
             th2, vx2, vy2, w2 = th + half * w, vx + half * ax1, vy + half * ay1, w + half * aw1
-            px, py, pt = dist(t + half)
+            sd = sin(wd * (t + half) + ph)
+            px, py, pt = dox + dax * sd, doy + day * sd, dot + dat * sd
             ax2 = a * cos(th2) - w2 * vy2 + px
             ay2 = a * sin(th2) + w2 * vx2 + py
             aw2 = b + pt
@@ -152,10 +158,10 @@ class UnicycleRobot:
             ay3 = a * sin(th3) + w3 * vx3 + py
             aw3 = b + pt
             th4, vx4, vy4, w4 = th + h * w3, vx + h * ax3, vy + h * ay3, w + h * aw3
-            end = px, py, pt = dist(t0 + (j + 1) * h)
-            ax4 = a * cos(th4) - w4 * vy4 + px
-            ay4 = a * sin(th4) + w4 * vx4 + py
-            aw4 = b + pt
+            sd = sin(wd * (t0 + (j + 1) * h) + ph)
+            ax4 = a * cos(th4) - w4 * vy4 + (dox + dax * sd)
+            ay4 = a * sin(th4) + w4 * vx4 + (doy + day * sd)
+            aw4 = b + (dot + dat * sd)
             x += sixth * (vx + 2.0 * vx2 + 2.0 * vx3 + vx4)
             y += sixth * (vy + 2.0 * vy2 + 2.0 * vy3 + vy4)
             th += sixth * (w + 2.0 * w2 + 2.0 * w3 + w4)
