@@ -175,6 +175,9 @@ def build_parser():
     parser.add_argument('--steps', type=int, default=5000, help='offline steps per repeat')
     parser.add_argument('--analysis-steps', type=int, default=None,
                         help="steps of the analysis row's bag (default: the scenario's)")
+    parser.add_argument('--domain-id', type=int, default=170, metavar='N',
+                        help='first ROS_DOMAIN_ID of the DDS runs (each run the next, up to '
+                             'N + 19; default 170)')
     parser.add_argument('--work', default=None, help='directory for the runs (default: a '
                                                      'temporary one, removed at the end)')
     return parser
@@ -191,6 +194,8 @@ def _check(parser, args):
     for name in ('lockstep_duration', 'realtime_duration'):
         if not getattr(args, name) > 0.0:
             parser.error(f'--{name.replace("_", "-")}: must be > 0, got {getattr(args, name)}')
+    if not 0 <= args.domain_id <= 232 - 20:
+        parser.error(f'--domain-id: must be in 0..212, got {args.domain_id}')
     if any(n < 1 for n in args.followers):
         parser.error(f'--followers: must be >= 1, got {args.followers}')
     args.scenario = args.scenario or default_scenario()
@@ -211,7 +216,7 @@ def main(argv=None):
     with tempfile.TemporaryDirectory(prefix='formation-bench-') as tmp:
         work = args.work or tmp
         os.makedirs(work, exist_ok=True)
-        domains = Domains()
+        domains = Domains(range(args.domain_id, args.domain_id + 20))
         for name in groups:
             one = args.one_process
             if one is None:
