@@ -607,7 +607,7 @@ def _gain_levels(run, follower):
 
 
 def figure_specs(view, label):
-    """Return [(file name, function name, args, kwargs)] of one run's figures."""
+    """Return [(file name, function or plotting's function name, args, kwargs)] of a run."""
     name = _bag_name(view.run.bag_path)
     tag = f'{name}, {view.run.mode}'
     from formation_control.plotting import controller_label
@@ -631,7 +631,53 @@ def figure_specs(view, label):
         specs.append(('fig8_ndob_error.png', 'ndob_error_figure', (view,),
                       {'gain_levels': gains or None,
                        'title': f'NDOB estimation error e_d = d − d̂ ({ctrl}; {tag})'}))
+        specs.append(('fig9_disturbance.png', disturbance_figure, (view,),
+                      {'title': f'Lumped disturbance d (grey) and its NDOB estimate d̂ (red) '
+                                f'({ctrl}; {tag})'}))
     return specs
+
+
+def disturbance_figure(view, title='', window=None):
+    """Draw the lumped disturbance d = d̂ + e_d and its NDOB estimate d̂ of each follower.
+
+    One row per follower, per channel (l: m/s², ψ: rad/s²) the whole run and a window
+    (default 0.5 s at two thirds of the run): d drawn light, d̂ dark, so the panels show how
+    closely the observer tracks the disturbance (e_d = d − d̂ is ``ndob_error_figure``).
+    """
+    from formation_control.plotting import finish, new_figure
+    followers = [f for f, s in view.followers.items() if s['has_observer']]
+    fig = new_figure(16.0, 2.6 * len(followers) + 0.8)
+    t = np.asarray(view.t)
+    if window is None:
+        start = round(2.0 * float(t[-1]) / 3.0, 1)
+        window = (start, start + min(0.5, float(t[-1]) / 10.0))
+    win = (t >= window[0]) & (t <= window[1])
+    units = {'l': 'm/s²', 'psi': 'rad/s²'}
+    for r, f in enumerate(followers):
+        ser = view.followers[f]
+        for ch, (key, symbol) in enumerate((('l', 'l'), ('psi', 'ψ'))):
+            dhat = np.asarray(ser[f'dhat_{key}'], dtype=float)
+            d = dhat + np.asarray(ser[f'ed_{key}'], dtype=float)
+            ax_full = fig.add_subplot(len(followers), 4, 4 * r + 2 * ch + 1)
+            ax_win = fig.add_subplot(len(followers), 4, 4 * r + 2 * ch + 2)
+            ax_full.plot(t, d, color='tab:gray', lw=0.4, alpha=0.6, label=f'd_{symbol}')
+            ax_full.plot(t, dhat, color='tab:red', lw=0.8, label=f'd̂_{symbol}')
+            ax_full.axvspan(window[0], window[1], color='0.85', zorder=0)
+            ax_win.plot(t[win], d[win], color='tab:gray', lw=0.8, marker='.', ms=2.5,
+                        label=f'd_{symbol}')
+            ax_win.plot(t[win], dhat[win], color='tab:red', lw=1.0, marker='.', ms=2.5,
+                        label=f'd̂_{symbol}')
+            ax_win.set_xlim(*window)
+            ax_full.set_title(f'{f}: {symbol} channel, whole run', fontsize=10)
+            ax_win.set_title(f'{f}: {symbol} channel, {window[0]:g}–{window[1]:g} s',
+                             fontsize=10)
+            for ax in (ax_full, ax_win):
+                ax.grid(True, alpha=0.3)
+                ax.set_xlabel('t (s)')
+                ax.set_ylabel(f'd_{symbol} ({units[key]})', fontsize=9)
+                ax.legend(fontsize=8, loc='upper right')
+    fig.suptitle(title or 'Lumped disturbance and its NDOB estimate')
+    return finish(fig)
 
 
 def compare_specs(views):
@@ -665,7 +711,7 @@ def render(specs, out_dir=None):
     from formation_control import plotting
     out = {}
     for name, func, args, kwargs in specs:
-        fig = getattr(plotting, func)(*args, **kwargs)
+        fig = (func if callable(func) else getattr(plotting, func))(*args, **kwargs)
         if out_dir is not None:
             out[name] = plotting.save(fig, Path(out_dir) / name)
         else:

@@ -37,6 +37,7 @@ The scenario is the run's ``scenario.yaml`` next to the bag when not given.
 from array import array
 from pathlib import Path
 import struct
+import sys
 
 import numpy as np
 
@@ -199,12 +200,29 @@ class Series:
         """Return {field: value} of the last sample."""
         return {k: float(v[-1]) for k, v in self.fields.items()}
 
-    def nbytes(self):
-        """Return the bytes held by the series' arrays."""
-        arrays = [self.stamps_ns, self.t] + list(self.fields.values())
-        if self.log_ns is not None:
-            arrays.append(self.log_ns)
-        return sum(a.nbytes for a in arrays)
+    def arrays(self):
+        """Return every array of the series."""
+        out = [self.stamps_ns, self.t] + list(self.fields.values())
+        return out + ([self.log_ns] if self.log_ns is not None else [])
+
+
+def held_bytes(arrays):
+    """Return the memory held by ``arrays``: each underlying buffer once, with its capacity.
+
+    Columns are views of one table per topic, whose buffer may be the decoder's array.array
+    (with its spare capacity): ``sys.getsizeof`` of that, ``nbytes`` of a numpy owner.
+    """
+    seen = {}
+    for a in arrays:
+        root = a
+        while isinstance(root, np.ndarray) and root.base is not None:
+            root = root.base
+        if isinstance(root, memoryview):     # np.frombuffer of an array.array
+            root = root.obj
+        if id(root) not in seen:
+            seen[id(root)] = root.nbytes if isinstance(root, np.ndarray) else \
+                sys.getsizeof(root)
+    return sum(seen.values())
 
 
 def find_scenario(bag_path):
@@ -274,13 +292,13 @@ class RunData:
         return RobotMeasurement.from_odom_fields(*(last[k] for k in ODOM_FIELDS))
 
     def nbytes(self):
-        """Return the bytes held by every series array (the output of the analysis)."""
-        total = sum(s.nbytes() for group in (self.robots, self.commands, self.followers)
-                    for s in group.values())
+        """Return the memory held by the series (the output of the analysis), see held_bytes."""
+        arrays = [a for group in (self.robots, self.commands, self.followers)
+                  for series in group.values() for a in series.arrays()]
         for ed in self.disturbance_error.values():
             if ed is not None:
-                total += ed[0].nbytes + ed[1].nbytes
-        return total
+                arrays += list(ed)
+        return held_bytes(arrays)
 
 
 # --- reading --------------------------------------------------------------------------------
@@ -518,7 +536,7 @@ def _disturbance_error(run, follower, leader, stamps, tables):
         rows.append((table[2], idx))
         found &= ok
     ed = np.full((len(stamps), 2), np.nan)
-    for n in np.flatnonzero(found).tolist():   # one stamp at a time: no per-stamp lists
+    for n in np.flatnonzero(found):     # one stamp at a time: no per-stamp lists
         fk, fi, uk, ui, dh = (values[idx[n]].tolist() for values, idx in rows)
         fs = FormationState(RobotMeasurement.from_odom_fields(*fi),
                             RobotMeasurement.from_odom_fields(*fk), sc.robot_radius)
