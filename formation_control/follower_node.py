@@ -106,7 +106,9 @@ class FollowerNode(Node):
         try:
             validate_topic_name(leader_topic)
         except Exception as exc:  # noqa: B902 - rclpy raises its own exception types
-            raise ParameterError('leader', f'{leader!r} is not a valid robot name ({exc})') \
+            # rclpy's text goes on with the name and a caret on more lines: keep one line
+            why = str(exc).splitlines()[0].rstrip(':')
+            raise ParameterError('leader', f'{leader!r} is not a valid robot name ({why})') \
                 from None
         self.leader = leader
         l_d = d(self, 'desired_l', 0.5, 'desired distance l_d from the leader (m), > 0',
