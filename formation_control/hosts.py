@@ -61,6 +61,32 @@ CLONE_NEWNET = 0x40000000
 REAPER_GRACE = 3.0             # s the reaper lets nodes (SIGTERM'd by PDEATHSIG) exit alone
 GAP_PERIODS = 5                # a follower gap: more than this many periods without a step
 IP_TIMEOUT = 10.0
+# UDP only, with 4 MiB socket buffers: the recorder takes every topic on one socket, and with
+# the kernel's default (208 KiB) it overflowed when the lockstep loop ran 5x real time
+# (RcvbufErrors in the base namespace's /proc/net/snmp; the lost samples at the end of a run
+# were not repaired before the writers exited). net.core.rmem_max caps what a socket gets.
+UDP_TRANSPORTS = 'UDPv4?sockets_size=4194304'
+PROFILE_NAME = 'fastdds_hosts.xml'
+HEARTBEAT_PERIOD_NS = 100_000_000
+# Reliable writers announce what they hold every heartbeat period, and a reader repairs a gap
+# (and only then delivers newer samples, in order) after the next heartbeat: with Fast DDS's
+# default 3 s a follower whose link came back waited 3 s for odometry sent 10 ms apart.
+HOSTS_PROFILE = """\
+<?xml version="1.0" encoding="UTF-8"?>
+<!-- Written by formation-run for a run across hosts (formation_control.hosts): reliable
+     writers send a heartbeat every {period_ms} ms instead of every 3 s, so a reader behind a
+     link that came back (or that lost a datagram) is repaired within that time. The
+     transports come from FASTDDS_BUILTIN_TRANSPORTS. -->
+<dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <profiles>
+    <data_writer profile_name="formation_hosts_writer" is_default_profile="true">
+      <times>
+        <heartbeatPeriod><sec>0</sec><nanosec>{period_ns}</nanosec></heartbeatPeriod>
+      </times>
+    </data_writer>
+  </profiles>
+</dds>
+"""
 PROFILE_VARIABLES = ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE')
 DDS_VARIABLES = ('ROS_STATIC_PEERS', 'ROS_DISCOVERY_SERVER', 'ROS_SUPER_CLIENT')
 
@@ -214,6 +240,7 @@ class HostPlan:
         self.simulator = net.get('simulator', LOCAL)
         self.recorder = net.get('recorder', LOCAL)
         self.server = None
+        self.profile = None            # the run's HOSTS_PROFILE file, once written
         if self.discovery == 'server':
             if self.hosts:
                 host = net.get('discovery_server', self.simulator)
@@ -259,9 +286,11 @@ class HostPlan:
         for variable in DDS_VARIABLES:
             env.pop(variable, None)
         if self.hosts:
-            env['FASTDDS_BUILTIN_TRANSPORTS'] = 'UDPv4'
+            env['FASTDDS_BUILTIN_TRANSPORTS'] = UDP_TRANSPORTS
             for variable in PROFILE_VARIABLES:
                 env.pop(variable, None)
+                if self.profile is not None:
+                    env[variable] = str(self.profile)
             env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = ('SUBNET' if discovery_range == 'LOCALHOST'
                                                     else discovery_range)
         if self.discovery == 'peers' and self.hosts:
@@ -530,6 +559,10 @@ def place(orch, process_class):
         profile = orch.run_dir / 'fastdds.xml'
         if profile.exists():
             profile.unlink()          # the shared-memory profile has no use between hosts
+        plan.profile = orch.run_dir / PROFILE_NAME
+        plan.profile.write_text(HOSTS_PROFILE.format(period_ns=HEARTBEAT_PERIOD_NS,
+                                                     period_ms=HEARTBEAT_PERIOD_NS // 10**6),
+                                encoding='utf-8')
     for proc in orch.procs:
         proc.env = plan.environment(proc.env, proc.spec.role, discovery_range)
     if plan.server is not None:
@@ -601,9 +634,11 @@ def _header_stamp(raw):
     return sec * 1_000_000_000 + nanosec
 
 
-def loop_timing(bag_dir, robots):
+def loop_timing(bag_dir, robots, start_ns=None, end_ns=None):
     """Return per robot the timing of its cmd_accel as recorded (realtime runs).
 
+    Only commands that reached the recorder from ``start_ns`` to ``end_ns`` (wall clock, the
+    run's stepping; not the braking at shutdown, when the simulator has stopped first) count.
     ``period_p50/p99`` (s): intervals between arrivals at the recorder; ``latency_p50/p99``
     (s): arrival time minus the command's stamp (the odometry it answers, stamped by the
     simulator on the same clock): odometry out → command back, the network both ways
@@ -616,6 +651,9 @@ def loop_timing(bag_dir, robots):
         for robot in robots:
             log, lat = [], []
             for msg in bag.messages([f'/{robot}/cmd_accel']):
+                if (start_ns is not None and msg.log_time_ns < start_ns) or \
+                        (end_ns is not None and msg.log_time_ns >= end_ns):
+                    continue
                 log.append(msg.log_time_ns)
                 lat.append(msg.log_time_ns - _header_stamp(msg.data))
             if len(log) < 3:
@@ -698,10 +736,35 @@ def _follower_log_brakes(orch, follower):
     return warnings, (int(found[-1]) if found else None)
 
 
+def timing_lines(timing):
+    """Return the summary lines of ``loop_timing``'s result."""
+    lines = []
+    for robot, t in timing.items():
+        if t is None:
+            continue
+        lines.append(f'  {robot} cmd_accel at the recorder: period p50 '
+                     f'{t["period_p50"] * 1e3:.1f} ms, p99 {t["period_p99"] * 1e3:.1f} ms;'
+                     f' odometry-to-command latency p50 {t["latency_p50"] * 1e3:.1f} ms, '
+                     f'p99 {t["latency_p99"] * 1e3:.1f} ms')
+    return lines
+
+
 def report(orch, run, result, out):
-    """Add the network section to the run's summary and metrics.json (no-op when local)."""
+    """Add the loop timing (realtime runs) and the network section to the run's summary.
+
+    Both go to metrics.json too (``loop_timing``, ``network``); a local lockstep run gets
+    neither.
+    """
     placement = getattr(orch, 'network', None)
+    timing_text = []
+    if run is not None and run.mode == 'realtime':
+        end = run.origin_ns + run.end_ns if run.end_ns is not None else None
+        timing = loop_timing(orch.bag_dir, list(orch.scenario.robots), run.origin_ns, end)
+        result['loop_timing'] = timing
+        timing_text = ['loop timing (realtime):'] + timing_lines(timing)
     if placement is None:
+        if timing_text:
+            print('\n'.join(timing_text), file=out)
         return
     plan = placement.plan
     section = {'discovery': plan.discovery, 'multicast': plan.multicast,
@@ -764,18 +827,8 @@ def report(orch, run, result, out):
                          '(wall clock; lockstep waits for the link)')
         cuts.append(cut)
     section['partitions'] = cuts
-    if run is not None and run.mode == 'realtime':
-        timing = loop_timing(orch.bag_dir, list(sc.robots))
-        section['loop_timing'] = timing
-        for robot, t in timing.items():
-            if t is None:
-                continue
-            lines.append(f'  {robot} cmd_accel at the recorder: period p50 '
-                         f'{t["period_p50"] * 1e3:.1f} ms, p99 {t["period_p99"] * 1e3:.1f} ms;'
-                         f' odometry-to-command latency p50 {t["latency_p50"] * 1e3:.1f} ms, '
-                         f'p99 {t["latency_p99"] * 1e3:.1f} ms')
     result['network'] = section
-    print('\n'.join(lines), file=out)
+    print('\n'.join(lines + timing_text), file=out)
 
 
 def main(argv=None):

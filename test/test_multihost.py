@@ -1,0 +1,578 @@
+"""The formation across hosts: network namespaces, UDP-only DDS, discovery, link partitions.
+
+* Scenario keys ``hosts:``, ``network:`` and ``host:`` are validated with the key in the error
+  (and formation-run refuses such a file with exit code 2 before anything starts); the host
+  plan gives each process the DDS environment of its discovery mode.
+* The namespaces themselves: unicast crosses the bridge, nothing does once a host's link is
+  down, multicast does not cross a bridge made without it, and nothing is left afterwards.
+* config/scenarios/paper_circle_hosts.yaml (simulator, leader and recorder on host ``base``,
+  each follower on its own host) in lockstep, with multicast discovery and with the discovery
+  server: both reproduce the offline closed loop exactly (metrics within 1e-9, as the one-host
+  run in test_orchestrator.py), no lockstep step is missed, no message is lost.
+* Realtime, one host against three hosts, the same scenario one after the other: both
+  converge like the offline run (settling within 10 %), both hold the control period; the
+  test prints the metrics and the loop timing side by side (README "Running across hosts").
+* A partition in realtime: robot2's host loses its link for 2 s; the follower brakes on its
+  stale odometry, its commands and formation topics have a gap in the bag, it rejoins when the
+  link is back and the formation re-converges; the orchestrator's summary reports all that.
+* No namespace and no process is left, also when a node fails or formation-run is SIGKILLed.
+
+The DDS tests need root (``ip netns``); each has its own ROS_DOMAIN_ID (150-169) and is
+bounded in time.
+"""
+
+import json
+import os
+from pathlib import Path
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import yaml
+
+from formation_control import closed_loop, hosts
+from formation_control.metrics import METRIC_KEYS
+from formation_control.scenario import load_scenario, parse_scenario, ScenarioError
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = ROOT / 'config' / 'scenarios' / 'paper_circle.yaml'
+HOSTS = ROOT / 'config' / 'scenarios' / 'paper_circle_hosts.yaml'
+REALTIME_DURATION = 10.0
+
+_NETNS = None
+
+
+def _netns():
+    global _NETNS
+    if _NETNS is None:
+        _NETNS = hosts.netns_support() if os.geteuid() == 0 else (False, 'not root')
+    return _NETNS
+
+
+needs_netns = pytest.mark.skipif('not _netns()[0]', reason='network namespaces unavailable')
+
+
+# --- scenario keys (pure) ---------------------------------------------------------------------
+
+@pytest.fixture(scope='module')
+def hosts_data():
+    return yaml.safe_load(HOSTS.read_text())
+
+
+def test_hosts_scenario_reads_as_written(hosts_data):
+    sc = load_scenario(HOSTS)
+    assert sc.hosts == {'base': '10.201.0.1', 'pc2': '10.201.0.2', 'pc3': '10.201.0.3'}
+    assert {n: r.host for n, r in sc.robots.items()} == {
+        'robot1': 'base', 'robot2': 'pc2', 'robot3': 'pc3'}
+    assert sc.network['simulator'] == sc.network['recorder'] == 'base'
+    assert sc.network['discovery'] == 'multicast' and sc.network['partitions'] == []
+    # apart from the hosts it is the paper scenario: same robots, gains, disturbances
+    paper = load_scenario(PAPER)
+    for name in paper.robots:
+        assert sc.robots[name].pose == paper.robots[name].pose
+    assert sc.gains_for('robot2') == paper.gains_for('robot2')
+    # addresses left out are the subnet's first free ones, in order
+    data = dict(hosts_data, hosts={'base': {'address': '10.201.0.2'}, 'pc2': {}, 'pc3': None})
+    assert parse_scenario(data).hosts == {'base': '10.201.0.2', 'pc2': '10.201.0.1',
+                                          'pc3': '10.201.0.3'}
+
+
+def _with(data, change):
+    data = json.loads(json.dumps(data))
+    change(data)
+    return data
+
+
+BAD_HOSTS = [
+    (lambda d: d['robots']['robot2'].update(host='pc9'), 'robots.robot2.host', 'unknown host'),
+    (lambda d: d['robots']['robot2'].pop('host'), 'robots.robot2.host', 'missing'),
+    (lambda d: d['hosts'].update({'pc-4': {}}), 'hosts.pc-4', 'identifiers'),
+    (lambda d: d['hosts'].update({'local': {}}), 'hosts.local', 'this machine'),
+    (lambda d: d['hosts']['pc2'].update(address='10.202.0.2'), 'hosts.pc2.address',
+     'not a host address of network.subnet'),
+    (lambda d: d['hosts']['pc2'].update(address='10.201.0.255'), 'hosts.pc2.address',
+     'not a host address'),
+    (lambda d: d['hosts']['pc2'].update(address='10.201.0.1'), 'hosts.pc2.address', 'taken'),
+    (lambda d: d['hosts']['pc2'].update(address='10.201.0.300'), 'hosts.pc2.address',
+     'not an IPv4 address'),
+    (lambda d: d['hosts']['pc2'].update(port=5), 'hosts.pc2.port', ''),
+    (lambda d: d['network'].update(subnet='10.201.0.0/30'), 'network.subnet', '16..29'),
+    (lambda d: d['network'].update(subnet='fe80::/64'), 'network.subnet', 'not an IPv4'),
+    (lambda d: d['network'].update(discovery='broadcast'), 'network.discovery',
+     'multicast, peers, server'),
+    (lambda d: d['network'].update(simulator='pc9'), 'network.simulator', 'unknown host'),
+    (lambda d: d['network'].update(recorder='local'), 'network.recorder', 'unknown host'),
+    (lambda d: d['network'].update(discovery_server='pc9'), 'network.discovery_server',
+     'unknown host'),
+    (lambda d: d['network'].update(multicast='no'), 'network.multicast', 'true or false'),
+    (lambda d: d['network'].update(multicast=False), 'network.multicast', 'peers or server'),
+    (lambda d: d['network'].update(partitions={'host': 'pc2'}), 'network.partitions',
+     'list'),
+    (lambda d: d['network'].update(partitions=[{'host': 'pc9', 'at': 1, 'duration': 1}]),
+     'network.partitions[0].host', 'unknown host'),
+    (lambda d: d['network'].update(partitions=[{'host': 'pc2', 'at': 1}]),
+     'network.partitions[0].duration', 'missing'),
+    (lambda d: d['network'].update(partitions=[{'host': 'pc2', 'at': -1, 'duration': 1}]),
+     'network.partitions[0].at', ''),
+    (lambda d: d['network'].update(partitions=[{'host': 'pc2', 'at': 1, 'duration': 0}]),
+     'network.partitions[0].duration', ''),
+    (lambda d: d['network'].update(subnets='x'), 'network.subnets', ''),
+    (lambda d: [d.pop('hosts')] + [r.pop('host') for r in d['robots'].values()], 'network',
+     'needs hosts'),
+]
+
+
+@pytest.mark.parametrize('change, key, words', BAD_HOSTS, ids=[b[1] for b in BAD_HOSTS])
+def test_bad_hosts_keys_name_the_key(hosts_data, change, key, words):
+    with pytest.raises(ScenarioError) as info:
+        parse_scenario(_with(hosts_data, change))
+    assert info.value.key == key, str(info.value)
+    assert words in info.value.reason, str(info.value)
+
+
+def test_formation_run_refuses_a_bad_hosts_file(tmp_path):
+    bad = tmp_path / 'bad.yaml'
+    bad.write_text(HOSTS.read_text().replace('pc3: {address: 10.201.0.3}',
+                                             'pc3: {address: 10.9.0.3}'))
+    done = subprocess.run([sys.executable, '-m', 'formation_control.orchestrator', str(bad),
+                           '--out', str(tmp_path / 'runs'), '--domain-id', '169'],
+                          cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2, done.stderr
+    assert 'hosts.pc3.address' in done.stderr and 'Traceback' not in done.stderr
+    assert not (tmp_path / 'runs').exists()          # nothing started, no run directory
+
+
+def test_host_plan_environment(hosts_data):
+    sc = load_scenario(HOSTS)
+    env = {'ROS_DOMAIN_ID': '7', 'FASTRTPS_DEFAULT_PROFILES_FILE': '/x/fastdds.xml',
+           'ROS_STATIC_PEERS': 'stale', 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}
+    plan = hosts.HostPlan(sc)
+    got = plan.environment(env, 'follower')
+    assert got['FASTDDS_BUILTIN_TRANSPORTS'].startswith('UDPv4')   # no shared memory
+    assert got['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'SUBNET'
+    assert 'FASTRTPS_DEFAULT_PROFILES_FILE' not in got and 'ROS_STATIC_PEERS' not in got
+    assert 'ROS_DISCOVERY_SERVER' not in got and got['ROS_DOMAIN_ID'] == '7'
+    assert plan.multicast is True and plan.server is None
+    peers = hosts.HostPlan(parse_scenario(_with(
+        hosts_data, lambda d: d['network'].update(discovery='peers'))))
+    assert peers.environment(env, 'sim')['ROS_STATIC_PEERS'] == \
+        '10.201.0.1;10.201.0.2;10.201.0.3'
+    assert peers.multicast is False
+    server = hosts.HostPlan(sc, discovery_server=True)
+    assert server.server == ('base', '10.201.0.1', hosts.SERVER_PORT)
+    for role, super_client in (('follower', False), ('sim', False), ('recorder', True),
+                               ('monitor', True)):
+        got = server.environment(env, role)
+        assert got['ROS_DISCOVERY_SERVER'] == f'10.201.0.1:{hosts.SERVER_PORT}'
+        assert ('ROS_SUPER_CLIENT' in got) is super_client, role
+    assert server.multicast is False
+    local = hosts.HostPlan(load_scenario(PAPER), discovery_server=True, domain_id=33)
+    assert local.server == ('local', '127.0.0.1', hosts.LOCAL_SERVER_PORT_BASE + 33)
+    assert 'FASTDDS_BUILTIN_TRANSPORTS' not in local.environment(env, 'sim')
+    assert not hosts.HostPlan(load_scenario(PAPER)).active
+
+
+# --- the namespaces -----------------------------------------------------------------------------
+
+_UDP_RECEIVER = """
+import socket, struct, sys
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+s.bind(('', 7399))
+s.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP,
+             struct.pack('4s4s', socket.inet_aton('239.255.0.1'), socket.inet_aton(sys.argv[1])))
+s.settimeout(float(sys.argv[2]))
+got = set()
+try:
+    while True:
+        got.add(s.recvfrom(100)[0].decode())
+except socket.timeout:
+    pass
+print(' '.join(sorted(got)))
+"""
+_UDP_SENDER = """
+import socket, sys, time
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+s.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton(sys.argv[1]))
+for _ in range(10):
+    for word, to in (('unicast', sys.argv[2]), ('multicast', '239.255.0.1')):
+        try:
+            s.sendto(word.encode(), (to, 7399))
+        except OSError:
+            pass
+    time.sleep(0.03)
+"""
+
+
+def _exchange(net, sender, receiver):
+    """Send unicast and multicast from ``sender`` to ``receiver``; return what arrived."""
+    to = net.hosts[receiver]
+    listen = subprocess.Popen(net.exec_prefix(receiver) + [sys.executable, '-c', _UDP_RECEIVER,
+                                                           to, '1.0'],
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        time.sleep(0.3)
+        net.run(sender, [sys.executable, '-c', _UDP_SENDER, net.hosts[sender], to],
+                timeout=20, check=True)
+        out, _ = listen.communicate(timeout=20)
+    finally:
+        if listen.poll() is None:
+            listen.kill()
+            listen.wait()
+    return set(out.split())
+
+
+@needs_netns
+@pytest.mark.parametrize('multicast', [True, False])
+def test_network_links_and_teardown(multicast):
+    links_before = subprocess.run([hosts.ip_command(), '-o', 'link'], capture_output=True,
+                                  text=True, check=True).stdout
+    prefix = f'fc{os.getpid()}t{int(multicast)}-'
+    net = hosts.Network({'base': '10.201.0.1', 'pc2': '10.201.0.2'}, '10.201.0.0/24',
+                        multicast=multicast, prefix=prefix)
+    try:
+        net.create()
+        assert sorted(hosts.namespaces(prefix)) == sorted(
+            [prefix + 'switch', prefix + 'base', prefix + 'pc2'])
+        want = {'unicast', 'multicast'} if multicast else {'unicast'}
+        assert _exchange(net, 'pc2', 'base') == want
+        net.set_link('pc2', False)
+        assert _exchange(net, 'pc2', 'base') == set()        # the link is down: nothing
+        net.set_link('pc2', True)
+        assert _exchange(net, 'pc2', 'base') == want
+        assert [e['up'] for e in net.events] == [False, True]
+    finally:
+        net.teardown()
+    assert hosts.namespaces(prefix) == []
+    # nothing was added to this machine's own network
+    after = subprocess.run([hosts.ip_command(), '-o', 'link'], capture_output=True, text=True,
+                           check=True).stdout
+    assert len(after.splitlines()) == len(links_before.splitlines())
+
+
+# --- runs over DDS ------------------------------------------------------------------------------
+
+def _env(**extra):
+    env = dict(os.environ, PYTHONUNBUFFERED='1', ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    env['PYTHONPATH'] = os.pathsep.join(
+        [str(ROOT)] + [p for p in env.get('PYTHONPATH', '').split(os.pathsep) if p])
+    env.update(extra)
+    return env
+
+
+def _run_processes(out_dir):
+    """Return [(pid, argv)] of live processes of runs under ``out_dir`` (nodes, server)."""
+    marker = str(out_dir) + os.sep
+    found = []
+    for entry in Path('/proc').iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            argv = [a.decode(errors='replace')
+                    for a in (entry / 'cmdline').read_bytes().split(b'\0') if a]
+            cwd = os.readlink(entry / 'cwd')
+        except OSError:
+            continue
+        if any(a.startswith(marker) for a in argv) or (cwd + os.sep).startswith(marker):
+            found.append((int(entry.name), argv))
+    return found
+
+
+def _reapers(prefix):
+    found = []
+    for entry in Path('/proc').iterdir():
+        try:
+            argv = (entry / 'cmdline').read_bytes().split(b'\0')
+        except OSError:
+            continue
+        if b'formation_control.hosts' in argv and prefix.encode() in argv:
+            found.append(int(entry.name))
+    return found
+
+
+def assert_nothing_left(out_dir, pid, timeout=3.0):
+    """No namespace fc<pid>-*, no process of the run, no reaper (within ``timeout`` s)."""
+    prefix = f'{hosts.PREFIX}{pid}-'
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and (hosts.namespaces(prefix) or _run_processes(out_dir)
+                                           or _reapers(prefix)):
+        time.sleep(0.1)
+    assert hosts.namespaces(prefix) == [], 'namespaces left'
+    assert _run_processes(out_dir) == [], 'processes left'
+    assert _reapers(prefix) == [], 'reaper left'
+
+
+class Run:
+    """formation-run as a child process; killed (with its namespaces) when a test fails."""
+
+    def __init__(self, args, out_dir, wrapper=None):
+        self.out_dir = Path(out_dir)
+        cmd = ([sys.executable, '-m', 'formation_control.orchestrator'] if wrapper is None
+               else [sys.executable, '-c', wrapper])
+        cmd += [str(a) for a in args] + ['--out', str(out_dir)]
+        self.proc = subprocess.Popen(cmd, cwd=ROOT, env=_env(), text=True,
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                     start_new_session=True)
+        self.started = time.monotonic()
+
+    def wait(self, timeout):
+        try:
+            out, err = self.proc.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.kill()
+            out, err = self.proc.communicate()
+            pytest.fail(f'formation-run did not finish within {timeout} s:\n{out}\n{err}')
+        self.wall = time.monotonic() - self.started
+        return self.proc.returncode, out, err
+
+    def kill(self):
+        if self.proc.poll() is None:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+            self.proc.wait()
+        for pid, _ in _run_processes(self.out_dir):
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except OSError:
+                pass
+        hosts.sweep(f'{hosts.PREFIX}{self.proc.pid}-')
+
+    def run_dir(self):
+        runs = [p for p in self.out_dir.iterdir() if p.is_dir()]
+        assert len(runs) == 1, runs
+        return runs[0]
+
+
+@pytest.fixture
+def launcher(tmp_path):
+    started = []
+
+    def start(args, **kwargs):
+        run = Run(args, tmp_path / f'runs{len(started)}', **kwargs)
+        started.append(run)
+        return run
+    yield start
+    for run in started:
+        run.kill()
+
+
+def _finish(run, timeout):
+    code, out, err = run.wait(timeout)
+    assert code == 0, f'exit code {code}\n{out}\n{err}'
+    assert_nothing_left(run.out_dir, run.proc.pid)
+    run_dir = run.run_dir()
+    return run_dir, out, json.loads((run_dir / 'metrics.json').read_text())
+
+
+@pytest.fixture(scope='module')
+def offline():
+    return closed_loop.simulate(load_scenario(PAPER))
+
+
+def _assert_equals_offline(metrics, offline):
+    want = offline.metrics()
+    worst = 0.0
+    for f, expected in want.items():
+        for key in METRIC_KEYS:
+            a, b = metrics[f][key], expected[key]
+            if b is None:
+                assert a is None, (f, key, a)
+                continue
+            worst = max(worst, abs(a - b))
+            assert abs(a - b) <= 1e-9, f'{f}.{key}: {a!r} vs offline {b!r}'
+    return worst
+
+
+@needs_netns
+@pytest.mark.parametrize('discovery, domain', [('multicast', 150), ('server', 151)])
+def test_three_hosts_lockstep_reproduce_the_offline_loop(launcher, offline, discovery, domain):
+    from formation_control import run_analysis
+    args = [HOSTS, '--mode', 'lockstep', '--domain-id', domain, '--quiet']
+    if discovery == 'server':
+        args.append('--discovery-server')
+    run = launcher(args)
+    run_dir, out, result = _finish(run, timeout=300)
+    worst = _assert_equals_offline(result['metrics'], offline)
+    print(f'{discovery}: 3 hosts, lockstep: real-time factor {result["real_time_factor"]:.2f}, '
+          f'largest metric difference against offline {worst!r}')
+    assert result['missed_steps'] == 0 and result['problems'] == []
+    bag_run = run_analysis.load_run(run_dir / 'bag')
+    sc = offline.scenario
+    for name in sc.robots:                   # the final states, as the offline loop's
+        want = closed_loop.measure(offline.states[name][-1])
+        got = bag_run.final_measurement(name)
+        for key in ('x', 'y', 'theta', 'v', 'omega'):
+            assert abs(getattr(got, key) - getattr(want, key)) <= 1e-9, (name, key)
+    for f, series in bag_run.followers.items():
+        assert len(series) == sc.steps, f            # every step reached the recorder
+    net = result['network']
+    assert net['discovery'] == discovery and net['multicast'] is (discovery == 'multicast')
+    assert net['hosts']['pc2']['nodes'] == ['robot2_follower_controller']
+    assert net['hosts']['pc3']['nodes'] == ['robot3_follower_controller']
+    base = set(net['hosts']['base']['nodes'])
+    assert {'unicycle_sim', 'robot1_leader_trajectory', 'recorder'} <= base
+    assert ('discovery_server' in base) is (discovery == 'server')
+    assert 'network: 3 hosts (network namespaces) on 10.201.0.0/24, UDPv4 only' in out
+    # every process ran in its host's namespace, over UDP only
+    log = (run_dir / 'logs' / 'robot2_follower_controller.log').read_text()
+    assert f'netns exec {net["hosts"]["pc2"]["namespace"]} ' in log.splitlines()[0]
+    script = (run_dir / 'hosts' / 'pc2.sh').read_text()
+    assert 'FASTDDS_BUILTIN_TRANSPORTS=' in script and 'follower_node' in script
+    assert f'ROS_DOMAIN_ID={domain}' in script
+    if discovery == 'server':
+        assert f'ROS_DISCOVERY_SERVER=10.201.0.1:{hosts.SERVER_PORT}' in script
+        server_log = (run_dir / 'logs' / 'discovery_server.log').read_text()
+        assert 'Server is running' in server_log and '10.201.0.1' in server_log
+    assert not (run_dir / 'fastdds.xml').exists()    # no shared-memory profile
+
+
+def _timing_table(rows):
+    lines = ['| | ' + ' | '.join(name for name, _ in rows) + ' |',
+             '|---|' + '---|' * len(rows)]
+    keys = [('settling 2 % robot2 / robot3 (s)', 'settling_time_2pct', 1, '{:.2f}'),
+            ('RMS e_l robot2 / robot3 (mm)', 'rms_l', 1e3, '{:.3f}'),
+            ('RMS e_ψ robot2 / robot3 (mrad)', 'rms_psi', 1e3, '{:.3f}')]
+    for label, key, scale, fmt in keys:
+        cells = []
+        for _, res in rows:
+            cells.append(' / '.join(fmt.format(res['metrics'][f][key] * scale)
+                                    for f in ('robot2', 'robot3')))
+        lines.append(f'| {label} | ' + ' | '.join(cells) + ' |')
+    for label, key in (('cmd period p50 / p99 (ms)', 'period'),
+                       ('odometry→command latency p50 / p99 (ms)', 'latency')):
+        for robot in ('robot1', 'robot2', 'robot3'):
+            cells = []
+            for _, res in rows:
+                t = res['loop_timing'][robot]
+                cells.append(f'{t[key + "_p50"] * 1e3:.1f} / {t[key + "_p99"] * 1e3:.1f}')
+            lines.append(f'| {robot} {label} | ' + ' | '.join(cells) + ' |')
+    return '\n'.join(lines)
+
+
+@needs_netns
+def test_realtime_one_host_against_three_hosts(launcher, offline):
+    """The same scenario in realtime, on one host and on three; both converge and keep time."""
+    rows = []
+    for name, scenario, domain in (('1 host', PAPER, 152), ('3 hosts', HOSTS, 153)):
+        run = launcher([scenario, '--mode', 'realtime', '--duration', REALTIME_DURATION,
+                        '--domain-id', domain, '--quiet'])
+        run_dir, out, result = _finish(run, timeout=120)
+        assert 'loop timing (realtime):' in out
+        rows.append((name, result))
+    print('\n' + _timing_table(rows))
+    want = offline.metrics()
+    period = offline.scenario.control_period
+    for name, result in rows:
+        for f in ('robot2', 'robot3'):
+            got = result['metrics'][f]
+            assert got['settling_time_2pct'] == pytest.approx(
+                want[f]['settling_time_2pct'], rel=0.1), (name, f)
+            assert got['rms_l'] < 0.005 and got['rms_psi'] < 0.05, (name, f, got)
+        for robot, timing in result['loop_timing'].items():
+            assert timing['count'] >= 0.9 * REALTIME_DURATION / period, (name, robot)
+            assert abs(timing['period_p50'] - period) <= 0.1 * period, (name, robot)
+            assert timing['latency_p50'] < 5 * period, (name, robot, timing)
+
+
+@needs_netns
+def test_partition_brakes_rejoins_and_reconverges(launcher, tmp_path):
+    from formation_control import run_analysis
+    cut_at, cut_for = 6.0, 2.0
+    scenario = tmp_path / 'partition.yaml'
+    scenario.write_text(HOSTS.read_text().replace('name: paper_circle_hosts',
+                                                  'name: paper_circle_partition')
+                        + f'  partitions: [{{host: pc2, at: {cut_at}, duration: {cut_for}}}]\n')
+    run = launcher([scenario, '--mode', 'realtime', '--duration', 14.0, '--domain-id', 154,
+                    '--quiet'])
+    run_dir, out, result = _finish(run, timeout=120)
+    print(out)
+    cut = result['network']['partitions'][0]
+    assert cut['done'] is True and cut['host'] == 'pc2'
+    down, up = cut['down_t'], cut['up_t']
+    assert up - down == pytest.approx(cut_for, abs=0.3)
+    assert down == pytest.approx(cut_at, abs=1.0)     # run time counts from the first odometry
+    assert list(cut['effects']) == ['robot2']          # robot3 lost no step
+    eff = cut['effects']['robot2']
+    assert down - 0.1 <= eff['gap_start'] <= down and up <= eff['gap_end'] <= up + 0.5, eff
+    assert eff['reconverged_after'] is not None and eff['reconverged_after'] < 4.0, eff
+    assert f'partition: link of pc2 down at t = {down:.2f} s' in out
+    assert 'robot2: no controller step for' in out and 're-converged' in out
+
+    run_data = run_analysis.load_run(run_dir / 'bag')
+    r2, r3 = run_data.followers['robot2'], run_data.followers['robot3']
+    inside = (r2.t > down + 0.1) & (r2.t < up - 0.1)
+    assert not inside.any()                             # the bag holds the gap ...
+    assert np.diff(r3.t[(r3.t > down) & (r3.t < up)]).max() < 0.2   # ... robot3 has none
+    # Braking while stale: 0.5 s (odom_timeout) after the last odometry, for 0.5 s (1/k), a =
+    # -2 v and beta = -2 omega of the last odometry, then one zero command. Sent while cut
+    # off, they reached the recorder only after the link came back (reliable, kept).
+    last_step = r2.stamps_ns[r2.t <= down].max()
+    own = run_data.robots['robot2']
+    k = int(np.flatnonzero(own.stamps_ns == last_step)[0])
+    v, omega = own.v[k], own.omega[k]
+    cmds = run_data.commands['robot2']
+    sel = (cmds.stamps_ns > last_step) & (cmds.t < up)
+    a, beta = cmds.a[sel], cmds.beta[sel]
+    waited = (cmds.stamps_ns[sel] - last_step) / 1e9
+    arrived = (cmds.log_ns[sel] - run_data.origin_ns) / 1e9
+    assert sel.sum() == eff['braking_commands'] and 40 <= sel.sum() <= 60, sel.sum()
+    assert waited.min() >= 0.45 and waited.max() <= 1.05, waited
+    assert np.allclose(a[:-1], -2 * v) and np.allclose(beta[:-1], -2 * omega), (a, v)
+    assert a[-1] == 0.0 and beta[-1] == 0.0
+    assert arrived.min() >= up - 0.05, arrived            # delivered after the link was back
+    # The simulator (on base) held robot2 without commands and braked it (cmd_timeout):
+    # it had nearly stopped when the link came back
+    speed_before = np.abs(own.v[(own.t > down - 1.0) & (own.t < down)]).min()
+    speed_at_up = np.abs(own.v[(own.t > up - 0.2) & (own.t < up)]).max()
+    assert speed_before > 0.3 and speed_at_up < 0.1, (speed_before, speed_at_up)
+    # after the link is back: re-converged to the band it held before the cut
+    tail = r2.t >= r2.t[-1] - 2.0
+    assert np.nanmax(np.abs(r2.e_l[tail])) < 0.01 and np.nanmax(np.abs(r2.e_psi[tail])) < 0.05
+
+
+_WRAPPER = """
+import sys
+from formation_control import node_params, orchestrator
+_follower_params = node_params.follower_params
+def follower_params(scenario, name, mode):
+    params = _follower_params(scenario, name, mode)
+    if name == 'robot3':
+        params['gains.K'] = [-1.0, -1.0]    # the scenario's validation is bypassed
+    return params
+node_params.follower_params = follower_params
+sys.argv[0] = 'formation-run'
+sys.exit(orchestrator.main(sys.argv[1:]))
+"""
+
+
+@needs_netns
+def test_failing_node_leaves_no_namespace(launcher):
+    run = launcher([HOSTS, '--domain-id', 155, '--quiet', '--discovery-server'],
+                   wrapper=_WRAPPER)
+    code, out, err = run.wait(timeout=90)
+    assert code == 1, f'{out}\n{err}'
+    assert 'node robot3_follower_controller' in err and 'gains.K' in err, err
+    assert_nothing_left(run.out_dir, run.proc.pid)
+
+
+@needs_netns
+def test_killed_orchestrator_leaves_no_namespace(launcher):
+    """SIGKILL on formation-run: PDEATHSIG stops the nodes, the reaper deletes the hosts."""
+    run = launcher([HOSTS, '--domain-id', 156, '--quiet', '--discovery-server'])
+    prefix = f'{hosts.PREFIX}{run.proc.pid}-'
+    deadline = time.monotonic() + 90
+    sim_log = None
+    while True:
+        assert run.proc.poll() is None, run.proc.communicate()
+        assert time.monotonic() < deadline, 'the run did not start stepping'
+        logs = list(run.out_dir.glob('*/logs/unicycle_sim.log'))
+        sim_log = logs[0] if logs else None
+        if sim_log is not None and '] starting' in sim_log.read_text():
+            break
+        time.sleep(0.1)
+    assert len(hosts.namespaces(prefix)) == 4 and len(_reapers(prefix)) == 1
+    os.kill(run.proc.pid, signal.SIGKILL)
+    run.proc.wait(timeout=10)
+    assert_nothing_left(run.out_dir, run.proc.pid, timeout=hosts.REAPER_GRACE + 15.0)
