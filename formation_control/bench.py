@@ -48,12 +48,13 @@ def _median_time(fn, number, repeat):
     return statistics.median(timeit.repeat(fn, number=number, repeat=repeat)) / number
 
 
-def row(name, value, unit, baseline_name, baseline, target=None, higher_is_better=True):
-    """Return one table row; ratio = value / baseline."""
+def row(name, value, unit, baseline_name, baseline, target=None, higher_is_better=True,
+        detail=None):
+    """Return one table row; ratio = value / baseline; ``detail``: what else was measured."""
     ratio = value / baseline if baseline else None
     return {'row': name, 'value': value, 'unit': unit, 'baseline': baseline_name,
             'baseline_value': baseline, 'ratio': ratio, 'target': target,
-            'higher_is_better': higher_is_better}
+            'higher_is_better': higher_is_better, 'detail': detail}
 
 
 def controller_rows(repeat=7, number=20000):
@@ -141,14 +142,22 @@ QUICK = {'followers': [2, 10], 'one_process': [10], 'lockstep_duration': 5.0,
          'realtime_duration': 4.0}
 
 
+def _fmt(value):
+    if value is None or value != value:
+        return '–'
+    magnitude = abs(value)
+    return f'{value:,.0f}' if magnitude >= 100 else f'{value:.1f}' if magnitude >= 10 else \
+        f'{value:.3g}'
+
+
 def format_table(rows):
     """Return the rows as a Markdown table."""
-    lines = ['| row | value | baseline (same run) | baseline value | ratio | target |',
-             '|---|---|---|---|---|---|']
+    lines = ['| row | value | baseline (same run) | baseline value | ratio | target | also '
+             'measured |', '|---|---|---|---|---|---|---|']
     for r in rows:
-        ratio = f'{r["ratio"]:.2f}' if r['ratio'] is not None else '–'
-        lines.append(f'| {r["row"]} | {r["value"]:,.2f} {r["unit"]} | {r["baseline"]} | '
-                     f'{r["baseline_value"]:,.2f} {r["unit"]} | {ratio} | {r["target"] or ""} |')
+        lines.append(f'| {r["row"]} | {_fmt(r["value"])} {r["unit"]} | {r["baseline"]} | '
+                     f'{_fmt(r["baseline_value"])} {r["unit"]} | {_fmt(r["ratio"])} | '
+                     f'{r["target"] or ""} | {r.get("detail") or ""} |')
     return '\n'.join(lines)
 
 

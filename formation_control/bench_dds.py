@@ -29,6 +29,7 @@ import json
 import math
 import os
 from pathlib import Path
+import re
 import signal
 import statistics
 import struct
@@ -352,9 +353,37 @@ def _label(followers, one_process):
     return f'{followers} followers, {where}'
 
 
+CPU_PER_STEP = re.compile(r'\[([\w.]+)\]: exiting: (\d+) (?:steps done|controller steps).*? '
+                          r'(\d+) µs (?:process )?CPU per step')
+
+
+def cpu_per_step(log_dir):
+    """Return {node: µs of process CPU per step} from the nodes' exit logs."""
+    out = {}
+    for path in sorted(Path(log_dir).glob('*.log')):
+        for line in path.read_text(encoding='utf-8', errors='replace').splitlines():
+            found = CPU_PER_STEP.search(line)
+            if found:
+                out[found.group(1)] = int(found.group(3))
+    return out
+
+
+def _cpu_detail(cpu, single):
+    """Return the CPU-per-step note of a run (in one process every node logs the process's)."""
+    sim = cpu.get('unicycle_sim')
+    fol = [v for k, v in cpu.items() if k.endswith('follower_controller')]
+    lead = sum(v for k, v in cpu.items() if k.endswith('leader_trajectory'))
+    if sim is None or not fol:
+        return 'CPU per step: not in the logs'
+    fol_total = max(fol) if single else sum(fol)
+    each = 'one process' if single else f'{statistics.median(fol):.0f} each'
+    return (f'CPU µs/step: sim {sim}, leader {lead}, followers {fol_total} ({each}); '
+            f'these nodes {sim + lead + fol_total} (recorder, orchestrator not counted)')
+
+
 def lockstep_rows(scenario, domains, work, followers=(2, 5, 10, 20), duration=10.0,
                   one_process=(10,)):
-    """Row 3: lockstep real-time factor over DDS against the offline loop."""
+    """Row 3: lockstep real-time factor over DDS against the offline loop (and the floor)."""
     from formation_control.bench import row
     rows = []
     configs = [(n, False) for n in followers] + [(n, True) for n in one_process
@@ -362,11 +391,21 @@ def lockstep_rows(scenario, domains, work, followers=(2, 5, 10, 20), duration=10
     for n, single in configs:
         path = formation_scenario(scenario, n, 'lockstep', duration, work)
         base = offline_rtf(path, duration)
-        data, _ = run_formation(path, 'lockstep', duration, domains.take(), work, single)
+        data, run_dir = run_formation(path, 'lockstep', duration, domains.take(), work, single)
+        rtf = data['real_time_factor']
         target = {2: '≥ 20', 10: '≥ 5'}.get(n)
-        rows.append(row(f'lockstep over DDS, RTF at 10 ms, {_label(n, single)}',
-                        data['real_time_factor'], '× real time',
-                        'offline closed loop of the same scenario', base, target=target))
+        detail = _cpu_detail(cpu_per_step(run_dir / 'logs'), single)
+        rows.append(row(f'lockstep over DDS, RTF at 10 ms, {_label(n, single)}', rtf,
+                        '× real time', 'offline closed loop of the same scenario', base,
+                        target=target, detail=detail))
+        if n == 2 and not single:
+            pong = ping_pong(domains, rate=0.0)
+            rows.append(row('lockstep over DDS, RTF at 10 ms, paper scenario', rtf,
+                            '× real time', 'one Odometry → AccelStamped round trip per step '
+                            'between two processes (ping-pong without pause) × 10 ms',
+                            pong['rounds_per_s'] * 0.01, target=target,
+                            detail=f'ping-pong: {pong["cpu_per_round_us"]:.0f} µs CPU per '
+                                   f'round, RTT p50 {pong["rtt_p50"] * 1e6:.0f} µs'))
     return rows
 
 
@@ -462,17 +501,19 @@ def realtime_rows(scenario, domains, work, followers=(2, 5, 10, 20), duration=6.
         rows.append(row(f'realtime 100 Hz, command rate, {label}', timing['rate'], 'Hz',
                         'bare timer in an empty node', floor['rate'],
                         target='≥ 0.99×' if target else None))
-        rows.append(row(f'realtime 100 Hz, period error p99, {label} (p50 '
-                        f'{timing["err_p50"] * 1e3:.2f} ms, max {timing["err_max"] * 1e3:.1f} '
-                        f'ms; timer p50 {floor["err_p50"] * 1e3:.2f}, max '
-                        f'{floor["err_max"] * 1e3:.1f})', timing['err_p99'] * 1e3, 'ms',
-                        'bare timer in an empty node', floor['err_p99'] * 1e3,
-                        target='≤ 2×' if target else None, higher_is_better=False))
-        rows.append(row(f'realtime 100 Hz, odometry-to-command latency p99, {label} (p50 '
-                        f'{timing["lat_p50"] * 1e3:.2f} ms; ping-pong p50 '
-                        f'{pong["rtt_p50"] * 1e3:.2f} ms)', timing['lat_p99'] * 1e3, 'ms',
-                        'ping-pong Odometry → AccelStamped, p99', pong['rtt_p99'] * 1e3,
-                        higher_is_better=False))
+        rows.append(row(f'realtime 100 Hz, period error p99, {label}', timing['err_p99'] * 1e3,
+                        'ms', 'bare timer in an empty node', floor['err_p99'] * 1e3,
+                        target='≤ 2×' if target else None, higher_is_better=False,
+                        detail=f'p50 {timing["err_p50"] * 1e3:.2f} ms, max '
+                               f'{timing["err_max"] * 1e3:.1f} ms; timer p50 '
+                               f'{floor["err_p50"] * 1e3:.2f} ms, max '
+                               f'{floor["err_max"] * 1e3:.1f} ms'))
+        rows.append(row(f'realtime 100 Hz, odometry-to-command latency p99, {label}',
+                        timing['lat_p99'] * 1e3, 'ms', 'ping-pong Odometry → AccelStamped '
+                        'at 100 Hz, RTT p99', pong['rtt_p99'] * 1e3, higher_is_better=False,
+                        detail=f'p50 {timing["lat_p50"] * 1e3:.2f} ms (the timers are not '
+                               f'phase-locked: up to one period of waiting); ping-pong p50 '
+                               f'{pong["rtt_p50"] * 1e3:.2f} ms'))
         if largest is None or n >= largest[0]:
             largest = (n, single, run_dir)
     if largest is not None:
@@ -481,10 +522,11 @@ def realtime_rows(scenario, domains, work, followers=(2, 5, 10, 20), duration=6.
         capacity, sustained = writer_rate(run_dir / 'bag')
         lost_text = 'no loss' if not lost else f'LOST {sum(lost.values())} on {len(lost)} topics'
         rows.append(row(f'recorder: messages/s recorded, {_label(n, single)} realtime, every '
-                        f'topic ({recorded} of {published} published: {lost_text})',
-                        sustained, 'msg/s', 'BagWriter alone, the same messages',
-                        capacity,
-                        target='no loss at 10 followers × 100 Hz'))
+                        f'topic: {lost_text}', sustained, 'msg/s',
+                        'BagWriter alone, the same messages', capacity,
+                        target='no loss at 10 followers × 100 Hz',
+                        detail=f'{recorded} messages in the bag, {published} published by the '
+                               'nodes (exit logs)'))
     return rows
 
 

@@ -15,7 +15,7 @@ import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 KEYS = {'row', 'value', 'unit', 'baseline', 'baseline_value', 'ratio', 'target',
-        'higher_is_better'}
+        'higher_is_better', 'detail'}
 
 
 def bench(tmp_path, *args, timeout=240):
