@@ -253,6 +253,9 @@ def load_scenario(path):
             text = f.read()
     except OSError as exc:
         raise ScenarioError('', f'cannot read scenario file: {exc.strerror}', path) from None
+    except UnicodeDecodeError as exc:
+        raise ScenarioError('', f'not a text file (not UTF-8 at byte {exc.start})', path) \
+            from None
     try:
         data = yaml.load(text, Loader=_UniqueKeyLoader)
     except ScenarioError as exc:
@@ -260,8 +263,9 @@ def load_scenario(path):
     except yaml.YAMLError as exc:
         mark = getattr(exc, 'problem_mark', None)
         where = f' at line {mark.line + 1}' if mark else ''
-        raise ScenarioError('', f'not valid YAML{where}: {getattr(exc, "problem", exc)}',
-                            path) from None
+        # one line: a reader error (a control character, binary data) spans several
+        problem = ' '.join(str(getattr(exc, 'problem', None) or exc).split())
+        raise ScenarioError('', f'not valid YAML{where}: {problem}', path) from None
     try:
         scenario = parse_scenario(data)
     except ScenarioError as exc:
