@@ -27,6 +27,7 @@ topics of unknown types (what could be read was replayed, what not is on stderr)
 """
 
 import argparse
+import os
 import signal
 import sys
 import threading
@@ -34,6 +35,7 @@ import time
 
 from formation_control.bag import (BagError, get_message_class, INFINITE_DURATION_NS,
                                    open_bag, parse_qos_profiles)
+from formation_control.run_analysis import bag_problems
 
 PROG = 'formation-replay'
 CLOCK_TOPIC = '/clock'
@@ -265,6 +267,10 @@ def build_parser():
                         help='wait S s before the first message (after discovery)')
     parser.add_argument('--ack-timeout', type=float, default=5.0, metavar='S',
                         help='at the end, wait up to S s for reliable acknowledgements')
+    parser.add_argument('--rt-priority', type=int, default=None, metavar='P',
+                        help='run with the real-time scheduling policy SCHED_FIFO at priority '
+                             'P (1-99; needs CAP_SYS_NICE): on a loaded machine it keeps the '
+                             'schedule within a millisecond')
     parser.add_argument('--quiet', action='store_true', help='no summary on stderr')
     return parser
 
@@ -275,8 +281,12 @@ def _check_args(args, reader):
     if args.clock is not None and not args.clock > 0:
         raise UsageError(f'--clock must be a positive rate in Hz, not {args.clock:g}')
     for name in ('wait_for_subscribers', 'delay', 'ack_timeout'):
-        if getattr(args, name) < 0:
-            raise UsageError(f"--{name.replace('_', '-')} must not be negative")
+        value = getattr(args, name)
+        if not value >= 0 or value == float('inf'):
+            raise UsageError(f"--{name.replace('_', '-')} must be a finite number >= 0, not "
+                             f'{value:g}')
+    if args.rt_priority is not None and not 1 <= args.rt_priority <= 99:
+        raise UsageError(f'--rt-priority must be 1-99, not {args.rt_priority}')
     names = [t.name for t in reader.topics()]
     if args.topics:
         unknown = [t for t in args.topics if t not in names]
@@ -311,9 +321,21 @@ def main(argv=None):
             return 0
 
 
+def _set_rt_priority(priority):
+    """Switch this process to SCHED_FIFO at ``priority``; warn (and go on) if not permitted."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError) as exc:
+        print(f'{PROG}: warning: --rt-priority {priority}: cannot use SCHED_FIFO '
+              f'({getattr(exc, "strerror", None) or exc}); running at normal priority',
+              file=sys.stderr)
+
+
 def _replay(args, reader, topics):
     import rclpy
     from rclpy.signals import SignalHandlerOptions
+    if args.rt_priority is not None:
+        _set_rt_priority(args.rt_priority)   # before rclpy: DDS threads inherit it
     stop = threading.Event()
     previous = {}
 
@@ -342,16 +364,21 @@ def _replay(args, reader, topics):
                       f"on {', '.join(left)}; replaying anyway", file=sys.stderr)
         if args.delay > 0:
             stop.wait(args.delay)
+        if not args.quiet:
+            total = sum(t.count for t in reader.topics() if t.name in player.publishers)
+            print(f'{PROG}: replaying {total} messages on {len(player.publishers)} topics at '
+                  f"rate {args.rate:g}{' (looping)' if args.loop else ''}"
+                  f"{', publishing /clock' if args.clock else ''}", file=sys.stderr, flush=True)
         started = time.monotonic()
         completed = player.play(args.loop)
         wall = time.monotonic() - started
         acked = player.wait_for_acks(args.ack_timeout) if completed else True
         if not args.quiet:
             _summary(player, wall, acked)
-        problems = list(reader.problems) + player.skipped
-        for line in reader.problems:
+        damaged = bag_problems(reader)
+        for line in damaged:
             print(f'{PROG}: not replayed: {line}', file=sys.stderr)
-        return 3 if problems else 0
+        return 3 if damaged or player.skipped else 0
     except Exception as exc:  # noqa: BLE001 - report in one line, never a traceback
         print(f'{PROG}: error: {type(exc).__name__}: {exc}', file=sys.stderr)
         return 1
