@@ -144,7 +144,7 @@ def test_metrics_of_the_lockstep_bag_equal_the_offline_table(lockstep_run, tmp_p
     assert data['run']['missed_steps'] == 0 and data['run']['missing_steps'] == 0
     for name in scenario.robots:
         r = data['robots'][name]
-        assert r['commands'] == scenario.steps
+        assert r['commands'] == scenario.steps + 1   # the answer to the final odometry too
         assert r['control_period_p50'] == r['control_period_max'] == pytest.approx(0.01, 1e-12)
     for f in scenario.followers:
         assert data['robots'][f]['samples'] == scenario.steps
