@@ -538,3 +538,51 @@ def test_bench_rows_have_the_formation_bench_shape():
     assert set(rows[0]) == set(row('x', 1.0, 'u', 'b', 1.0))
     assert rows[0]['unit'] == 'msg/s' and rows[0]['value'] > 0 and rows[0]['baseline_value'] > 0
     assert '1705 messages' in rows[0]['row']
+
+
+# --- the Foxglove layout ----------------------------------------------------------------------
+
+def _field_type(type_name, fields):
+    """Return the type reached by ``fields`` (a dotted path) from ``type_name``, or None."""
+    from formation_control.bag import get_message_class
+    for name in fields:
+        table = get_message_class(type_name).get_fields_and_field_types()
+        if name not in table:
+            return None
+        package, _, base = table[name].partition('/')
+        type_name = f'{package}/msg/{base}' if base else table[name]
+    return type_name
+
+
+def test_foxglove_layout_uses_the_recorded_topics_and_fields(lockstep_run):
+    layout = json.loads((ROOT / 'config' / 'foxglove_layout.json').read_text())
+
+    def leaves(node):
+        if isinstance(node, str):
+            return [node]
+        return leaves(node['first']) + leaves(node['second'])
+
+    panels = leaves(layout['layout'])
+    assert sorted(panels) == sorted(layout['configById'])
+    with open_bag(lockstep_run / 'bag') as reader:
+        types = {t.name: t.type for t in reader.topics()}
+    shown = set()
+    for panel in panels:
+        config = layout['configById'][panel]
+        if panel.startswith('3D!'):
+            assert config['followTf'] == 'world'
+            for topic in config['topics']:
+                assert topic in types, topic
+                shown.add(topic)
+            continue
+        assert panel.startswith('Plot!')
+        for entry in config['paths']:
+            topic, _, fields = entry['value'].partition('.')
+            assert topic in types, entry['value']
+            assert _field_type(types[topic], fields.split('.')) == 'double', entry['value']
+            shown.add(topic)
+    # trajectories, l/ψ (measured and desired) and the inputs of every robot
+    for r in ('robot1', 'robot2', 'robot3'):
+        assert {f'/{r}/odom', f'/{r}/cmd_accel'} <= shown
+    for f in ('robot2', 'robot3'):
+        assert {f'/{f}/formation/measured', f'/{f}/formation/desired'} <= shown
