@@ -7,13 +7,12 @@ Rows (each figure beside a baseline measured in the same run):
    followers) and for V formations of 5, 10 and 20 followers (``load_test.scenario_data``),
    against the offline closed loop of the same scenario (``closed_loop.simulate``) timed in
    the same run; 10 followers also with every follower in one process;
-4. realtime 100 Hz: achieved command rate, period error |Δt − T| p50/p99/max and
+4. realtime 100 Hz: the followers' control timer rate, period error |Δt − T| p50/p99/max and
    odometry-to-command latency p50/p99 of ``formation-run --mode realtime`` with 2, 5, 10 and
    20 followers, each follower its own process and all followers in one process, from the
-   recorded bag (the recorder's receive time of every ``cmd_accel`` and the odometry stamp it
-   carries); against the floor measured alone just before: a bare timer in an empty node
-   (rate, period error) and a ping-pong of the same messages (Odometry out, AccelStamped
-   back) between two processes (latency);
+   followers' exit logs (medians over the followers); against the floor measured alone just
+   before: a bare timer in an empty node (rate, period error) and a ping-pong of the same
+   messages (Odometry out, AccelStamped back) between two processes (latency);
 5. recorder: the messages/s the recorder took without loss in the largest realtime run
    (published counts from the nodes' exit logs against the bag), against the mcap-level
    ``BagWriter`` alone writing the same raw messages.
@@ -409,38 +408,30 @@ def lockstep_rows(scenario, domains, work, followers=(2, 5, 10, 20), duration=10
     return rows
 
 
-def command_timing(bag_dir, period, leaders):
-    """Return rate, period error and latency statistics of the followers' ``cmd_accel``.
+FOLLOWER_TIMING = re.compile(
+    r'\[([\w.]+)\]: exiting: .*period error p50 ([\d.]+) ms, p99 ([\d.]+) ms, max ([\d.]+) '
+    r'ms, timer rate ([\d.]+) Hz, odometry-to-command latency p50 ([\d.]+) ms, p99 ([\d.]+) ms')
 
-    From the recorder's receive time (system clock) of each command and the odometry stamp
-    it carries (system clock in realtime); a follower that re-sends the last command keeps
-    its stamp, so the latency counts each stamp's first command only.
+
+def follower_timing(log_dir):
+    """Return the followers' own realtime timing (medians over the followers), in s and Hz.
+
+    From each follower's exit log: its control timer's rate and period error |Δt − T|
+    p50/p99/max, and the odometry-to-command latency p50/p99 (system time after the step's
+    publications minus the odometry stamp, which the simulator takes from the system clock).
     """
-    from formation_control.bag import open_bag
-    period_ns = int(round(period * NS))
-    times, first = {}, {}
-    stamp_of = struct.Struct('<iI').unpack_from
-    with open_bag(bag_dir) as bag:
-        topics = [t.name for t in bag.topics() if t.name.endswith('/cmd_accel')]
-        for topic, _, log_ns, data in bag.messages(topics=topics):
-            times.setdefault(topic, []).append(log_ns)
-            sec, nsec = stamp_of(data, 4)
-            first.setdefault((topic, sec, nsec), log_ns - (sec * NS + nsec))
-    # the leaders' commands are not the followers' control loop
-    skip = {f'/{name}/cmd_accel' for name in leaders}
-    rates, errors = [], []
-    for topic, ts in times.items():
-        if topic in skip or len(ts) < 3:
-            continue
-        ts = ts[len(ts) // 10:]       # skip the start-up second(s)
-        stats = period_stats(ts, period_ns)
-        rates.append(stats['rate'])
-        errors.extend(abs(b - a - period_ns) / NS for a, b in zip(ts, ts[1:]))
-    latency = [v / NS for (topic, _, _), v in first.items() if topic not in skip]
-    return {'rate': statistics.median(rates) if rates else math.nan,
-            'err_p50': percentile(errors, 0.5), 'err_p99': percentile(errors, 0.99),
-            'err_max': max(errors) if errors else math.nan,
-            'lat_p50': percentile(latency, 0.5), 'lat_p99': percentile(latency, 0.99)}
+    found = []
+    for path in sorted(Path(log_dir).glob('*.log')):
+        for line in path.read_text(encoding='utf-8', errors='replace').splitlines():
+            match = FOLLOWER_TIMING.search(line)
+            if match:
+                found.append([float(match.group(i)) for i in range(2, 8)])
+    if not found:
+        raise RuntimeError(f'no follower timing in the exit logs of {log_dir}')
+    med = [statistics.median(column) for column in zip(*found)]
+    return {'followers': len(found), 'err_p50': med[0] / 1e3, 'err_p99': med[1] / 1e3,
+            'err_max': med[2] / 1e3, 'rate': med[3], 'lat_p50': med[4] / 1e3,
+            'lat_p99': med[5] / 1e3}
 
 
 def recorder_loss(run_dir):
@@ -484,7 +475,6 @@ def realtime_rows(scenario, domains, work, followers=(2, 5, 10, 20), duration=6.
                   one_process=(2, 5, 10, 20)):
     """Rows 4 and 5: realtime 100 Hz against the bare timer and the ping-pong; the recorder."""
     from formation_control.bench import row
-    from formation_control.scenario import load_scenario
     rows = []
     pong = ping_pong(domains)
     configs = [(n, False) for n in followers] + [(n, True) for n in one_process
@@ -494,13 +484,13 @@ def realtime_rows(scenario, domains, work, followers=(2, 5, 10, 20), duration=6.
         floor = timer_floor(domains)
         path = formation_scenario(scenario, n, 'realtime', duration, work)
         data, run_dir = run_formation(path, 'realtime', duration, domains.take(), work, single)
-        leaders = load_scenario(run_dir / 'scenario.yaml').leaders
-        timing = command_timing(run_dir / 'bag', 0.01, leaders)
+        timing = follower_timing(run_dir / 'logs')
         label = _label(n, single)
         target = n == 10
-        rows.append(row(f'realtime 100 Hz, command rate, {label}', timing['rate'], 'Hz',
+        rows.append(row(f'realtime 100 Hz, control timer rate, {label}', timing['rate'], 'Hz',
                         'bare timer in an empty node', floor['rate'],
-                        target='≥ 0.99×' if target else None))
+                        target='≥ 0.99×' if target else None,
+                        detail='medians over the followers (exit logs)'))
         rows.append(row(f'realtime 100 Hz, period error p99, {label}', timing['err_p99'] * 1e3,
                         'ms', 'bare timer in an empty node', floor['err_p99'] * 1e3,
                         target='≤ 2×' if target else None, higher_is_better=False,
@@ -511,9 +501,9 @@ def realtime_rows(scenario, domains, work, followers=(2, 5, 10, 20), duration=6.
         rows.append(row(f'realtime 100 Hz, odometry-to-command latency p99, {label}',
                         timing['lat_p99'] * 1e3, 'ms', 'ping-pong Odometry → AccelStamped '
                         'at 100 Hz, RTT p99', pong['rtt_p99'] * 1e3, higher_is_better=False,
-                        detail=f'p50 {timing["lat_p50"] * 1e3:.2f} ms (the timers are not '
-                               f'phase-locked: up to one period of waiting); ping-pong p50 '
-                               f'{pong["rtt_p50"] * 1e3:.2f} ms'))
+                        detail=f'p50 {timing["lat_p50"] * 1e3:.2f} ms (the follower\'s timer '
+                               f'is not phase-locked to the odometry: up to one period of '
+                               f'waiting); ping-pong p50 {pong["rtt_p50"] * 1e3:.2f} ms'))
         if largest is None or n >= largest[0]:
             largest = (n, single, run_dir)
     if largest is not None:

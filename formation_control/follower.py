@@ -37,6 +37,8 @@ class Follower:
         # the reference is a transition (t0, y0_l, y0_psi, Δ_l, Δ_psi); a constant one is done
         self._transition = (-math.inf, self.desired[0], self.desired[1], 0.0, 0.0)
         self._pending = False
+        # (t, reference) once the transition is over at t: the reference is constant from then
+        self._reached = None
         self.state = None   # the last FormationState
 
     def reference(self, t):
@@ -49,6 +51,9 @@ class Follower:
             self._transition = (t, start[0], start[1], self.desired[0] - start[0],
                                 wrap_angle(self.desired[1] - start[1]))
             self._pending = False
+            self._reached = None
+        elif self._reached is not None and t >= self._reached[0]:
+            return self._reached[1]
         return self._current(t)
 
     def _current(self, t):
@@ -56,7 +61,9 @@ class Follower:
         big_t = self.transition_time
         tau = (t - t0) / big_t
         if tau >= 1.0:
-            return (y0_l + d_l, wrap_angle(y0_p + d_p), 0.0, 0.0, 0.0, 0.0)
+            ref = (y0_l + d_l, wrap_angle(y0_p + d_p), 0.0, 0.0, 0.0, 0.0)
+            self._reached = (t, ref)
+            return ref
         tau = max(tau, 0.0)
         shape = tau ** 3 * (10.0 - 15.0 * tau + 6.0 * tau * tau)
         rate = tau * tau * (30.0 - 60.0 * tau + 30.0 * tau * tau) / big_t

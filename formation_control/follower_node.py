@@ -71,6 +71,24 @@ def period_percentiles(histogram, fractions, bin_ns=PERIOD_BIN_NS):
     return out
 
 
+def error_percentiles(histogram, period_ns, fractions, bin_ns=PERIOD_BIN_NS):
+    """Return the period errors |Δt − T| (s) at ``fractions`` of a histogram of periods."""
+    errors = sorted((abs((index + 0.5) * bin_ns - period_ns), count)
+                    for index, count in enumerate(histogram) if count)
+    total = sum(count for _, count in errors)
+    out = []
+    for fraction in fractions:
+        seen = 0
+        for error, count in errors:
+            seen += count
+            if seen >= fraction * total:
+                out.append(error / 1e9)
+                break
+        else:
+            out.append(math.nan)
+    return out
+
+
 def _odometry_type():
     from nav_msgs.msg import Odometry
     return Odometry
@@ -193,6 +211,9 @@ class FollowerNode(Node):
         self._silent = False      # realtime: stopped commanding (no odometry for long)
         self._tick_ns = None      # realtime: monotonic time of the last timer tick
         self._periods = array('L', bytes(array('L').itemsize * (PERIOD_BINS + 1)))
+        self._first_tick_ns = None
+        # realtime: system time of the command minus its odometry stamp (same bins)
+        self._latency = array('L', bytes(array('L').itemsize * (PERIOD_BINS + 1)))
 
         # --- interfaces
         base = f'{robot}/base_link' if robot else 'base_link'
@@ -270,6 +291,15 @@ class FollowerNode(Node):
             p50, p99, p100 = period_percentiles(self._periods, (0.5, 0.99, 1.0))
             text += (f', control period p50 {p50 * 1e3:.1f} ms, p99 {p99 * 1e3:.1f} ms, '
                      f'max {p100 * 1e3:.1f} ms ({ticks} periods)')
+            e50, e99, e100 = error_percentiles(self._periods, self.period_ns, (0.5, 0.99, 1.0))
+            rate = ticks * 1e9 / (self._tick_ns - self._first_tick_ns)
+            text += (f', period error p50 {e50 * 1e3:.2f} ms, p99 {e99 * 1e3:.2f} ms, max '
+                     f'{e100 * 1e3:.1f} ms, timer rate {rate:.2f} Hz')
+        measured = sum(self._latency)
+        if measured:
+            l50, l99 = period_percentiles(self._latency, (0.5, 0.99))
+            text += (f', odometry-to-command latency p50 {l50 * 1e3:.2f} ms, p99 '
+                     f'{l99 * 1e3:.2f} ms ({measured} steps)')
         ns = self.get_namespace().rstrip('/')
         counts = [('cmd_accel', self.commands_sent)]
         counts += [(f'formation/{name}', self.steps) for name in FORMATION_TOPICS]
@@ -434,6 +464,8 @@ class FollowerNode(Node):
         tick = time.monotonic_ns()
         if self._tick_ns is not None:
             self._periods[min((tick - self._tick_ns) // PERIOD_BIN_NS, PERIOD_BINS)] += 1
+        else:
+            self._first_tick_ns = tick
         self._tick_ns = tick
         own = self._own
         if own is None:
@@ -481,6 +513,9 @@ class FollowerNode(Node):
             return
         self._done_ns = own.stamp_ns
         self._step(own.stamp_ns)
+        # odometry stamp (the simulator's system time) to this command, on the system clock
+        self._latency[min(max(0, time.time_ns() - own.stamp_ns) // PERIOD_BIN_NS,
+                          PERIOD_BINS)] += 1
 
     # --- parameters --------------------------------------------------------------------------
     def _check_parameters(self, params):

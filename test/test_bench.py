@@ -32,7 +32,7 @@ def test_bench_tiny_run_emits_every_row_with_its_baseline(tmp_path):
     rows = json.loads((tmp_path / 'bench.json').read_text())['rows']
     names = [r['row'] for r in rows]
     for part in ('controller step: dit_smc_ndob', 'offline closed loop', 'lockstep over DDS',
-                 'realtime 100 Hz, command rate', 'period error p99', 'latency p99',
+                 'realtime 100 Hz, control timer rate', 'period error p99', 'latency p99',
                  'recorder', 'analysis'):
         assert any(part in n for n in names), (part, names)
     for r in rows:
@@ -42,7 +42,7 @@ def test_bench_tiny_run_emits_every_row_with_its_baseline(tmp_path):
         assert r['ratio'] == pytest.approx(r['value'] / r['baseline_value']), r
         assert r['row'] in proc.stdout            # the printed table has every row
     # 2 followers at 100 Hz: the command rate is a control rate, not a count of anything else
-    rate = next(r for r in rows if 'command rate' in r['row'])
+    rate = next(r for r in rows if 'control timer rate' in r['row'])
     assert 50.0 < rate['value'] < 110.0, rate
     # the recorder row of a run without loss says so; its rate is what 2 followers publish
     recorder = next(r for r in rows if r['row'].startswith('recorder'))
