@@ -530,10 +530,6 @@ class RunView:
         return np.column_stack([cols['x'], cols['y'], cols['theta'], xdot, ydot,
                                 cols['omega']])
 
-    def metrics(self):
-        """Return the run's offline-table metrics."""
-        return self.run.metrics()
-
 
 def _exact_or_interp(src_stamps, values, stamps):
     """Values at ``stamps``: exact where a sample has that stamp, linear in between."""
@@ -1014,16 +1010,18 @@ def offline_messages(scenario):
 
 
 def write_offline_bag(run_dir, scenario_path, duration=None, compression='zstd',
-                      chunk_size=None):
-    """Write the offline run of a scenario file as a formation-run directory; return it.
+                      chunk_size=None, controller=None):
+    """Write the offline run of a scenario file as a formation-run directory.
 
-    ``run_dir`` gets ``scenario.yaml`` (the effective scenario, with ``duration`` if given,
-    as formation-run writes it) and ``bag/`` (a rosbag2/MCAP bag of the messages of
-    ``offline_messages``, in the recorder's layout). Returns (Scenario, bag path, count).
+    ``run_dir`` gets ``scenario.yaml`` (the effective scenario, with ``duration`` and
+    ``controller`` overrides if given, as formation-run writes it) and ``bag/`` (a
+    rosbag2/MCAP bag of the messages of ``offline_messages``, in the recorder's layout).
+    Returns (Scenario, bag path, message count).
     """
     from formation_control.bag import BagWriter, qos_profile, qos_profiles_yaml
     from formation_control.orchestrator import effective_scenario, scenario_file_text
-    scenario, data, overrides = effective_scenario(scenario_path, duration=duration)
+    scenario, data, overrides = effective_scenario(scenario_path, duration=duration,
+                                                   controller=controller)
     run_dir = Path(run_dir)
     bag = run_dir / 'bag'
     qos = qos_profiles_yaml([qos_profile(history='keep_last', depth=1000,

@@ -106,13 +106,17 @@ def _plain_log_axis(ax):
     Nothing changes when no drawn line has a positive finite value (a log axis would fail).
     """
     values = [np.asarray(line.get_ydata(), dtype=float) for line in ax.get_lines()]
-    if not any(np.any(np.isfinite(v) & (v > 0)) for v in values):
+    positive = [v[np.isfinite(v) & (v > 0)] for v in values]
+    positive = np.concatenate(positive) if positive else np.zeros(0)
+    if not len(positive):
         return
     ax.set_yscale('log')
     plain = FuncFormatter(lambda v, _: f'{v:g}')
     ax.yaxis.set_major_formatter(plain)
+    # within one decade every minor tick gets its label, else only 2 and 5 (no crowding)
+    digits = '23456789' if positive.max() < 10 * positive.min() else '25'
     ax.yaxis.set_minor_formatter(FuncFormatter(
-        lambda v, _: f'{v:g}' if f'{v:.0e}'[0] in '25' else ''))
+        lambda v, _: f'{v:g}' if f'{v:.0e}'[0] in digits else ''))
     ax.grid(True, which='both', alpha=0.3)
 
 
