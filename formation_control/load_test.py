@@ -1,12 +1,14 @@
 """Load test: N followers in realtime with recording, and does the recorder lose anything.
 
     python -m formation_control.load_test [--followers 10] [--duration 60] [--period 0.01]
-                                          [--out DIR] [--domain-id N] [--json FILE]
+                                          [--mode realtime|lockstep] [--out DIR]
+                                          [--domain-id N] [--json FILE]
 
 Writes a scenario of one leader (a circle, v = 0.5 m/s, ω = 0.25 rad/s) and ``--followers``
 followers in a V behind it (pair k at l = 0.4 k m, ψ = ±3π/4, starting 5 cm off their places,
-``smooth_dit_smc_ndob``, the paper's disturbances), runs it with ``formation-run --mode
-realtime`` (every node a process, the recorder recording every topic) and then compares, per
+``smooth_dit_smc_ndob``, the paper's disturbances), runs it with ``formation-run`` in realtime
+(or ``--mode lockstep``; every node a process, the recorder recording every topic) and then
+compares, per
 topic, the messages each publisher says it published (the ``published ...`` lists of the
 nodes' exit logs: unicycle_sim, leader_trajectory, follower_controller) with the messages in
 the bag. It also reports each follower's control period (p50, p99, max: the node's own timer
@@ -38,7 +40,7 @@ PERIODS = re.compile(r'\[([\w.]+)\]: exiting: .*control period p50 ([\d.]+) ms, 
 
 
 def scenario_data(followers=10, duration=60.0, period=0.01, controller='smooth_dit_smc_ndob',
-                  limits=(2.0, 20.0)):
+                  limits=(2.0, 20.0), mode='realtime'):
     """Return the load scenario as YAML data (one leader, ``followers`` followers in a V)."""
     robots = {'robot1': {'pose': {'x': 0.0, 'y': 0.0, 'theta': 0.0},
                          'trajectory': {'type': 'circle', 'v': 0.5, 'omega': 0.25},
@@ -57,7 +59,7 @@ def scenario_data(followers=10, duration=60.0, period=0.01, controller='smooth_d
                                                  'beta_max': float(limits[1])}
     return {'name': f'load{followers}', 'description': f'load test: {followers} followers',
             'duration': float(duration), 'control_period': float(period),
-            'integration_step': float(period), 'time_mode': 'realtime', 'seed': 7,
+            'integration_step': float(period), 'time_mode': mode, 'seed': 7,
             'robot_radius': 0.05, 'robots': robots, 'record': {'topics': []}}
 
 
@@ -126,13 +128,13 @@ def _cpu_seconds():
 
 
 def run(followers=10, duration=60.0, period=0.01, out=None, domain_id=None, quiet=True,
-        controller='smooth_dit_smc_ndob', limits=(2.0, 20.0), timeout=None):
+        controller='smooth_dit_smc_ndob', limits=(2.0, 20.0), timeout=None, mode='realtime'):
     """Run the load test; return the result dict (see the module docstring)."""
     work = Path(out) if out is not None else Path(tempfile.mkdtemp(prefix='load_test-'))
     work.mkdir(parents=True, exist_ok=True)
     scenario = work / f'load{followers}.yaml'
     scenario.write_text(yaml.safe_dump(scenario_data(followers, duration, period, controller,
-                                                     limits), sort_keys=False),
+                                                     limits, mode), sort_keys=False),
                         encoding='utf-8')
     cmd = [sys.executable, '-m', 'formation_control.orchestrator', str(scenario),
            '--out', str(work / 'runs')]
@@ -179,7 +181,7 @@ def run(followers=10, duration=60.0, period=0.01, out=None, domain_id=None, quie
                             'settling_time_2pct': m['settling_time_2pct']}
     total, idle = cpu1[0] - cpu0[0], cpu1[1] - cpu0[1]
     result = {
-        'followers': followers, 'duration': duration, 'control_period': period,
+        'followers': followers, 'duration': duration, 'control_period': period, 'mode': mode,
         'exit_code': proc.returncode, 'run_dir': str(run_dir), 'truncated': truncated,
         'topics': topics, 'lost': lost,
         'messages_published': sum(c['published'] for c in topics.values()),
@@ -202,7 +204,7 @@ def run(followers=10, duration=60.0, period=0.01, out=None, domain_id=None, quie
 
 def format_result(r):
     """Return a plain-text report of a load test result."""
-    lines = [f'{r["followers"]} followers, realtime at {1 / r["control_period"]:g} Hz for '
+    lines = [f'{r["followers"]} followers, {r["mode"]} at {1 / r["control_period"]:g} Hz for '
              f'{r["duration"]:g} s; run directory {r["run_dir"]} (formation-run exit code '
              f'{r["exit_code"]})',
              f'messages: {r["messages_published"]} published, {r["messages_recorded"]} in the '
@@ -241,6 +243,7 @@ def main(argv=None):
     parser.add_argument('--duration', type=float, default=60.0)
     parser.add_argument('--period', type=float, default=0.01)
     parser.add_argument('--controller', default='smooth_dit_smc_ndob')
+    parser.add_argument('--mode', choices=('realtime', 'lockstep'), default='realtime')
     parser.add_argument('--a-max', type=float, default=2.0, help='m/s^2 (0: no limit)')
     parser.add_argument('--beta-max', type=float, default=20.0, help='rad/s^2 (0: no limit)')
     parser.add_argument('--out', help='work directory (default: a new temporary one)')
@@ -251,7 +254,7 @@ def main(argv=None):
         parser.error('--followers, --duration and --period must be positive')
     limits = (args.a_max or math.inf, args.beta_max or math.inf)
     result = run(args.followers, args.duration, args.period, args.out, args.domain_id,
-                 controller=args.controller, limits=limits)
+                 controller=args.controller, limits=limits, mode=args.mode)
     print(format_result(result))
     if result['exit_code'] != 0:
         print(result['stderr'], file=sys.stderr)

@@ -223,11 +223,11 @@ def test_follower_killed_is_respawned_and_reconverges(launcher, tmp_path):
     during = r2.t >= kill_t
     worst_before = max(np.max(np.abs(r2.e_l[calm])), 1e-3)
     worst_during = np.max(np.abs(r2.e_l[during]))
-    print(f'robot2 max |e_l| before the kill {worst_before * 1e3:.2f} mm, after '
-          f'{worst_during * 1e3:.2f} mm; largest stamp gap '
-          f'{stamp_gaps(run.commands["robot2"]):.3f} s')
-    assert worst_during <= 3 * worst_before, (worst_before, worst_during)
     end = run.scenario.duration       # at the end the nodes stop in no particular order
+    print(f'robot2 max |e_l| before the kill {worst_before * 1e3:.2f} mm, after '
+          f'{worst_during * 1e3:.2f} mm; largest stamp gap of its commands '
+          f'{stamp_gaps(run.commands["robot2"], end):.3f} s')
+    assert worst_during <= 3 * worst_before, (worst_before, worst_during)
     for name in ('robot1', 'robot2', 'robot3'):
         assert stamp_gaps(run.robots[name], end) < 0.5, name
     for name in ('robot1', 'robot2'):
@@ -663,9 +663,11 @@ def test_ten_followers_realtime_with_recording_lose_nothing(tmp_path):
     assert result['exit_code'] == 0, result['stderr']
     assert not result['truncated']
     topics = result['topics']
+    # a follower steps once per new own odometry (the simulator's realtime timer, late when
+    # the machine is saturated: 5100-5300 steps of 6000 measured at 98 % CPU)
     for k in range(2, 12):
         for topic in ('cmd_accel', 'formation/error', 'odom'):
-            assert topics[f'/robot{k}/{topic}']['published'] > 0.9 * 60.0 / 0.01, topic
+            assert topics[f'/robot{k}/{topic}']['published'] > 0.7 * 60.0 / 0.01, topic
     assert result['lost'] == {}, result['lost']
     periods = result['control_period_by_node']
     assert len(periods) == 10
