@@ -18,7 +18,7 @@ d̂ = 0 and needs K above the disturbance bound.
 
 import math
 
-from formation_control.controllers.base import FormationController, ParameterError, sign
+from formation_control.controllers.base import FormationController, ParameterError
 from formation_control.geometry import wrap_angle
 from formation_control.observer import SampledNDOB
 
@@ -104,7 +104,8 @@ class DitSmc(FormationController):
         norm = abs(s1) + abs(s2)
         if norm == 0.0:
             return 0.0, 0.0, 0.0, 0.0
-        return sign(s1), sign(s2), s1 / norm, s2 / norm
+        # sign(s1), sign(s2) written out (base.sign; a call less each)
+        return (s1 > 0.0) - (s1 < 0.0), (s2 > 0.0) - (s2 < 0.0), s1 / norm, s2 / norm
 
     def _virtual_input(self, fs, ref):
         (g1, g2, lam1, lam2, a11, a12, a21, a22, k1, k2, eta1, eta2, eps, k_e,
@@ -169,9 +170,11 @@ class DitSmcNdob(DitSmc):
         return self.observer.estimate(fs.l_dot, fs.psi_dot)
 
     def _applied(self, fs, a, b, saturated):
-        super()._applied(fs, a, b, saturated)
-        gu1, gu2 = fs.apply_decoupling(a, b)
-        self.observer.update(gu1, gu2, *self._ff)
+        DitSmc._applied(self, fs, a, b, saturated)
+        # G u (fs.apply_decoupling written out: the hot path)
+        cg, sg, r = fs.cos_gamma, fs.sin_gamma, fs.r
+        ff1, ff2 = self._ff
+        self.observer.update(cg * a + r * sg * b, (-sg * a + r * cg * b) / fs.l, ff1, ff2)
 
 
 class SmoothDitSmcNdob(DitSmcNdob):
