@@ -336,6 +336,7 @@ def test_simulator_killed_controllers_stop_commanding(launcher, tmp_path):
         # the node ran on (formation-run's grace: odom_timeout + 3 s) without sending anything
         label = f'{name}_{"leader_trajectory" if name == "robot1" else "follower_controller"}'
         exited = exit_time(run_dir / 'logs' / f'{label}.log')
+        print(f'{name}: then silent for {exited - last:.2f} s until it was stopped')
         assert exited - last >= 1.5, (name, exited - last)
     # every message the controllers say they published is in the bag: nothing queued
     result = json.loads((run_dir / 'metrics.json').read_text())
@@ -486,13 +487,13 @@ def test_follower_rejects_bad_input_and_bad_parameters(nodes, ros_factory):
     for text in warnings:
         by_cause[warning_key(text)] = by_cause.get(warning_key(text), 0) + 1
     total = spans[-1][2] - spans[0][1]
-    print(f'{len(warnings)} braking warnings in {total:.1f} s: {by_cause}')
+    brakes = int(re.search(r'(\d+) braking commands', out).group(1))
+    print(f'{brakes} braking commands, {len(warnings)} braking warnings in {total:.1f} s: '
+          f'{by_cause}')
     assert any('went backwards' in w for w in warnings) and any('l_min' in w for w in warnings)
     assert any('frame_id' in w for w in warnings)
     assert all(n <= total / 2.0 + 2 for n in by_cause.values()), by_cause
-    brakes = int(re.search(r'(\d+) braking commands', out).group(1))
     assert len(warnings) * 5 < brakes, (len(warnings), brakes)
-    assert 'ignoring' in out or 'non-finite' in out or 'NaN' in out.lower() or warnings
 
 
 BAD_START_MORE = [
