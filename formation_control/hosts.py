@@ -279,8 +279,9 @@ class HostPlan:
         """Return ``env`` with the DDS settings of a process of ``role`` on this plan.
 
         ``role`` is a node role (sim, leader, follower, recorder), ``monitor`` for the
-        orchestrator's node or the server's. The run's shared-memory profile is dropped:
-        between hosts only UDPv4 exists.
+        orchestrator's node, SERVER_LABEL for the discovery server (the caller drops its
+        ROS_DISCOVERY_SERVER). Across hosts the run's shared-memory profile is replaced by
+        HOSTS_PROFILE and the transports are UDPv4 only.
         """
         env = dict(env)
         for variable in DDS_VARIABLES:
@@ -499,8 +500,6 @@ class ServerSpec:
     label = SERVER_LABEL
     role = SERVER_LABEL
     robot = None
-    namespace = ''
-    node_name = 'fast-discovery-server'
     fqn = 'fast-discovery-server'
     respawn = False
 
@@ -567,8 +566,8 @@ def place(orch, process_class):
         proc.env = plan.environment(proc.env, proc.spec.role, discovery_range)
     if plan.server is not None:
         host, address, port = plan.server
-        env = plan.environment(orch.procs[0].env, 'monitor', discovery_range)
-        env.pop('ROS_DISCOVERY_SERVER', None)
+        env = plan.environment(orch.procs[0].env, SERVER_LABEL, discovery_range)
+        env.pop('ROS_DISCOVERY_SERVER', None)      # it is the server, not a client
         command = [discovery_server_executable(), '-i', '0', '-l', address, '-p', str(port)]
         server = process_class(ServerSpec(), command, orch.run_dir / 'logs' /
                                f'{SERVER_LABEL}.log', env, str(orch.run_dir))
@@ -776,8 +775,8 @@ def report(orch, run, result, out):
         section['switch'] = placement.network.switch
     lines = [f'network: {plan.describe()}']
     for host, info in section['hosts'].items():
-        lines.append(f'  {host} {info["address"] or ""}: {", ".join(info["nodes"])}'
-                     .replace('  :', ':'))
+        where = f'{host} {info["address"]}' if info['address'] else host
+        lines.append(f'  {where}: {", ".join(info["nodes"])}')
     sc = orch.scenario
     events = list(placement.network.events) if placement.network is not None else []
     cuts = []
