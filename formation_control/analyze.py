@@ -1099,23 +1099,45 @@ def memory_of_load(bag):
     return peak, run.nbytes()
 
 
-def _child_peak_rss(bag):
-    """Return the peak RSS (bytes) of a fresh process that runs ``metrics`` on ``bag``."""
+_RSS_CHILD = """
+import ctypes, gc, resource, sys
+from formation_control import analyze, run_analysis
+
+
+def rss():
+    with open('/proc/self/status') as status:
+        return next(int(line.split()[1]) for line in status if line.startswith('VmRSS'))
+
+
+base = rss()
+run = run_analysis.load_run(sys.argv[1])
+analyze.compute_metrics(run)
+gc.collect()
+ctypes.CDLL(None).malloc_trim(0)   # return the allocator's free memory to the system
+print(base, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, rss(), run.nbytes())
+"""
+
+
+def child_rss(bag):
+    """Return the RSS of a fresh process analysing ``bag``, in bytes (Linux, glibc).
+
+    (RSS after the imports, peak RSS, RSS once the analysis is done and the allocator's free
+    memory is returned with malloc_trim, output bytes): live memory is the last RSS minus the
+    first; the peak also holds what glibc keeps of freed blocks.
+    """
     import subprocess
-    code = ('import resource, sys; from formation_control import analyze; '
-            'analyze.metrics(sys.argv[1]); '
-            'print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)')
-    out = subprocess.run([sys.executable, '-c', code, str(bag)], check=True,
+    out = subprocess.run([sys.executable, '-c', _RSS_CHILD, str(bag)], check=True,
                          capture_output=True, text=True, timeout=600).stdout
-    return int(out.split()[-1]) * 1024
+    base, peak, trimmed, output = (int(v) for v in out.split()[-4:])
+    return base * 1024, peak * 1024, trimmed * 1024, output
 
 
 def bench(scenario_path, durations=(30.0, 120.0), repeat=3):
     """Measure throughput and memory on offline bags of the scenario; return result dicts.
 
     One dict per duration: duration, messages, bag bytes, msg/s of ``metrics`` and of
-    AnyReader, tracemalloc peak, output bytes and peak − output, and the peak RSS of a fresh
-    process running ``metrics`` (the interpreter and libraries included).
+    AnyReader, tracemalloc peak, output bytes and peak − output, and the RSS of a fresh
+    process analysing the bag (see :func:`child_rss`).
     """
     results = []
     with tempfile.TemporaryDirectory(prefix='formation-analyze-bench-') as tmp:
@@ -1129,22 +1151,26 @@ def bench(scenario_path, durations=(30.0, 120.0), repeat=3):
                 'bag_bytes': sum(f.stat().st_size for f in bag.iterdir()),
                 'metrics_msg_per_s': ours, 'anyreader_msg_per_s': theirs,
                 'tracemalloc_peak': peak, 'output_bytes': output,
-                'peak_minus_output': peak - output, 'peak_rss': _child_peak_rss(bag)})
+                'peak_minus_output': peak - output})
+            base, rss_peak, rss_live, _ = child_rss(bag)
+            results[-1].update(rss_after_imports=base, rss_peak=rss_peak,
+                               rss_live_minus_imports=rss_live - base)
     return results
 
 
 def format_bench(results):
-    """Return the bench results as a plain text table."""
+    """Return the bench results as a plain text table (MiB = 2^20 bytes)."""
     mib = 1 << 20
-    lines = ['duration  messages   bag MiB  metrics msg/s  AnyReader msg/s  ratio  '
-             'peak MiB  output MiB  peak-output MiB  RSS MiB']
+    lines = ['bag (s)  messages  bag MiB  metrics msg/s  AnyReader msg/s  ratio  '
+             'tracemalloc peak  output  peak-output  RSS peak  RSS live-imports']
     for r in results:
         lines.append(
-            f"{r['duration_s']:>6g} s  {r['messages']:>8}  {r['bag_bytes'] / mib:>8.2f}  "
+            f"{r['duration_s']:>7g}  {r['messages']:>8}  {r['bag_bytes'] / mib:>7.2f}  "
             f"{r['metrics_msg_per_s']:>13,.0f}  {r['anyreader_msg_per_s']:>15,.0f}  "
             f"{r['metrics_msg_per_s'] / r['anyreader_msg_per_s']:>5.2f}  "
-            f"{r['tracemalloc_peak'] / mib:>8.2f}  {r['output_bytes'] / mib:>10.2f}  "
-            f"{r['peak_minus_output'] / mib:>15.2f}  {r['peak_rss'] / mib:>7.1f}")
+            f"{r['tracemalloc_peak'] / mib:>16.2f}  {r['output_bytes'] / mib:>6.2f}  "
+            f"{r['peak_minus_output'] / mib:>11.2f}  {r['rss_peak'] / mib:>8.1f}  "
+            f"{r['rss_live_minus_imports'] / mib:>16.1f}")
     return '\n'.join(lines)
 
 
