@@ -10,9 +10,12 @@ formation_control.scenario) out of Linux network namespaces it creates itself::
 Every address lives inside those namespaces: nothing is added to, or sent to, the machine's
 own network. Each node runs as ``ip netns exec fc<pid>-<host> python -m ...``; the
 orchestrator's own node (graph checks, the start call, progress) joins the simulator's host
-(``setns`` of its main thread). Between namespaces Fast DDS only has UDPv4
-(``FASTDDS_BUILTIN_TRANSPORTS=UDPv4``, ``ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET``: LOCALHOST
-would keep discovery on ``lo``). Discovery is one of
+(``setns`` of its main thread). Between namespaces Fast DDS must use UDPv4 only
+(``FASTDDS_BUILTIN_TRANSPORTS=UDPv4?sockets_size=4194304``: with shared memory, processes on
+one kernel would bypass the links; 4 MiB socket buffers, see UDP_TRANSPORTS) and
+``ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET`` (LOCALHOST would keep discovery on ``lo``); the run's
+``fastdds_hosts.xml`` (HOSTS_PROFILE) shortens the reliable writers' heartbeat to 100 ms.
+Discovery is one of
 
 * ``multicast`` — SPDP multicast on the bridge (the default);
 * ``peers`` — ``ROS_STATIC_PEERS`` = every host's address, the bridge forwards no multicast;
@@ -28,7 +31,8 @@ server on 127.0.0.1 (port 5100 + domain id).
 Link faults: ``network.partitions`` cuts a host's link (its bridge port down) ``at`` seconds
 after the start call for ``duration`` seconds. The summary then reports, from the bag, each
 follower's gap in controller steps, its braking commands, and the time it took to re-converge
-after the link came back.
+after the link came back. Every realtime run's summary (local ones too) has the loop timing
+of each robot's commands as the recorder received them (``loop_timing``).
 
 Teardown always runs: formation-run calls ``teardown`` in a ``finally`` (also after Ctrl-C or
 SIGTERM); a reaper process (``python -m formation_control.hosts reap fc<pid>-``) that waits

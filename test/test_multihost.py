@@ -616,3 +616,21 @@ def test_discovery_server_on_one_host(launcher):
         assert f'ROS_DISCOVERY_SERVER=127.0.0.1:{port}' in line, line
         assert ('ROS_SUPER_CLIENT=TRUE' in line) is ('recorder' in line), line
     assert 'Server is running' in (run_dir / 'logs' / 'discovery_server.log').read_text()
+
+
+@needs_netns
+def test_static_peers_without_multicast(launcher, tmp_path):
+    """``discovery: peers``: ROS_STATIC_PEERS finds the hosts; the bridge passes no multicast."""
+    scenario = tmp_path / 'peers.yaml'
+    scenario.write_text(HOSTS.read_text().replace('  discovery: multicast',
+                                                  '  discovery: peers'))
+    run = launcher([scenario, '--duration', 3.0, '--domain-id', 159, '--quiet'])
+    run_dir, out, result = _finish(run, timeout=120)
+    assert result['missed_steps'] == 0 and result['problems'] == []
+    assert result['samples'] == {'robot2': 300, 'robot3': 300}
+    net = result['network']
+    assert net['discovery'] == 'peers' and net['multicast'] is False
+    assert 'static peers, no multicast on the bridge' in out
+    for host in ('base', 'pc2', 'pc3'):
+        script = (run_dir / 'hosts' / f'{host}.sh').read_text()
+        assert "ROS_STATIC_PEERS='10.201.0.1;10.201.0.2;10.201.0.3'" in script, host
