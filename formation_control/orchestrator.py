@@ -1214,8 +1214,11 @@ def main(argv=None):
     try:
         try:
             orch.prepare()
-        except (OSError, RunError) as exc:
+        except OSError as exc:
             print(f'{PROG}: error: cannot prepare the run directory: {exc}', file=sys.stderr)
+            return EXIT_FAILED
+        except RunError as exc:        # no run directory name left, or the hosts failed
+            print(f'{PROG}: error: {exc}', file=sys.stderr)
             return EXIT_FAILED
         if not args.quiet:
             progress.say(f'{scenario.name} ({orch.mode}, {scenario.duration:g} s, '

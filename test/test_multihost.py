@@ -634,3 +634,21 @@ def test_static_peers_without_multicast(launcher, tmp_path):
     for host in ('base', 'pc2', 'pc3'):
         script = (run_dir / 'hosts' / f'{host}.sh').read_text()
         assert "ROS_STATIC_PEERS='10.201.0.1;10.201.0.2;10.201.0.3'" in script, host
+
+
+_NO_IP = """
+import sys
+from formation_control import hosts, orchestrator
+hosts.ip_command = lambda: '/bin/false'          # every ip command fails
+sys.argv[0] = 'formation-run'
+sys.exit(orchestrator.main(sys.argv[1:]))
+"""
+
+
+def test_hosts_that_cannot_be_made_fail_cleanly(launcher):
+    run = launcher([HOSTS, '--domain-id', 160, '--quiet'], wrapper=_NO_IP)
+    code, out, err = run.wait(timeout=60)
+    assert code == 1, f'{out}\n{err}'
+    assert err.startswith('formation-run: error: cannot set up the hosts: /bin/false netns add')
+    assert 'Traceback' not in err
+    assert_nothing_left(run.out_dir, run.proc.pid, timeout=10.0)   # the reaper stopped too
