@@ -187,6 +187,12 @@ def build_parser():
     parser.add_argument('--domain-id', type=int, default=170, metavar='N',
                         help='first ROS_DOMAIN_ID of the DDS runs (each run the next, up to '
                              'N + 19; default 170)')
+    parser.add_argument('--against', metavar='TREE', default=None,
+                        help='compare with another source tree (e.g. an older commit: git '
+                             'archive COMMIT formation_control sim_nodes config | tar -x -C '
+                             'TREE): run the chosen in-process rows (controller, offline) in '
+                             'both trees alternately, --runs times, and print the medians')
+    parser.add_argument('--runs', type=int, default=5, help='alternations of --against')
     parser.add_argument('--work', default=None, help='directory for the runs (default: a '
                                                      'temporary one, removed at the end)')
     return parser
@@ -197,7 +203,7 @@ def _check(parser, args):
         for key, value in QUICK.items():
             if parser.get_default(key) == getattr(args, key):
                 setattr(args, key, value)
-    for name in ('repeat', 'number', 'steps'):
+    for name in ('repeat', 'number', 'steps', 'runs'):
         if getattr(args, name) < 1:
             parser.error(f'--{name}: must be >= 1, got {getattr(args, name)}')
     for name in ('lockstep_duration', 'realtime_duration'):
@@ -212,6 +218,56 @@ def _check(parser, args):
         parser.error(f'--scenario: no such file: {args.scenario}')
 
 
+def compare(args, argv):
+    """Run this command's rows in ``args.against`` and in this tree alternately; print medians.
+
+    Each run is a fresh process with PYTHONPATH set to the tree, so both see the same machine
+    within seconds of each other; the ratio is this tree's median over the other's.
+    """
+    import subprocess
+    import tempfile
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    trees = {'other': os.path.abspath(args.against), 'this': here}
+    rest, skip = [], False
+    for item in argv:     # this command line without --against/--runs/--json
+        if skip:
+            skip = False
+        elif item in ('--against', '--runs', '--json'):
+            skip = True
+        elif not item.startswith(('--against=', '--runs=', '--json=')):
+            rest.append(item)
+    rows = ['controller', 'offline'] if not args.rows else \
+        [g for g in args.rows if g in ('controller', 'offline')]
+    values = {name: {} for name in trees}
+    with tempfile.TemporaryDirectory(prefix='formation-bench-ab-') as tmp:
+        for k in range(args.runs):
+            for name, tree in trees.items():
+                out = os.path.join(tmp, f'{name}{k}.json')
+                cmd = [sys.executable, '-m', 'formation_control.bench', '--json', out,
+                       '--scenario', os.path.abspath(args.scenario)] + rest
+                if not args.rows:
+                    cmd += ['--rows'] + rows
+                subprocess.run(cmd, cwd=tree, env=dict(os.environ, PYTHONPATH=tree),
+                               check=True, stdout=subprocess.DEVNULL, timeout=1800)
+                with open(out) as f:
+                    for r in json.load(f)['rows']:
+                        values[name].setdefault(r['row'], []).append((r['value'], r['unit']))
+    print(f'| row | {args.against} | this tree | this / other |\n|---|---|---|---|')
+    for key, found in values['this'].items():
+        other = values['other'].get(key)
+        mine = statistics.median(v for v, _ in found)
+        unit = found[0][1]
+        if not other:
+            print(f'| {key} | – | {_fmt(mine)} {unit} | – |')
+            continue
+        theirs = statistics.median(v for v, _ in other)
+        print(f'| {key} | {_fmt(theirs)} {unit} | {_fmt(mine)} {unit} | '
+              f'{_fmt(mine / theirs)} |')
+    print(f'[formation-bench] medians of {args.runs} alternating runs each, load average '
+          f'{os.getloadavg()[0]:.1f}', file=sys.stderr)
+    return 0
+
+
 def main(argv=None):
     """Run the benchmarks, print the table and write the JSON."""
     import tempfile
@@ -219,6 +275,10 @@ def main(argv=None):
     parser = build_parser()
     args = parser.parse_args(argv)
     _check(parser, args)
+    if args.against is not None:
+        if not os.path.isdir(os.path.join(args.against, 'formation_control')):
+            parser.error(f'--against: {args.against} holds no formation_control package')
+        return compare(args, sys.argv[1:] if argv is None else list(argv))
     groups = args.rows or list(ROWS)
     rows = []
     start = time.monotonic()

@@ -477,11 +477,15 @@ def realtime_rows(scenario, domains, work, followers=(2, 5, 10, 20), duration=6.
     from formation_control.bench import row
     rows = []
     pong = ping_pong(domains)
-    configs = [(n, False) for n in followers] + [(n, True) for n in one_process
-                                                 if n in followers]
+    # each size: the bare timer alone, then the formation with a process per follower and
+    # (if asked) with all followers in one process
+    configs = [(n, single) for n in followers for single in (False, True)
+               if not single or n in one_process]
     largest = None
+    floor = None
     for n, single in configs:
-        floor = timer_floor(domains)
+        if not single or floor is None:
+            floor = timer_floor(domains)
         path = formation_scenario(scenario, n, 'realtime', duration, work)
         data, run_dir = run_formation(path, 'realtime', duration, domains.take(), work, single)
         timing = follower_timing(run_dir / 'logs')
