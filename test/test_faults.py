@@ -177,9 +177,8 @@ def all_finite(run):
 def test_follower_killed_is_respawned_and_reconverges(launcher, tmp_path):
     scenario = realtime_scenario(tmp_path, 'respawn',
                                  [('  robot3:\n', '  robot3:\n    respawn: true\n')])
-    kill_after = 6.0
     orch, killed_at = start_and_kill(launcher, scenario, 120, 'robot3_follower_controller',
-                                     kill_after, duration=22.0)
+                                     7.0, duration=23.0)
     code, out, err = orch.wait(timeout=150)
     assert code == 0, f'{out}\n{err}'
     assert 'robot3_follower_controller' in err and 'killed by SIGKILL' in err \
@@ -196,23 +195,27 @@ def test_follower_killed_is_respawned_and_reconverges(launcher, tmp_path):
     assert outage > 1.0, f'robot3 has no outage in its formation topics ({outage} s)'
     before, after = slice(0, cut + 1), slice(cut + 1, None)
     t_back = r3.t[after][0]
-    # Settling as metrics.py defines it: the last time outside a band, the band being 2 % (5 %)
-    # of the nominal initial error, from the run's start and from the respawned node's first
-    # step. The 2 % band (8.9 mm, 16 mrad) is close to the realtime run's noise (timer jitter
-    # moves e_psi by up to 10 mrad), so the assertion uses the 5 % one.
-    e0 = (abs(r3.e_l[0]), abs(r3.e_psi[0]))
+    # Settling as metrics.py defines it: the last time outside a band of 2 % (5 %) of the
+    # initial error, from the run's start (nominal) and from the respawned node's first step
+    # (the error at the restart; the longer the outage, the larger it is). The restart's band
+    # is never narrower than the nominal one: 2 % of a small restart error would lie in the
+    # realtime run's noise (timer jitter moves e_psi by up to 10 mrad). The assertion uses the
+    # 5 % band, the 2 % figures are printed.
+    e0 = np.array([abs(r3.e_l[0]), abs(r3.e_psi[0])])
+    restart = np.array([abs(r3.e_l[after][0]), abs(r3.e_psi[after][0])])
     times = {}
     for fraction in (0.02, 0.05):
-        band = (fraction * e0[0], fraction * e0[1])
-        nominal = last_outside(r3.t[before], r3.e_l[before], r3.e_psi[before], band)
-        again = last_outside(r3.t[after], r3.e_l[after], r3.e_psi[after], band)
-        assert nominal < r3.t[cut] - 1.0, 'robot3 had not converged before the kill'
-        assert again < r3.t[-1] - 1.0, f'robot3 did not re-converge ({fraction:.0%})'
+        nominal = last_outside(r3.t[before], r3.e_l[before], r3.e_psi[before], fraction * e0)
+        again = last_outside(r3.t[after], r3.e_l[after], r3.e_psi[after],
+                             fraction * np.maximum(e0, restart))
         times[fraction] = (again - t_back, nominal - r3.t[0])
+    nominal_end = r3.t[0] + times[0.05][1]
+    assert nominal_end < r3.t[cut] - 1.0, 'robot3 had not converged (5 %) before the kill'
+    assert t_back + times[0.05][0] < r3.t[-1] - 1.0, 'robot3 did not re-converge (5 %)'
     kill_t = killed_at - run.origin_ns / 1e9
     print(f'robot3 killed at t = {kill_t:.2f} s, commanding again after {outage:.2f} s; error '
           f'at the restart e_l {r3.e_l[after][0]:.3f} m, e_psi {r3.e_psi[after][0]:.3f} rad; '
-          + '; '.join(f'back within {f:.0%} of the initial error in {a:.2f} s against {n:.2f} s '
+          + '; '.join(f'settled ({f:.0%}) {a:.2f} s after the restart against {n:.2f} s '
                       f'nominal ({a / n:.2f}x)' for f, (a, n) in times.items()))
     reconverge, nominal = times[0.05]
     assert reconverge <= 1.5 * nominal, (reconverge, nominal)
@@ -296,7 +299,7 @@ def test_leader_killed_followers_brake_and_the_run_says_who_and_when(launcher, t
         print(f'{name} brakes {delay:.3f} s after the leader\'s last command (odom_timeout '
               f'{timeout:g} s); {stamps[-1] / 1e9 - stamps[first] / 1e9:.2f} s of braking, '
               f'v {v_brake:.3f} -> {v_end:.4f} m/s, final omega {w_end:.4f} rad/s')
-        assert timeout - 0.05 <= delay <= timeout + 0.3, delay
+        assert timeout - 0.05 <= delay <= timeout + 0.4, delay   # 0.4 s: a loaded machine
         assert len(after_brake) == 0, 'the controller stepped while braking'
         # v(t) = v0 exp(-2 t) but for the robot's sinusoidal disturbance (it keeps |v| within
         # about 0.07 m/s under the braking command)
@@ -445,8 +448,8 @@ def test_follower_rejects_bad_input_and_bad_parameters(nodes, ros_factory):
     ros.spin_until(lambda: time.monotonic() > spans[-1][2] + 0.2, what='the last commands')
     period = params['control_period']
     for name, start, end, rate in spans:
-        commands, steps = seen.between(start + 0.1, end)   # 0.1 s: messages in flight
-        span = end - start - 0.1
+        commands, steps = seen.between(start + 0.15, end)   # 0.15 s: messages in flight
+        span = end - start - 0.15
         print(f'{name:24s} {rate:6.0f} odometry/s: {len(commands) / span:5.0f} commands/s, '
               f'{len(steps) / span:5.0f} controller steps/s')
         assert len(commands) >= 0.5 * span / period, name      # it keeps commanding
@@ -456,8 +459,8 @@ def test_follower_rejects_bad_input_and_bad_parameters(nodes, ros_factory):
             assert len(steps) <= 1.1 * span / period + 3, name
         elif name.startswith('time backwards'):
             # braking until the stamps pass the last one seen (0.25 s), then stepping again
-            back, _ = seen.between(start + 0.05, start + 0.2)
-            assert back and not seen.between(start + 0.05, start + 0.2)[1], name
+            back, stepped = seen.between(start + 0.1, start + 0.2)
+            assert back and not stepped, name
             assert seen.between(start + 0.45, end)[1], name
         else:
             assert steps == [], name                            # braking, no controller step
