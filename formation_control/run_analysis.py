@@ -499,6 +499,9 @@ def _build(run, sinks, robots, followers):
         run.disturbance_error[f] = _disturbance_error(run, f, leader, stamps, tables)
 
 
+_BLOCK = 4096     # stamps per block of the NDOB error computation (bounds its index arrays)
+
+
 def _index(table, stamps, exact):
     """Return (rows of ``table`` at ``stamps`` (or the latest at or before), found mask)."""
     src_stamps = table[0]
@@ -523,26 +526,27 @@ def _disturbance_error(run, follower, leader, stamps, tables):
     robot_k, robot_i = build_robot(sc, follower), build_robot(sc, leader)
     exact = run.mode == 'lockstep'
     empty2, empty7 = _empty(2), _empty(7)
-    # per source: its values table, the row of each stamp and whether it exists
     sources = [(tables.get(f'/{follower}/odom', empty7), True),
                (tables.get(f'/{leader}/odom', empty7), exact),
                (tables.get(f'/{follower}/cmd_accel', empty2), True),
                (tables.get(f'/{leader}/cmd_accel', empty2), exact),
                (tables.get(f'/{follower}/formation/disturbance_estimate', empty2), True)]
-    found = np.ones(len(stamps), dtype=bool)
-    rows = []
-    for table, exact_match in sources:
-        idx, ok = _index(table, stamps, exact_match)
-        rows.append((table[2], idx))
-        found &= ok
     ed = np.full((len(stamps), 2), np.nan)
-    for n in np.flatnonzero(found):     # one stamp at a time: no per-stamp lists
-        fk, fi, uk, ui, dh = (values[idx[n]].tolist() for values, idx in rows)
-        fs = FormationState(RobotMeasurement.from_odom_fields(*fi),
-                            RobotMeasurement.from_odom_fields(*fk), sc.robot_radius)
-        t = (int(stamps[n]) - run.origin_ns) / 1e9
-        d1, d2 = lumped_disturbance(fs, tuple(uk), tuple(ui), robot_k, robot_i, t)
-        ed[n] = (d1 - dh[0], d2 - dh[1])
+    for start in range(0, len(stamps), _BLOCK):   # index arrays of one block at a time
+        block = stamps[start:start + _BLOCK]
+        found = np.ones(len(block), dtype=bool)
+        rows = []
+        for table, exact_match in sources:
+            idx, ok = _index(table, block, exact_match)
+            rows.append((table[2], idx))
+            found &= ok
+        for n in np.flatnonzero(found):
+            fk, fi, uk, ui, dh = (values[idx[n]].tolist() for values, idx in rows)
+            fs = FormationState(RobotMeasurement.from_odom_fields(*fi),
+                                RobotMeasurement.from_odom_fields(*fk), sc.robot_radius)
+            t = (int(block[n]) - run.origin_ns) / 1e9
+            d1, d2 = lumped_disturbance(fs, tuple(uk), tuple(ui), robot_k, robot_i, t)
+            ed[start + n] = (d1 - dh[0], d2 - dh[1])
     return ed[:, 0], ed[:, 1]
 
 
