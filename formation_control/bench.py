@@ -51,7 +51,7 @@ def _median_time(fn, number, repeat):
 def row(name, value, unit, baseline_name, baseline, target=None, higher_is_better=True,
         detail=None):
     """Return one table row; ratio = value / baseline; ``detail``: what else was measured."""
-    ratio = value / baseline if baseline else None
+    ratio = value / baseline if value is not None and baseline else None
     return {'row': name, 'value': value, 'unit': unit, 'baseline': baseline_name,
             'baseline_value': baseline, 'ratio': ratio, 'target': target,
             'higher_is_better': higher_is_better, 'detail': detail}
@@ -177,8 +177,8 @@ def build_parser():
     parser.add_argument('--one-process', nargs='*', type=int, default=None,
                         help='sizes also run with every follower in one process (default: 10 '
                              'in lockstep, every size in realtime)')
-    parser.add_argument('--lockstep-duration', type=float, default=10.0, metavar='S')
-    parser.add_argument('--realtime-duration', type=float, default=6.0, metavar='S')
+    parser.add_argument('--lockstep-duration', type=float, default=8.0, metavar='S')
+    parser.add_argument('--realtime-duration', type=float, default=5.0, metavar='S')
     parser.add_argument('--repeat', type=int, default=5, help='repeats of the in-process rows')
     parser.add_argument('--number', type=int, default=20000, help='controller steps per repeat')
     parser.add_argument('--steps', type=int, default=5000, help='offline steps per repeat')

@@ -297,14 +297,19 @@ def ping_pong(domains, rate=100.0, duration=5.0):
 def formation_scenario(base, followers, mode, duration, work):
     """Write the scenario of a bench run; return its path.
 
-    2 followers: the paper scenario ``base``; more: a V of ``followers`` (load_test) with the
-    paper's controller, no input limits.
+    2 followers: the paper scenario ``base``; more: a V of ``followers`` (load_test). Lockstep
+    runs use the paper's controller without input limits; realtime runs the load test's
+    ``smooth_dit_smc_ndob`` with |a| ≤ 2, |β| ≤ 20 (the paper's sign law, unlimited, was seen
+    to diverge with 10 followers on a saturated machine, where commands arrive late).
     """
     import yaml
     from formation_control.load_test import scenario_data
     if followers == 2:
         return base
-    data = scenario_data(followers, duration, 0.01, controller='dit_smc_ndob', limits=None)
+    if mode == 'lockstep':
+        data = scenario_data(followers, duration, 0.01, controller='dit_smc_ndob', limits=None)
+    else:
+        data = scenario_data(followers, duration, 0.01)
     data['time_mode'] = mode
     path = Path(work) / f'v{followers}-{mode}.yaml'
     path.write_text(yaml.safe_dump(data, sort_keys=False), encoding='utf-8')
@@ -345,6 +350,10 @@ def offline_rtf(scenario, duration):
     start = time.perf_counter()
     simulate(sc, steps=steps)
     return duration / (time.perf_counter() - start)
+
+
+def _first_line(exc, limit=300):
+    return str(exc).splitlines()[0][:limit]
 
 
 def _label(followers, one_process):
@@ -390,9 +399,16 @@ def lockstep_rows(scenario, domains, work, followers=(2, 5, 10, 20), duration=10
     for n, single in configs:
         path = formation_scenario(scenario, n, 'lockstep', duration, work)
         base = offline_rtf(path, duration)
-        data, run_dir = run_formation(path, 'lockstep', duration, domains.take(), work, single)
-        rtf = data['real_time_factor']
         target = {2: '≥ 20', 10: '≥ 5'}.get(n)
+        try:
+            data, run_dir = run_formation(path, 'lockstep', duration, domains.take(), work,
+                                          single)
+        except RuntimeError as exc:
+            rows.append(row(f'lockstep over DDS, RTF at 10 ms, {_label(n, single)}', None,
+                            '× real time', 'offline closed loop of the same scenario', base,
+                            target=target, detail=f'FAILED: {_first_line(exc)}'))
+            continue
+        rtf = data['real_time_factor']
         detail = _cpu_detail(cpu_per_step(run_dir / 'logs'), single)
         rows.append(row(f'lockstep over DDS, RTF at 10 ms, {_label(n, single)}', rtf,
                         '× real time', 'offline closed loop of the same scenario', base,
@@ -487,9 +503,16 @@ def realtime_rows(scenario, domains, work, followers=(2, 5, 10, 20), duration=6.
         if not single or floor is None:
             floor = timer_floor(domains)
         path = formation_scenario(scenario, n, 'realtime', duration, work)
-        data, run_dir = run_formation(path, 'realtime', duration, domains.take(), work, single)
-        timing = follower_timing(run_dir / 'logs')
         label = _label(n, single)
+        try:
+            data, run_dir = run_formation(path, 'realtime', duration, domains.take(), work,
+                                          single)
+            timing = follower_timing(run_dir / 'logs')
+        except RuntimeError as exc:
+            rows.append(row(f'realtime 100 Hz, control timer rate, {label}', None, 'Hz',
+                            'bare timer in an empty node', floor['rate'],
+                            detail=f'FAILED: {_first_line(exc)}'))
+            continue
         target = n == 10
         rows.append(row(f'realtime 100 Hz, control timer rate, {label}', timing['rate'], 'Hz',
                         'bare timer in an empty node', floor['rate'],

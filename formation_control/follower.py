@@ -2,7 +2,8 @@
 
 ``Follower.command`` turns the two robots' measurements into the follower's acceleration
 command through its formation controller, and brakes instead when the input cannot be
-trusted: a non-finite measurement, or l below ``l_min`` (G⁻¹ scales with l; F₂, P₂ with 1/l).
+trusted: a non-finite measurement, or l below ``l_min`` (G⁻¹ scales with l; F₂, P₂ with 1/l),
+or when the law overflows on a diverged state (|ė0|^{a1} beyond the float range).
 Braking: a = −k v, β = −k ω, clipped to the controller's limits.
 
 Formation changes: a new target (l_d, ψ_d) — from ``set_desired`` or a time ``schedule`` — is
@@ -94,5 +95,9 @@ class Follower:
         if not fs.l >= self.l_min:
             return (*self.brake(follower), f'l = {fs.l:.4f} m is below l_min = {self.l_min} m')
         self.state = fs
-        a, b = self.controller.step(fs, self.reference(t))
+        try:
+            a, b = self.controller.step(fs, self.reference(t))
+        except OverflowError:   # |ė0|^a1 of a diverged state: brake rather than crash
+            return (*self.brake(follower), f'controller overflow at l = {fs.l:.4g} m, '
+                                           f'l_dot = {fs.l_dot:.4g} m/s')
         return a, b, None

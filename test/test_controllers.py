@@ -304,3 +304,16 @@ def test_anti_windup_keeps_the_surface_under_long_saturation(paper, monkeypatch)
     wound_metrics = wound_run.metrics()
     assert all(wound_metrics[name]['settling_time_2pct'] is None for name in sc.followers)
     assert max(np.max(np.abs(wound_run.followers[n]['e_l'][-500:])) for n in sc.followers) > 0.05
+
+
+def test_a_diverged_state_brakes_instead_of_raising():
+    # |ė0|^(9/7) overflows a float for |ė0| > ~1e239: seen in a realtime run whose follower
+    # diverged on a saturated machine (the node died with OverflowError).
+    from formation_control.follower import Follower
+    fol = Follower(make_controller('dit_smc_ndob', 0.01, 0.05, a_max=2.0, beta_max=20.0),
+                   (0.5, 2.3))
+    leader = RobotMeasurement(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    follower = RobotMeasurement(1.0, 1.0, 0.3, 1e300, 0.0, 0.5)
+    a, b, problem = fol.command(leader, follower, 0.0)
+    assert problem is not None and problem.startswith('controller overflow')
+    assert (a, b) == (-2.0, -1.0)      # braking: −k v, −k ω (k = 2) clipped to the limits
