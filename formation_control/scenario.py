@@ -413,8 +413,9 @@ def _parse_hosts(sc, data, robots):
     sc.hosts = {name: str(given[name]) for name in hosts}
     for name, spec in sc.robots.items():
         if spec.host == LOCAL_HOST:
-            raise ScenarioError(f'robots.{name}.host', 'missing: with hosts every robot names '
-                                                       'its host (local nodes cannot reach '
+            what = 'missing' if 'host' not in robots[name] else f'{LOCAL_HOST!r} is not a host'
+            raise ScenarioError(f'robots.{name}.host', f'{what}: with hosts every robot names '
+                                                       'one of them (local nodes cannot reach '
                                                        'their network)')
     first_leader = sc.robots[sc.leaders[0]].host
     simulator = _host_name(net.get('simulator', first_leader), 'network.simulator', hosts)

@@ -91,6 +91,8 @@ def _with(data, change):
 BAD_HOSTS = [
     (lambda d: d['robots']['robot2'].update(host='pc9'), 'robots.robot2.host', 'unknown host'),
     (lambda d: d['robots']['robot2'].pop('host'), 'robots.robot2.host', 'missing'),
+    (lambda d: d['robots']['robot3'].update(host='local'), 'robots.robot3.host',
+     "'local' is not a host"),
     (lambda d: d['hosts'].update({'pc-4': {}}), 'hosts.pc-4', 'identifiers'),
     (lambda d: d['hosts'].update({'local': {}}), 'hosts.local', 'this machine'),
     (lambda d: d['hosts']['pc2'].update(address='10.202.0.2'), 'hosts.pc2.address',
