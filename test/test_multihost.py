@@ -189,6 +189,7 @@ s.bind(('', 7399))
 s.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP,
              struct.pack('4s4s', socket.inet_aton('239.255.0.1'), socket.inet_aton(sys.argv[1])))
 s.settimeout(float(sys.argv[2]))
+print('ready', flush=True)
 got = set()
 try:
     while True:
@@ -218,7 +219,7 @@ def _exchange(net, sender, receiver):
                                                            to, '1.0'],
                               stdout=subprocess.PIPE, text=True)
     try:
-        time.sleep(0.3)
+        assert listen.stdout.readline().strip() == 'ready'     # bound and joined
         net.run(sender, [sys.executable, '-c', _UDP_SENDER, net.hosts[sender], to],
                 timeout=20, check=True)
         out, _ = listen.communicate(timeout=20)
