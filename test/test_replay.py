@@ -5,7 +5,7 @@
   message's time relative to the first within 5 ms of the original for 99 % of the messages
   and within 25 ms for all (with SCHED_FIFO for the player and the recorder, as
   ``--rt-priority``; 20 / 100 ms when the machine does not allow it). Measured on the loaded
-  2-core development machine: p99 1.4-1.7 ms, max 2.4-7.9 ms.
+  2-core development machine (11 runs): p99 0.3-2.4 ms, max 0.5-4.7 ms, twice 5.2 and 7.9 ms.
 * ``--clock`` publishes /clock with the bag's time (checked against the recorder's receipt
   times: bag time = rate × wall time + const), ``--topics`` replays only those, ``--rate``
   scales the timing.
@@ -131,7 +131,8 @@ def test_replay_at_rate_1_is_recorded_as_the_original(source, tmp_path):
     deviation = np.abs(deviation - np.median(deviation)) / 1e6      # ms, offset removed
     print(f'rate 1, {len(original)} messages: |timing deviation| p50 '
           f'{np.median(deviation):.3f} ms, p99 {np.percentile(deviation, 99):.3f} ms, max '
-          f'{deviation.max():.3f} ms (SCHED_FIFO: {RT})\n{result.stderr.splitlines()[0]}')
+          f'{deviation.max():.3f} ms (SCHED_FIFO: {RT})')
+    print(next(line for line in result.stderr.splitlines() if ' published ' in line))
     # 5 ms for 99 % of the messages; a loaded machine pauses a process now and then
     assert np.percentile(deviation, 99) <= (5.0 if RT else 20.0)
     assert deviation.max() <= (25.0 if RT else 100.0)
