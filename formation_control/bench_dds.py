@@ -459,7 +459,7 @@ def recorder_loss(run_dir):
     return sum(recorded.values()), sum(published.values()), lost
 
 
-def writer_rate(bag_dir, repeat=3):
+def writer_rate(bag_dir, repeat=2):
     """Return (messages/s of BagWriter alone rewriting ``bag_dir``, the bag's sustained rate).
 
     The sustained rate is the median count of the 1 s bins of log time that hold at least half
@@ -497,7 +497,7 @@ def realtime_rows(scenario, domains, work, followers=(2, 5, 10, 20), duration=6.
     # (if asked) with all followers in one process
     configs = [(n, single) for n in followers for single in (False, True)
                if not single or n in one_process]
-    largest = None
+    runs = []
     floor = None
     for n, single in configs:
         if not single or floor is None:
@@ -531,10 +531,12 @@ def realtime_rows(scenario, domains, work, followers=(2, 5, 10, 20), duration=6.
                         detail=f'p50 {timing["lat_p50"] * 1e3:.2f} ms (the follower\'s timer '
                                f'is not phase-locked to the odometry: up to one period of '
                                f'waiting); ping-pong p50 {pong["rtt_p50"] * 1e3:.2f} ms'))
-        if largest is None or n >= largest[0]:
-            largest = (n, single, run_dir)
-    if largest is not None:
-        n, single, run_dir = largest
+        runs.append((n, single, run_dir))
+    # the recorder: in the 10-follower runs (the target) and in the largest run
+    largest = max((r[0] for r in runs), default=None)
+    for n, single, run_dir in runs:
+        if n not in (10, largest):
+            continue
         recorded, published, lost = recorder_loss(run_dir)
         capacity, sustained = writer_rate(run_dir / 'bag')
         lost_text = 'no loss' if not lost else f'LOST {sum(lost.values())} on {len(lost)} topics'
