@@ -548,9 +548,8 @@ def _exact_or_interp(src_stamps, values, stamps):
 def _held(src_stamps, values, stamps):
     """Values at ``stamps``: the latest sample at or before each (zero-order hold)."""
     values = np.asarray(values, dtype=float)
-    idx = np.searchsorted(src_stamps, stamps, side='right') - 1
+    idx, ok = run_analysis.index_at(src_stamps, stamps, exact=False)
     out = np.full(len(stamps), np.nan)
-    ok = idx >= 0
     out[ok] = values[idx[ok]]
     return out
 
@@ -777,7 +776,7 @@ def export_csv(bag, out_dir, scenario=None):
         for k in ('a', 'beta'):
             src = cmd.fields[k] if cmd is not None else np.zeros(0)
             stamps = cmd.stamps_ns if cmd is not None else np.zeros(0, dtype=np.int64)
-            aligned[k] = run_analysis._align(stamps, src.reshape(-1, 1), odom.stamps_ns)[:, 0]
+            aligned[k] = run_analysis.align(stamps, src.reshape(-1, 1), odom.stamps_ns)[:, 0]
         cols = [odom.t, odom.stamps_ns, odom.log_ns] + \
             [odom.fields[k] for k in ROBOT_COLUMNS[3:11]] + [aligned['a'], aligned['beta']]
         written.append(_write_csv(out_dir / f'robot_{r}.csv', ROBOT_COLUMNS, cols))

@@ -441,7 +441,21 @@ def _empty(width):
     return (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros((0, width)), 0)
 
 
-def _align(src_stamps, src_values, stamps):
+def index_at(src_stamps, stamps, exact):
+    """Return (row index, found mask) of each of ``stamps`` in the sorted ``src_stamps``.
+
+    The row is the one with that stamp (``exact``), or the latest at or before it.
+    """
+    if not len(src_stamps):
+        return np.zeros(len(stamps), dtype=np.intp), np.zeros(len(stamps), dtype=bool)
+    if exact:
+        idx = np.minimum(np.searchsorted(src_stamps, stamps), len(src_stamps) - 1)
+        return idx, src_stamps[idx] == stamps
+    idx = np.searchsorted(src_stamps, stamps, side='right') - 1
+    return np.maximum(idx, 0), idx >= 0
+
+
+def align(src_stamps, src_values, stamps):
     """Return the rows of ``src_values`` at exactly ``stamps`` (NaN where there is none).
 
     When the source has exactly these stamps its values are returned as they are (no copy).
@@ -449,10 +463,8 @@ def _align(src_stamps, src_values, stamps):
     if len(src_stamps) == len(stamps) and np.array_equal(src_stamps, stamps):
         return src_values
     out = np.full((len(stamps), src_values.shape[1]), np.nan)
-    if len(src_stamps) and len(stamps):
-        idx = np.minimum(np.searchsorted(src_stamps, stamps), len(src_stamps) - 1)
-        ok = src_stamps[idx] == stamps
-        out[ok] = src_values[idx[ok]]
+    idx, ok = index_at(src_stamps, stamps, exact=True)
+    out[ok] = src_values[idx[ok]]
     return out
 
 
@@ -491,7 +503,7 @@ def _build(run, sinks, robots, followers):
         sources[f'/{f}/cmd_accel'] = ('a', 'beta')
         for topic, names in sources.items():
             src = tables.get(topic, _empty(2))
-            values = _align(src[0], src[2], stamps)
+            values = align(src[0], src[2], stamps)
             fields[names[0]], fields[names[1]] = values[:, 0], values[:, 1]
         run.followers[f] = Series(stamps, (stamps - origin) / 1e9, fields, logs)
         if not len(stamps):
@@ -500,18 +512,6 @@ def _build(run, sinks, robots, followers):
 
 
 _BLOCK = 4096     # stamps per block of the NDOB error computation (bounds its index arrays)
-
-
-def _index(table, stamps, exact):
-    """Return (rows of ``table`` at ``stamps`` (or the latest at or before), found mask)."""
-    src_stamps = table[0]
-    if not len(src_stamps):
-        return np.zeros(len(stamps), dtype=np.intp), np.zeros(len(stamps), dtype=bool)
-    if exact:
-        idx = np.minimum(np.searchsorted(src_stamps, stamps), len(src_stamps) - 1)
-        return idx, src_stamps[idx] == stamps
-    idx = np.searchsorted(src_stamps, stamps, side='right') - 1
-    return np.maximum(idx, 0), idx >= 0
 
 
 def _disturbance_error(run, follower, leader, stamps, tables):
@@ -537,7 +537,7 @@ def _disturbance_error(run, follower, leader, stamps, tables):
         found = np.ones(len(block), dtype=bool)
         rows = []
         for table, exact_match in sources:
-            idx, ok = _index(table, block, exact_match)
+            idx, ok = index_at(table[0], block, exact_match)
             rows.append((table[2], idx))
             found &= ok
         for n in np.flatnonzero(found):
