@@ -248,7 +248,8 @@ def compare(args, argv):
                 if not args.rows:
                     cmd += ['--rows'] + rows
                 subprocess.run(cmd, cwd=tree, env=dict(os.environ, PYTHONPATH=tree),
-                               check=True, stdout=subprocess.DEVNULL, timeout=1800)
+                               check=True, stdout=subprocess.DEVNULL,
+                               stderr=subprocess.DEVNULL, timeout=1800)
                 with open(out) as f:
                     for r in json.load(f)['rows']:
                         values[name].setdefault(r['row'], []).append((r['value'], r['unit']))
