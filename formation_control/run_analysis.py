@@ -56,6 +56,7 @@ FORMATION_TOPICS = {'error': ('e_l', 'e_psi'), 'measured': ('l', 'psi'),
                     'desired': ('l_d', 'psi_d'), 'sliding': ('s_l', 's_psi'),
                     'disturbance_estimate': ('dhat_l', 'dhat_psi')}
 NS_PER_S = 1_000_000_000
+_ALIGNED = tuple(f'/formation/{name}' for name in FORMATION_TOPICS if name != 'error')
 
 
 # --- CDR decoding of the few fields the series need ------------------------------------------
@@ -145,15 +146,18 @@ def decode(type_name, data):
 
 
 class _Sink:
-    """Every decoded message of one topic, in compact arrays (stamps, log times, values)."""
+    """Every decoded message of one topic, in compact arrays (stamps, log times, values).
+
+    ``keep_logs`` False: no log times (topics aligned on another topic's stamps and dropped).
+    """
 
     __slots__ = ('type', 'width', 'stamps', 'logs', 'values', 'bad', 'first_error')
 
-    def __init__(self, type_name):
+    def __init__(self, type_name, keep_logs=True):
         self.type = type_name
         self.width = DECODERS[type_name][1]
         self.stamps = array('q')
-        self.logs = array('q')
+        self.logs = array('q') if keep_logs else None
         self.values = array('d')
         self.bad = 0
         self.first_error = None
@@ -166,14 +170,15 @@ class _Sink:
         """
         stamps = np.frombuffer(self.stamps, dtype=np.int64) if len(self.stamps) else \
             np.zeros(0, dtype=np.int64)
-        logs = np.frombuffer(self.logs, dtype=np.int64) if len(self.logs) else \
-            np.zeros(0, dtype=np.int64)
+        logs = np.frombuffer(self.logs, dtype=np.int64) if self.logs else \
+            np.zeros(len(stamps) if self.logs is not None else 0, dtype=np.int64)
         values = (np.frombuffer(self.values, dtype=float) if len(self.values) else
                   np.zeros(0)).reshape(len(stamps), self.width)
         if len(stamps) < 2 or bool(np.all(stamps[1:] > stamps[:-1])):
             return stamps, logs, values, 0
         unique, index = np.unique(stamps, return_index=True)
-        return unique, logs[index], values[index], len(stamps) - len(unique)
+        logs = logs[index] if self.logs is not None else logs
+        return unique, logs, values[index], len(stamps) - len(unique)
 
 
 # --- results --------------------------------------------------------------------------------
@@ -391,7 +396,8 @@ def load_run(bag_path, scenario=None):
                 run.problems.append(f"topic '{topic}' has type '{found}', not '{expected}': "
                                     'it is not analysed')
                 continue
-            sinks[topic] = _Sink(expected)
+            # formation topics other than the error are aligned on its stamps: no log times
+            sinks[topic] = _Sink(expected, keep_logs=not topic.endswith(_ALIGNED))
         _read(reader, sinks)
         run.problems[:0] = bag_problems(reader)
         if reader.truncated:
@@ -416,7 +422,8 @@ def _read(reader, sinks):
                 sink.first_error = str(exc)
             continue
         sink.stamps.append(stamp)
-        sink.logs.append(log_ns)
+        if sink.logs is not None:
+            sink.logs.append(log_ns)
         sink.values.extend(values)
 
 
