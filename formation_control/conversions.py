@@ -38,7 +38,8 @@ NS_PER_S = 1_000_000_000
 # recorder on a busy machine) may lag behind before a reliable writer drops a message it never
 # acknowledged: 20000 samples (200 s at 100 Hz) instead of the usual 10. 1000 was not enough:
 # lockstep with 10 followers (about 10,000 messages/s) at load 10-16 lost 8-8332 messages in 8
-# of 12 runs, in bursts; with 20000, 0 of 6 (UDP only, the worst case); about 4 % more memory.
+# of 12 runs, in bursts; with 20000, 0 of 10 (8 over UDP only, the worst case); about 4 % more
+# memory.
 STATE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=20000,
                        reliability=ReliabilityPolicy.RELIABLE)
 # Controllers' subscriptions: only the latest odometry matters to them.
