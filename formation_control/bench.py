@@ -216,6 +216,11 @@ def _check(parser, args):
     args.scenario = args.scenario or default_scenario()
     if not os.path.exists(args.scenario):
         parser.error(f'--scenario: no such file: {args.scenario}')
+    from formation_control.scenario import ScenarioError
+    try:
+        load_scenario(args.scenario)
+    except ScenarioError as exc:
+        parser.error(f'--scenario: {exc}')
 
 
 def compare(args, argv):
@@ -281,7 +286,7 @@ def main(argv=None):
             parser.error(f'--against: {args.against} holds no formation_control package')
         return compare(args, sys.argv[1:] if argv is None else list(argv))
     groups = args.rows or list(ROWS)
-    rows = []
+    rows, failed = [], []
     start = time.monotonic()
     with tempfile.TemporaryDirectory(prefix='formation-bench-') as tmp:
         work = args.work or tmp
@@ -293,19 +298,24 @@ def main(argv=None):
                 args.one_process = [10] if name == 'lockstep' else list(args.followers)
             print(f'[formation-bench] {name} (row {ROWS[name][0]}) ...', file=sys.stderr,
                   flush=True)
-            rows.extend(ROWS[name][1](args, domains, work))
+            try:
+                rows.extend(ROWS[name][1](args, domains, work))
+            except RuntimeError as exc:   # a run that failed: say which, go on with the rest
+                failed.append(name)
+                print(f'formation-bench: error: {name}: {exc}', file=sys.stderr, flush=True)
             args.one_process = one
     print(format_table(rows))
     os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
     with open(args.json, 'w') as f:
-        json.dump({'rows': rows, 'python': sys.version.split()[0], 'command': sys.argv,
+        json.dump({'rows': rows, 'failed': failed, 'python': sys.version.split()[0],
+                   'command': sys.argv,
                    'load_average': os.getloadavg(), 'cpus': os.cpu_count(),
                    'seconds': time.monotonic() - start,
                    'time': time.strftime('%Y-%m-%dT%H:%M:%S')}, f, indent=1)
     print(f'[formation-bench] {len(rows)} rows in {time.monotonic() - start:.0f} s, load '
           f'average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs; JSON: {args.json}',
           file=sys.stderr)
-    return 0
+    return 1 if failed else 0
 
 
 if __name__ == '__main__':

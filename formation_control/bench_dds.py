@@ -37,7 +37,6 @@ import sys
 import tempfile
 import time
 
-DOMAIN_IDS = range(170, 200)
 NS = 1_000_000_000
 PING_TOPIC = '/bench/odom'
 PONG_TOPIC = '/bench/cmd_accel'
@@ -233,9 +232,12 @@ def _environment(domain_id):
 
 
 def _start(cmd, env, log=None):
-    out = subprocess.PIPE if log is None else open(log, 'w', encoding='utf-8')
-    return subprocess.Popen(cmd, env=env, stdout=out, stderr=subprocess.STDOUT if log else
-                            subprocess.DEVNULL, start_new_session=True, text=True)
+    if log is None:
+        return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                                start_new_session=True, text=True)
+    with open(log, 'w', encoding='utf-8') as out:     # the child keeps its own descriptor
+        return subprocess.Popen(cmd, env=env, stdout=out, stderr=subprocess.STDOUT,
+                                start_new_session=True, text=True)
 
 
 def _stop(procs, timeout=10.0):
@@ -273,7 +275,10 @@ def _child(role, args, domain_id, timeout):
         out, _ = proc.communicate(timeout=timeout)
     finally:
         _stop([proc])
-    return _json_line(out)
+    result = _json_line(out)
+    if 'error' in result:
+        raise RuntimeError(f'bench_dds {role}: {result["error"]}')
+    return result
 
 
 def timer_floor(domains, period=0.01, duration=5.0):
