@@ -71,7 +71,7 @@ def offered_qos(profile) -> dict:
 
 
 def subscription_qos(offers) -> QoSProfile:
-    """Return a subscription QoS that matches every offered profile and keeps up to 1000."""
+    """Return a keep-all subscription QoS that matches every offered profile."""
     offers = list(offers)
     reliable = bool(offers) and all(
         p.reliability == ReliabilityPolicy.RELIABLE for p in offers)
