@@ -1142,8 +1142,14 @@ def report(orch, summary_out=sys.stdout):
             held = (f'; it holds {sum(run.topic_counts.values())} readable messages'
                     + (f', odometry up to t = {max(ends):.2f} s' if ends else ''))
             problems.append(f'the bag {orch.bag_dir} is not finalised: {run.truncated}{held}')
+        gap_notes = []
         if orch.mode == 'lockstep':
-            problems.extend(lockstep_gaps(run, sc))
+            restarted = {p.spec.robot for p in orch.procs
+                         if p.spec.role == 'follower' and p.starts > 1}
+            if None in restarted:       # the followers' shared process was restarted
+                restarted = set(sc.followers)
+            lost, gap_notes = lockstep_gaps(run, sc, restarted)
+            problems.extend(lost)
         metrics = run.metrics()
         result.update({'metrics': metrics, 'min_distance': run.min_distance(),
                        'min_distance_sim': run.min_distance_sim,
@@ -1163,6 +1169,7 @@ def report(orch, summary_out=sys.stdout):
             missed = sim.get('missed_steps')
             lines.append('missed lockstep steps: '
                          + (str(missed) if missed is not None else 'not reported'))
+        lines.extend(gap_notes)
         print('\n'.join(lines), file=summary_out)
     hosts.report(orch, run, result, summary_out)
     print(f'bag: {orch.bag_dir}', file=summary_out)
@@ -1175,23 +1182,34 @@ def report(orch, summary_out=sys.stdout):
 SERIES_KEYS = ('e_l', 'e_psi', 'l', 'psi', 's_l', 's_psi', 'dhat_l', 'dhat_psi', 'a', 'beta')
 
 
-def lockstep_gaps(run, sc):
-    """Return a problem line per follower whose control steps are not all in the bag.
+def lockstep_gaps(run, sc, restarted=()):
+    """Return (problems, notes): a line per follower whose control steps are not all in the bag.
 
     In lockstep every step's command and formation topics exist (the simulator waited for
-    them), so a missing or partial step was lost between the nodes and the recorder.
+    them), so a missing or partial step was lost between the nodes and the recorder: a
+    problem. For a follower in ``restarted`` a gap is expected, a note: its killed process may
+    have answered a step without publishing all of it, and the recorder matches the new
+    process's writers one by one while the run goes on (measured: up to about 800 steps of its
+    formation topics missing, its cmd_accel complete, in 5 of 9 runs of
+    test_respawn_keeps_the_run_going).
     """
     import numpy as np
-    lines = []
+    problems, notes = [], []
     for name, series in run.followers.items():
         partial = np.zeros(len(series.t), dtype=bool)
         for key in SERIES_KEYS:
             partial |= np.isnan(np.asarray(getattr(series, key), dtype=float))
         missing = sc.steps - len(series.t) + int(partial.sum())
-        if missing:
-            lines.append(f'the bag lacks data of {missing} of the {sc.steps} control steps of '
-                         f'{name} (messages lost between the nodes and the recorder)')
-    return lines
+        if not missing:
+            continue
+        if name in restarted:
+            notes.append(f'{name}: {missing} of the {sc.steps} control steps lack data in the '
+                         'bag, around its restart (the killed process\'s last step; what the '
+                         'new process published before the recorder matched its writers)')
+        else:
+            problems.append(f'the bag lacks data of {missing} of the {sc.steps} control steps '
+                            f'of {name} (messages lost between the nodes and the recorder)')
+    return problems, notes
 
 
 def write_metrics_json(orch, result):

@@ -609,6 +609,18 @@ def test_respawn_keeps_the_run_going(launcher, tmp_path):
     series = run.followers['robot3']
     assert series.t[-1] == pytest.approx(30.0 - 0.01)    # it answered up to the end
     assert math.isfinite(run.metrics()['robot3']['rms_l'])
+    # robot2 is unaffected: every step of it is in the bag
+    assert len(run.followers['robot2'].t) == 3000
+    assert not np.isnan(run.followers['robot2'].s_l).any()
+    # robot3's steps the bag lacks (those its killed process answered without publishing all,
+    # and the new process's formation topics until the recorder matched its writers) are a
+    # note of the summary, not a loss that fails the run
+    partial = np.zeros(len(series.t), dtype=bool)
+    for key in orchestrator.SERIES_KEYS:
+        partial |= np.isnan(getattr(series, key))
+    lacking = 3000 - len(series.t) + int(partial.sum())
+    assert ('robot3: ' in out and 'lack data in the bag' in out) == (lacking > 0), out
+    assert 'messages lost' not in out + err, out + err
 
 
 def test_nothing_outlives_a_killed_orchestrator(launcher):
