@@ -175,10 +175,36 @@ def all_finite(run):
 
 # --- 1. a follower killed and respawned ----------------------------------------------------------
 
-def test_follower_killed_is_respawned_and_reconverges(launcher, tmp_path):
+def test_follower_killed_is_respawned_and_reconverges(tmp_path):
+    # This shared 2-core machine sometimes pauses a realtime follower's whole process for
+    # 0.3-1 s: its own control timer shows the pause (max period ~ the gap), and it happens in
+    # runs without any fault too (robot3 paused 0.34 s at t = 1.1 s in 1 of 7 fault-free runs
+    # of the paper scenario). Such a run says nothing of the fault: it is run once more.
+    paused = None
+    for attempt, domain in enumerate((120, 135)):
+        out_dir = tmp_path / f'attempt{attempt}'
+        out_dir.mkdir()
+        started = []
+
+        def start(args, **kwargs):
+            started.append(run_tests.Orchestrator(args, out_dir / 'runs', **kwargs))
+            return started[-1]
+        try:
+            paused = _respawn_run(start, out_dir, domain)
+        finally:
+            for orch in started:
+                orch.kill()
+        if paused is None:
+            return
+        print(f'attempt {attempt + 1}: {paused}; once more')
+    pytest.fail(f'the machine paused robot2 in both attempts: {paused}')
+
+
+def _respawn_run(launcher, tmp_path, domain):
+    """Kill robot3 mid-run and check the formation; return why it was inconclusive, or None."""
     scenario = realtime_scenario(tmp_path, 'respawn',
                                  [('  robot3:\n', '  robot3:\n    respawn: true\n')])
-    orch, killed_at = start_and_kill(launcher, scenario, 120, 'robot3_follower_controller',
+    orch, killed_at = start_and_kill(launcher, scenario, domain, 'robot3_follower_controller',
                                      7.0, duration=23.0)
     code, out, err = orch.wait(timeout=150)
     assert code == 0, f'{out}\n{err}'
@@ -231,9 +257,17 @@ def test_follower_killed_is_respawned_and_reconverges(launcher, tmp_path):
     print(f'robot2 max |e_l| before the kill {worst_before * 1e3:.2f} mm, after '
           f'{worst_during * 1e3:.2f} mm; largest stamp gap of its commands '
           f'{stamp_gaps(run.commands["robot2"], end):.3f} s')
+    gap = stamp_gaps(r2, end)
+    if gap >= 0.5:
+        r2_log = (run_dir / 'logs' / 'robot2_follower_controller.log').read_text()
+        timer = re.search(r'control period p50 [\d.]+ ms, p99 [\d.]+ ms, max ([\d.]+) ms',
+                          r2_log)
+        if timer and float(timer.group(1)) >= 1e3 * (gap - 0.05):
+            return (f'robot2 made no step for {gap:.2f} s and its own control timer paused as '
+                    f'long (max period {timer.group(1)} ms): its process was not scheduled')
     # robot2 kept stepping its law (no braking, no gap) and stayed in its band; 10 mm floor:
     # the respawned process's start-up takes CPU from it (1 mm before, 3 mm after, measured)
-    assert stamp_gaps(r2, end) < 0.5
+    assert gap < 0.5
     assert worst_during <= max(3 * worst_before, 0.01), (worst_before, worst_during)
     for name in ('robot1', 'robot2', 'robot3'):
         assert stamp_gaps(run.robots[name], end) < 0.5, name
@@ -244,6 +278,7 @@ def test_follower_killed_is_respawned_and_reconverges(launcher, tmp_path):
               t == '/robot3/odom'}
     assert '/robot2/formation/error' in theirs and '/robot1/cmd_accel' in theirs
     assert all(p == r for p, r in theirs.values()), theirs
+    return None
 
 
 # --- 2. the leader killed ------------------------------------------------------------------------
