@@ -341,6 +341,21 @@ def parse_scenario(data):
     return sc
 
 
+def _records(value, key, fields):
+    """Yield (f'{key}[i]', entry) of a list of mappings that each hold exactly ``fields``."""
+    value = value or []
+    if not isinstance(value, list):
+        raise ScenarioError(key, f'must be a list of {{{", ".join(fields)}}} entries')
+    for i, entry in enumerate(value):
+        ekey = f'{key}[{i}]'
+        entry = _mapping(entry, ekey)
+        _only(entry, set(fields), ekey)
+        for k in fields:
+            if k not in entry:
+                raise ScenarioError(f'{ekey}.{k}', 'missing')
+        yield ekey, entry
+
+
 LOCAL_HOST = 'local'
 DISCOVERY_MODES = ('multicast', 'peers', 'server')
 DEFAULT_SUBNET = '10.201.0.0/24'
@@ -428,17 +443,9 @@ def _parse_hosts(sc, data, robots):
         raise ScenarioError('network.multicast', f'must be true or false, got {multicast!r}')
     if multicast is False and discovery == 'multicast':
         raise ScenarioError('network.multicast', 'false needs discovery: peers or server')
-    partitions = net.get('partitions', []) or []
-    if not isinstance(partitions, list):
-        raise ScenarioError('network.partitions', 'must be a list of {host, at, duration}')
     cuts = []
-    for i, entry in enumerate(partitions):
-        pkey = f'network.partitions[{i}]'
-        entry = _mapping(entry, pkey)
-        _only(entry, {'host', 'at', 'duration'}, pkey)
-        for k in ('host', 'at', 'duration'):
-            if k not in entry:
-                raise ScenarioError(f'{pkey}.{k}', 'missing')
+    for pkey, entry in _records(net.get('partitions'), 'network.partitions',
+                                ('host', 'at', 'duration')):
         cuts.append((_host_name(entry['host'], f'{pkey}.host', hosts),
                      number(entry['at'], f'{pkey}.at', 0.0, allow_equal=True),
                      number(entry['duration'], f'{pkey}.duration', 0.0)))
@@ -601,16 +608,7 @@ def _parse_follower(sc, spec, d, key):
         spec.odom_timeout = number(d['odom_timeout'], f'{key}.odom_timeout', 0.0)
     if 'transition_time' in d:
         spec.transition_time = number(d['transition_time'], f'{key}.transition_time', 0.0)
-    schedule = d.get('schedule', []) or []
-    if not isinstance(schedule, list):
-        raise ScenarioError(f'{key}.schedule', 'must be a list of {t, l, psi} entries')
-    for i, entry in enumerate(schedule):
-        ekey = f'{key}.schedule[{i}]'
-        entry = _mapping(entry, ekey)
-        _only(entry, {'t', 'l', 'psi'}, ekey)
-        for k in ('t', 'l', 'psi'):
-            if k not in entry:
-                raise ScenarioError(f'{ekey}.{k}', 'missing')
+    for ekey, entry in _records(d.get('schedule'), f'{key}.schedule', ('t', 'l', 'psi')):
         spec.schedule.append((number(entry['t'], f'{ekey}.t', 0.0, allow_equal=True),
                               number(entry['l'], f'{ekey}.l', 0.0),
                               number(entry['psi'], f'{ekey}.psi', expression=True)))

@@ -39,6 +39,8 @@ from formation_control import closed_loop, hosts
 from formation_control.metrics import METRIC_KEYS
 from formation_control.scenario import load_scenario, parse_scenario, ScenarioError
 
+from test_orchestrator import _env, Orchestrator
+
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / 'config' / 'scenarios' / 'paper_circle.yaml'
 HOSTS = ROOT / 'config' / 'scenarios' / 'paper_circle_hosts.yaml'
@@ -260,14 +262,6 @@ def test_network_links_and_teardown(multicast):
 
 # --- runs over DDS ------------------------------------------------------------------------------
 
-def _env(**extra):
-    env = dict(os.environ, PYTHONUNBUFFERED='1', ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
-    env['PYTHONPATH'] = os.pathsep.join(
-        [str(ROOT)] + [p for p in env.get('PYTHONPATH', '').split(os.pathsep) if p])
-    env.update(extra)
-    return env
-
-
 def _run_processes(out_dir):
     """Return [(pid, argv)] of live processes of runs under ``out_dir`` (nodes, server)."""
     marker = str(out_dir) + os.sep
@@ -310,44 +304,27 @@ def assert_nothing_left(out_dir, pid, timeout=3.0):
     assert _reapers(prefix) == [], 'reaper left'
 
 
-class Run:
+class Run(Orchestrator):
     """formation-run as a child process; killed (with its namespaces) when a test fails."""
 
     def __init__(self, args, out_dir, wrapper=None):
-        self.out_dir = Path(out_dir)
-        cmd = ([sys.executable, '-m', 'formation_control.orchestrator'] if wrapper is None
-               else [sys.executable, '-c', wrapper])
-        cmd += [str(a) for a in args] + ['--out', str(out_dir)]
-        self.proc = subprocess.Popen(cmd, cwd=ROOT, env=_env(), text=True,
-                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                     start_new_session=True)
+        super().__init__(args, out_dir, env=_env(), wrapper=wrapper)
         self.started = time.monotonic()
 
     def wait(self, timeout):
-        try:
-            out, err = self.proc.communicate(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            self.kill()
-            out, err = self.proc.communicate()
-            pytest.fail(f'formation-run did not finish within {timeout} s:\n{out}\n{err}')
+        result = super().wait(timeout)
         self.wall = time.monotonic() - self.started
-        return self.proc.returncode, out, err
+        return result
 
     def kill(self):
-        if self.proc.poll() is None:
-            os.killpg(self.proc.pid, signal.SIGKILL)
-            self.proc.wait()
-        for pid, _ in _run_processes(self.out_dir):
+        super().kill()
+        self.proc.wait()
+        for pid, _ in _run_processes(self.out_dir):   # the discovery server too
             try:
                 os.kill(pid, signal.SIGKILL)
             except OSError:
                 pass
         hosts.sweep(f'{hosts.PREFIX}{self.proc.pid}-')
-
-    def run_dir(self):
-        runs = [p for p in self.out_dir.iterdir() if p.is_dir()]
-        assert len(runs) == 1, runs
-        return runs[0]
 
 
 @pytest.fixture
