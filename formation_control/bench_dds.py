@@ -331,10 +331,12 @@ def run_formation(scenario, mode, duration, domain_id, work, one_process=False,
     if one_process:
         cmd.append('--followers-in-one-process')
     proc = _start(cmd, _environment(domain_id), log=out / 'formation-run.txt')
+    limit = timeout or 120.0 + 5.0 * duration
     try:
-        proc.wait(timeout or 120.0 + 5.0 * duration)
+        proc.wait(limit)
     except subprocess.TimeoutExpired:
-        pass
+        raise RuntimeError(f'formation-run did not finish within {limit:g} s: see '
+                           f'{out}/formation-run.txt') from None
     finally:
         _stop([proc], timeout=30.0)
     found = sorted(out.glob('*/metrics.json'))

@@ -460,19 +460,25 @@ def limit(name, value):
 
 # --- running a node ----------------------------------------------------------------------
 
-def flush_publishers(node, timeout=5.0):
+def flush_publishers(publishers, timeout=5.0):
     """Wait, at most ``timeout`` s in all, until every reader acknowledged all we published.
 
-    Called before a node is destroyed: a reliable reader that lags (the recorder on a busy
-    machine) still gets the last messages instead of losing them with the writer.
+    Called before a node is destroyed (with ``node.publishers``): a reliable reader that lags
+    (the recorder on a busy machine) still gets the last messages instead of losing them with
+    the writer. Returns True when everything was acknowledged in time.
     """
     from rclpy.duration import Duration
     deadline = time.monotonic() + timeout
-    for pub in node.publishers:
+    for pub in publishers:
         left = deadline - time.monotonic()
         if left <= 0.0:
-            break
-        pub.wait_for_all_acked(Duration(seconds=left))
+            return False
+        try:
+            if not pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9))):
+                return False
+        except Exception:  # noqa: BLE001 - best-effort publishers, a context going away
+            pass
+    return True
 
 
 def spin(nodes, stop=None):
@@ -536,7 +542,7 @@ def run(factories, args=None, name='node', shutdown_timeout=10.0):
                 if code == 0 and summary is not None and rclpy.ok():
                     node.get_logger().info(f'exiting: {summary()}')
                 if code == 0 and rclpy.ok():
-                    flush_publishers(node)
+                    flush_publishers(node.publishers)
                 node.destroy_node()
             rclpy.try_shutdown()
         finally:

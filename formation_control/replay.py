@@ -231,21 +231,11 @@ class Player:
 
     def wait_for_acks(self, timeout):
         """Give reliable publishers up to ``timeout`` s to have everything acknowledged."""
-        from rclpy.duration import Duration
-        deadline = time.monotonic() + timeout
+        from formation_control.conversions import flush_publishers
         publishers = list(self.publishers.values())
         if self.clock_pub is not None:
             publishers.append(self.clock_pub)
-        for pub in publishers:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                return False
-            try:
-                if not pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9))):
-                    return False
-            except Exception:  # noqa: BLE001 - best effort publishers, a context going away
-                pass
-        return True
+        return flush_publishers(publishers, timeout)
 
 
 def build_parser():

@@ -796,7 +796,7 @@ class SimulatorNode(Node):
         """Publish the final minimum distance and log the run's summary."""
         if rclpy.ok(context=self.context):
             self._publish_min_distance()
-            flush_publishers(self)
+            flush_publishers(self.publishers)
         counts = [(f'/{r.name}/odom', r.published) for r in self.robots]
         if self._clock_pub is not None:
             counts.append(('/clock', self.clock_published))
