@@ -54,39 +54,33 @@ def warning_key(reason):
     return _NUMBER.sub('#', reason)
 
 
-def period_percentiles(histogram, fractions, bin_ns=PERIOD_BIN_NS):
-    """Return the periods (s) at ``fractions`` of a histogram of periods (bin centres)."""
-    total = sum(histogram)
+def _weighted_percentiles(pairs, fractions):
+    """Return the values at ``fractions`` of sorted (value, count) pairs (NaN when empty)."""
+    total = sum(count for _, count in pairs)
     out = []
     for fraction in fractions:
-        want = fraction * total
         seen = 0
-        for index, count in enumerate(histogram):
+        for value, count in pairs:
             seen += count
-            if count and seen >= want:
-                out.append((index + 0.5) * bin_ns / 1e9)
+            if seen >= fraction * total:
+                out.append(value)
                 break
         else:
             out.append(math.nan)
     return out
+
+
+def period_percentiles(histogram, fractions, bin_ns=PERIOD_BIN_NS):
+    """Return the periods (s) at ``fractions`` of a histogram of periods (bin centres)."""
+    return _weighted_percentiles([((index + 0.5) * bin_ns / 1e9, count)
+                                  for index, count in enumerate(histogram) if count], fractions)
 
 
 def error_percentiles(histogram, period_ns, fractions, bin_ns=PERIOD_BIN_NS):
     """Return the period errors |Δt − T| (s) at ``fractions`` of a histogram of periods."""
-    errors = sorted((abs((index + 0.5) * bin_ns - period_ns), count)
-                    for index, count in enumerate(histogram) if count)
-    total = sum(count for _, count in errors)
-    out = []
-    for fraction in fractions:
-        seen = 0
-        for error, count in errors:
-            seen += count
-            if seen >= fraction * total:
-                out.append(error / 1e9)
-                break
-        else:
-            out.append(math.nan)
-    return out
+    return _weighted_percentiles(sorted((abs((index + 0.5) * bin_ns - period_ns) / 1e9, count)
+                                        for index, count in enumerate(histogram) if count),
+                                 fractions)
 
 
 def _odometry_type():
