@@ -13,11 +13,11 @@ from pathlib import Path
 import pytest
 
 from formation_control import closed_loop
-from formation_control.metrics import METRIC_KEYS
 from formation_control.scenario import load_scenario
 
 pytest.importorskip('rclpy', reason='the DDS tests need rclpy')
 
+from test_analyze import assert_metrics_equal  # noqa: E402
 from test_orchestrator import assert_nothing_left, Orchestrator  # noqa: E402
 
 SCENARIOS = Path(__file__).resolve().parents[1] / 'config' / 'scenarios'
@@ -38,14 +38,7 @@ def _run_and_offline(args, scenario, duration, out_dir):
     sc = copy.deepcopy(scenario)
     sc.duration = duration
     offline = closed_loop.simulate(sc)
-    expected = offline.metrics()
-    assert set(dds) == set(expected)
-    for follower, want in expected.items():
-        for key in METRIC_KEYS:
-            if want[key] is None:
-                assert dds[follower][key] is None, (follower, key)
-            else:
-                assert dds[follower][key] == pytest.approx(want[key], abs=1e-9), (follower, key)
+    assert_metrics_equal(dds, offline.metrics())
     assert_nothing_left(out_dir)
     return dds, offline
 

@@ -36,9 +36,9 @@ import pytest
 import yaml
 
 from formation_control import closed_loop, hosts
-from formation_control.metrics import METRIC_KEYS
 from formation_control.scenario import load_scenario, parse_scenario, ScenarioError
 
+from test_analyze import assert_metrics_equal
 from test_orchestrator import _env, Orchestrator
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -353,20 +353,6 @@ def offline():
     return closed_loop.simulate(load_scenario(PAPER))
 
 
-def _assert_equals_offline(metrics, offline):
-    want = offline.metrics()
-    worst = 0.0
-    for f, expected in want.items():
-        for key in METRIC_KEYS:
-            a, b = metrics[f][key], expected[key]
-            if b is None:
-                assert a is None, (f, key, a)
-                continue
-            worst = max(worst, abs(a - b))
-            assert abs(a - b) <= 1e-9, f'{f}.{key}: {a!r} vs offline {b!r}'
-    return worst
-
-
 @needs_netns
 @pytest.mark.parametrize('discovery, domain', [('local', 157), ('multicast', 150),
                                                ('server', 151)])
@@ -379,7 +365,7 @@ def test_lockstep_on_hosts_reproduces_the_offline_loop(launcher, offline, discov
         args.append('--discovery-server')
     run = launcher(args)
     run_dir, out, result = _finish(run, timeout=300)
-    worst = _assert_equals_offline(result['metrics'], offline)
+    worst = assert_metrics_equal(result['metrics'], offline.metrics())
     steps = offline.scenario.steps
     print(f'\nlockstep, {discovery}: real-time factor {result["real_time_factor"]:.2f} '
           f'({result["wall_time_stepping"] / steps * 1e3:.2f} ms of wall time per step), '
