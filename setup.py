@@ -132,6 +132,8 @@ setup(
             # setuptools < 80, hence setuptools 79 in config/constraints.txt)
             'colcon-core==0.21.3',
             'colcon-ros==0.5.0',
+            # a node process that hangs in a test has its native stack dumped (test helpers)
+            'py-spy==0.4.3',
         ],
     },
     zip_safe=False,

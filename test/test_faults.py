@@ -546,7 +546,7 @@ def test_bad_start_parameters_beyond_the_node_tests(nodes):
         procs.append((nodes.start('formation_control.follower_node', '/robot2',
                                   dict(FOLLOWER, **change), 125, f'bad{i}'), name))
     for proc, name in procs:
-        code = proc.proc.wait(timeout=60)
+        code = proc.wait(timeout=60)
         err = proc.err_path.read_text()
         lines = [line for line in err.splitlines() if line.strip()]
         assert code == 2 and 'Traceback' not in err, (name, code, err)

@@ -73,6 +73,17 @@ class NoAliasDumper(yaml.SafeDumper):
         return True
 
 
+def native_stacks(pid):
+    """Return py-spy's dump of every thread of process pid (native frames too)."""
+    spy = Path(sys.executable).with_name('py-spy')
+    try:
+        dump = subprocess.run([str(spy), 'dump', '--native', '--pid', str(pid)],
+                              capture_output=True, text=True, timeout=30)
+        return dump.stdout + dump.stderr
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        return f'(no stack dump: {exc})'
+
+
 class NodeProcess:
     """A node module run as ``python -m`` in its own session."""
 
@@ -98,6 +109,20 @@ class NodeProcess:
 
     def alive(self):
         return self.proc.poll() is None
+
+    def wait(self, timeout):
+        """Return the exit code after at most timeout s.
+
+        A process still running then is a failure that shows where it hangs (its native and
+        Python stacks, by py-spy); it is killed.
+        """
+        try:
+            return self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            stacks = native_stacks(self.proc.pid)
+            self.stop()
+            raise AssertionError(f'{self.proc.args} still running after {timeout} s; its '
+                                 f'stacks:\n{stacks}\n{self.output()}') from None
 
     def stop(self, timeout=15.0):
         """SIGINT the process group, SIGKILL it if it does not exit; return the exit code."""

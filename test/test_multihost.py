@@ -24,6 +24,7 @@ bounded in time.
 """
 
 import json
+import math
 import os
 from pathlib import Path
 import signal
@@ -502,13 +503,16 @@ def test_partition_brakes_rejoins_and_reconverges(launcher, tmp_path):
     assert np.allclose(a[:-1], -2 * v) and np.allclose(beta[:-1], -2 * omega), (a, v)
     assert a[-1] == 0.0 and beta[-1] == 0.0
     assert arrived.min() >= up - 0.05, arrived            # delivered after the link was back
-    # The simulator (on base) held robot2 without commands and braked it (cmd_timeout):
-    # it had nearly stopped when the link came back
-    # (a = -2 v from cmd_timeout = 0.5 s on: v falls to e^-3 of its value by the end)
+    # The simulator (on base) held robot2 without commands and braked it (cmd_timeout): from
+    # cmd_timeout = 0.5 s on, v' = -2 v + pi.e(theta). The speed falls as e^(-2 t) (to e^-2.6
+    # by the window before the link is back) down to the disturbance's floor: pi of amplitude
+    # 0.2 per axis at 0.5 Hz gives |v| <= 0.2 sqrt(2) / |2 + j pi| = 0.076 m/s (x1.5 for the
+    # slip and the mass fluctuation). Holding the last command instead would keep ~speed_before.
     speed_before = np.abs(own.v[(own.t > down - 1.0) & (own.t < down)]).mean()
     speed_at_up = np.abs(own.v[(own.t > up - 0.2) & (own.t < up)]).max()
+    floor = 0.2 * math.sqrt(2) / abs(complex(2.0, 2 * math.pi * 0.5))
     assert speed_before > 0.2, speed_before
-    assert speed_at_up < 0.25 * speed_before, (speed_before, speed_at_up)
+    assert speed_at_up < speed_before * math.exp(-2.6) + 1.5 * floor, (speed_before, speed_at_up)
     # after the link is back: re-converged to the band it held before the cut
     for series in (r2, r3):
         tail = series.t >= series.t[-1] - 2.0
