@@ -120,6 +120,29 @@ def _seconds(text):
     return value
 
 
+def discovery_range(given, environ):
+    """Return the discovery range: given, else $ROS_AUTOMATIC_DISCOVERY_RANGE, else LOCALHOST.
+
+    Under LOCALHOST, rmw_fastrtps adds its own shared-memory transport whatever
+    FASTDDS_BUILTIN_TRANSPORTS selects (measured: a node with FASTDDS_BUILTIN_TRANSPORTS=UDPv4
+    maps /dev/shm/fastrtps_port* segments under LOCALHOST, none under SUBNET), so a request
+    for UDP only on one machine gets a warning that names SUBNET.
+    """
+    value = given
+    if value is None:
+        value = environ.get('ROS_AUTOMATIC_DISCOVERY_RANGE', '').strip() or 'LOCALHOST'
+        if value not in DISCOVERY_RANGES:
+            raise UsageError(f'ROS_AUTOMATIC_DISCOVERY_RANGE={value!r} is not one of '
+                             + ', '.join(DISCOVERY_RANGES))
+    transports = environ.get('FASTDDS_BUILTIN_TRANSPORTS', '')
+    if value == 'LOCALHOST' and transports and not transports.upper().startswith(
+            ('DEFAULT', 'SHM')):
+        print(f'{PROG}: warning: FASTDDS_BUILTIN_TRANSPORTS={transports} with discovery range '
+              'LOCALHOST: rmw_fastrtps still adds shared memory between processes on one '
+              'machine; for UDP only use --discovery-range SUBNET', file=sys.stderr)
+    return value
+
+
 def build_parser():
     """Return the argument parser of formation-run."""
     parser = argparse.ArgumentParser(
@@ -141,8 +164,9 @@ def build_parser():
                         help='put every follower on this controller (one of: '
                              + ', '.join(CONTROLLERS) + ')')
     parser.add_argument('--quiet', action='store_true', help='no progress line')
-    parser.add_argument('--discovery-range', choices=DISCOVERY_RANGES, default='LOCALHOST',
-                        help='ROS_AUTOMATIC_DISCOVERY_RANGE of the run (default: LOCALHOST)')
+    parser.add_argument('--discovery-range', choices=DISCOVERY_RANGES,
+                        help='ROS_AUTOMATIC_DISCOVERY_RANGE of the run (default: that '
+                             'variable, else LOCALHOST)')
     parser.add_argument('--start-timeout', type=_seconds, default=60.0, metavar='S',
                         help='how long to wait for the nodes to connect (default: 60)')
     parser.add_argument('--compression', choices=('zstd', 'lz4', 'none'),
@@ -1225,6 +1249,7 @@ def main(argv=None):
     """Entry point of formation-run; returns (and exits with) the exit code."""
     args = build_parser().parse_args(argv)
     try:
+        args.discovery_range = discovery_range(args.discovery_range, os.environ)
         scenario, data, overrides = effective_scenario(args.scenario, args.mode, args.duration,
                                                        args.controller)
     except UsageError as exc:

@@ -8,8 +8,12 @@ records only those. The bag is finished (MCAP summary and metadata.yaml) on SIGI
 Subscriptions are raw: the CDR bytes go into the bag with no deserialize/serialize round trip.
 Their QoS is adapted to the publishers' offers, as ``ros2 bag record`` does (reliable if every
 publisher is reliable, else best effort; transient-local if every publisher is, else volatile),
-keep-all, so that the reader itself never drops what it has received (the publishers' keep-last
-depth bounds how far it may lag); the offered profiles are stored in the bag.
+keep-last with RECORD_DEPTH samples, as deep as this package's publishers keep (so the
+publishers' depth bounds how far it may lag); the offered profiles are stored in the bag.
+Keep-all (depth 1000) lost messages: in a 10-follower lockstep run over UDP only (about
+10,000 messages/s, the recorder lagging) the bag lacked 2021-3698 of each follower's 4000
+steps although every writer reported them acknowledged; with keep-last 20000, two such runs
+recorded all 292,354 (test_faults.py::test_ten_followers_lockstep_over_udp_lose_nothing).
 
 Time stamps: ``log_time`` is the time of receipt on the node's clock: system time, or, with
 ``use_sim_time:=true``, the latest ``/clock`` (read straight from the raw ``/clock`` messages: the
@@ -42,7 +46,7 @@ from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
 from formation_control.bag import (
     BagWriter, COMPRESSIONS, get_message_class, qos_profile, qos_profiles_yaml)
 
-RECORD_DEPTH = 1000
+RECORD_DEPTH = 20000      # = conversions.STATE_QOS.depth, see the module docstring
 CLOCK_TOPIC = '/clock'
 
 _HISTORY = {0: 'system_default', 1: 'keep_last', 2: 'keep_all'}
@@ -71,14 +75,14 @@ def offered_qos(profile) -> dict:
 
 
 def subscription_qos(offers) -> QoSProfile:
-    """Return a keep-all subscription QoS that matches every offered profile."""
+    """Return a keep-last (RECORD_DEPTH) subscription QoS that matches every offered profile."""
     offers = list(offers)
     reliable = bool(offers) and all(
         p.reliability == ReliabilityPolicy.RELIABLE for p in offers)
     transient = bool(offers) and all(
         p.durability == DurabilityPolicy.TRANSIENT_LOCAL for p in offers)
     return QoSProfile(
-        history=HistoryPolicy.KEEP_ALL, depth=RECORD_DEPTH,
+        history=HistoryPolicy.KEEP_LAST, depth=RECORD_DEPTH,
         reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
         durability=DurabilityPolicy.TRANSIENT_LOCAL if transient else DurabilityPolicy.VOLATILE)
 

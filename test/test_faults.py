@@ -59,7 +59,7 @@ from sim_nodes.unicycle import odom_fields  # noqa: E402
 # the fixtures of the other modules: formation-run as a child process, single nodes
 launcher = run_tests.launcher
 nodes, ros_factory = node_tests.nodes, node_tests.ros_factory
-UDP = {'FASTDDS_BUILTIN_TRANSPORTS': 'UDPv4'}
+UDP = run_tests.UDP_ONLY
 NS = 1_000_000_000
 
 
@@ -246,26 +246,23 @@ def test_follower_killed_is_respawned_and_reconverges(respawn_run):
     assert all(p == r for p, r in theirs.values()), theirs
 
 
-@pytest.mark.xfail(reason='open bug: when a follower is SIGKILLed, the simulator (or another '
-                          'follower) sometimes stalls 0.3-3 s ("the simulation fell 1.006 s '
-                          'behind"; 2 of 4 CI runs), so robot2 brakes; see README "Faults and '
-                          'bad input"', strict=False)
 def test_a_killed_follower_leaves_the_others_unaffected(respawn_run):
     run, kill_t = respawn_run['run'], respawn_run['kill_t']
     r2 = run.followers['robot2']
-    settled = r2.t >= 5.0
-    calm = settled & (r2.t < kill_t)
+    calm = (r2.t >= 5.0) & (r2.t < kill_t)
     during = r2.t >= kill_t
-    worst_before = np.max(np.abs(r2.e_l[calm]))
-    worst_during = np.max(np.abs(r2.e_l[during]))
     end = run.scenario.duration       # at the end the nodes stop in no particular order
-    print(f'robot2 max |e_l| before the kill {worst_before * 1e3:.2f} mm, after '
-          f'{worst_during * 1e3:.2f} mm; largest stamp gap of its commands '
-          f'{stamp_gaps(run.commands["robot2"], end):.3f} s')
-    # robot2 kept stepping its law (no braking, no gap) and stayed in its band; 10 mm floor:
-    # the respawned process's start-up takes CPU from it (1 mm before, 3 mm after, measured)
+    worst = {k: (np.max(np.abs(getattr(r2, k)[calm])), np.max(np.abs(getattr(r2, k)[during])))
+             for k in ('e_l', 'e_psi')}
+    print('robot2 max |e| before the kill / after it: '
+          + ', '.join(f'{k} {b:.4f} / {a:.4f}' for k, (b, a) in worst.items())
+          + f'; largest stamp gap of its commands {stamp_gaps(run.commands["robot2"], end):.3f} s')
+    # robot2 kept stepping its law (no braking, no gap) and stayed settled: inside the 5 % band
+    # of its initial error, whose last exit is its settling time (metrics.py). Over shared
+    # memory it did not: a SIGKILLed peer stalled the others 0.3-1 s (test_orchestrator.UDP_ONLY).
+    band = 0.05 * np.array([abs(r2.e_l[0]), abs(r2.e_psi[0])])
     assert stamp_gaps(r2, end) < 0.5
-    assert worst_during <= max(3 * worst_before, 0.01), (worst_before, worst_during)
+    assert worst['e_l'][1] < band[0] and worst['e_psi'][1] < band[1], (worst, band)
     for name in ('robot1', 'robot2', 'robot3'):
         assert stamp_gaps(run.robots[name], end) < 0.5, name
     for name in ('robot1', 'robot2'):
@@ -709,17 +706,17 @@ def test_ten_followers_realtime_with_recording_lose_nothing(tmp_path):
         assert abs(p['p50'] - 0.01) <= 0.002, (node, p)
 
 
-@pytest.mark.xfail(reason='open bug: on an unloaded machine the recorder lost the tails of '
-                          'the formation topics of 8 of 10 followers (223-1508 of 4000 '
-                          'steps) although the writers reported them acknowledged; see '
-                          'README "Faults and bad input"', strict=False)
 def test_ten_followers_lockstep_over_udp_lose_nothing(tmp_path, monkeypatch):
     """Lockstep sends about 10,000 messages/s: the recorder may lag the publishers by seconds.
 
-    With the publishers' history at 1000 samples, every one of 6 such runs over UDP lost
-    8-2097 messages (see conversions.STATE_QOS); UDP is the transport that loses most.
+    With the publishers' history at 1000 samples, every one of 6 such runs lost 8-2097
+    messages (see conversions.STATE_QOS); those set FASTDDS_BUILTIN_TRANSPORTS=UDPv4 under the
+    LOCALHOST range, which gave Fast DDS' default shared memory instead. Over UDP only
+    (UDP_ONLY) the recorder's keep-all readers then lost half or more of the steps, which is
+    why it keeps the last 20000 instead (recorder.RECORD_DEPTH).
     """
-    monkeypatch.setenv('FASTDDS_BUILTIN_TRANSPORTS', 'UDPv4')
+    for variable, value in UDP.items():
+        monkeypatch.setenv(variable, value)
     result = load_test.run(followers=10, duration=40.0, period=0.01, out=tmp_path,
                            domain_id=129, timeout=400, mode='lockstep')
     print(load_test.format_result(result).split('\n  /')[0])

@@ -6,8 +6,8 @@ hangs) and the test plays the simulator: a test-side rclpy node publishes the ro
 odometry, built with ``odom_fields`` from known states and stamped t, and checks the commands
 and formation topics against what the pure core (Follower, LeaderController) computes offline
 for the same measurements — with exact float equality. Every test has its own ROS_DOMAIN_ID
-(80-87), ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and UDP transport only (so a killed process
-leaves no shared memory behind); every wait polls matched counts or messages and is bounded.
+(80-87) and UDP transport only (test_orchestrator.UDP_ONLY: a killed process leaves no shared
+memory behind); every wait polls matched counts or messages and is bounded.
 """
 
 import math
@@ -41,6 +41,7 @@ from formation_control.follower import Follower  # noqa: E402
 from formation_control.geometry import place_follower, RobotMeasurement  # noqa: E402
 from formation_control.trajectories import LeaderController  # noqa: E402
 from sim_nodes.unicycle import odom_fields, UnicycleRobot  # noqa: E402
+from test_orchestrator import UDP_ONLY  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 NS = 1_000_000_000
@@ -93,8 +94,7 @@ class NodeProcess:
         self.params_file.write_text(yaml.dump(
             {key: {'ros__parameters': value} for key, value in sections.items()},
             Dumper=NoAliasDumper))
-        env = dict(os.environ, ROS_DOMAIN_ID=str(domain),
-                   ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', FASTDDS_BUILTIN_TRANSPORTS='UDPv4',
+        env = dict(os.environ, ROS_DOMAIN_ID=str(domain), **UDP_ONLY,
                    PYTHONUNBUFFERED='1', PYTHONPATH=os.pathsep.join(
                        [str(ROOT)] + [p for p in [os.environ.get('PYTHONPATH')] if p]))
         self.out_path = tmp_path / f'{name}.out'
@@ -442,6 +442,9 @@ def test_follower_runtime_parameters(nodes, ros_factory):
             event = [e for e in events if e.node == '/robot2/follower_controller'][-1]
             assert stamp_of(event) == 4 * PERIOD_NS
             assert [p.name for p in event.changed_parameters] == ['desired_l']
+            # the graph is eventually consistent: the node's entry may come after its topics
+            ros.spin_until(lambda: ('follower_controller', '/robot2')
+                           in ros.node.get_node_names_and_namespaces(), what='the graph')
             subs = dict(ros.node.get_subscriber_names_and_types_by_node(
                 'follower_controller', '/robot2'))
             assert '/robot2/odom' in subs and '/clock' not in subs

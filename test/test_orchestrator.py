@@ -11,8 +11,8 @@
   executable, a node dying mid-run (with and without ``respawn: true``) and Ctrl-C.
 
 Each test has its own ROS_DOMAIN_ID (90-109), is bounded in time and checks afterwards that
-no process of the run is alive. Tests that kill a node use UDP only
-(FASTDDS_BUILTIN_TRANSPORTS=UDPv4), so nothing is left in /dev/shm.
+no process of the run is alive. Tests that kill a node use UDP only (UDP_ONLY), so nothing is
+left in /dev/shm.
 """
 
 import json
@@ -29,7 +29,7 @@ import numpy as np
 import pytest
 import yaml
 
-from formation_control import closed_loop, orchestrator
+from formation_control import closed_loop, hosts, orchestrator
 from formation_control.metrics import METRIC_KEYS
 from formation_control.scenario import load_scenario
 
@@ -44,6 +44,15 @@ TYPES = {'odom': 'nav_msgs/msg/Odometry', 'cmd_accel': 'geometry_msgs/msg/AccelS
 
 
 # --- helpers ------------------------------------------------------------------------------------
+
+# UDP only on one machine: FASTDDS_BUILTIN_TRANSPORTS=UDPv4 with the SUBNET discovery range.
+# Under LOCALHOST rmw_fastrtps adds shared memory whatever the builtin transports say (see
+# orchestrator.discovery_range), and a SIGKILLed process leaves its ports in /dev/shm: its peers
+# then stalled 0.3 s (the likely cause, not proven, of a node that once hung at start in CI).
+# 4 MiB socket buffers, as across hosts (hosts.UDP_TRANSPORTS).
+UDP_ONLY = {'FASTDDS_BUILTIN_TRANSPORTS': hosts.UDP_TRANSPORTS,
+            'ROS_AUTOMATIC_DISCOVERY_RANGE': 'SUBNET'}
+
 
 def _env(**extra):
     env = dict(os.environ, PYTHONUNBUFFERED='1', ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
@@ -179,6 +188,21 @@ def _pid_of(out_dir, label):
 
 
 # --- pure parts ---------------------------------------------------------------------------------
+
+def test_discovery_range_comes_from_the_option_the_variable_or_localhost(capsys):
+    assert orchestrator.discovery_range(None, {}) == 'LOCALHOST'
+    env = {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'SUBNET', 'FASTDDS_BUILTIN_TRANSPORTS': 'UDPv4'}
+    assert orchestrator.discovery_range(None, env) == 'SUBNET'
+    assert orchestrator.discovery_range('OFF', env) == 'OFF'
+    assert capsys.readouterr().err == ''
+    with pytest.raises(orchestrator.UsageError, match='ROS_AUTOMATIC_DISCOVERY_RANGE=.LAN.'):
+        orchestrator.discovery_range(None, {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LAN'})
+    # UDP asked for under LOCALHOST: rmw_fastrtps would add shared memory anyway
+    assert orchestrator.discovery_range('LOCALHOST', env) == 'LOCALHOST'
+    assert 'warning' in capsys.readouterr().err
+    orchestrator.discovery_range('LOCALHOST', {'FASTDDS_BUILTIN_TRANSPORTS': 'SHM'})
+    assert capsys.readouterr().err == ''
+
 
 def test_overrides_are_validated_and_written(tmp_path):
     sc, data, overrides = orchestrator.effective_scenario(PAPER, 'realtime', 2.5, 'smc')
@@ -572,7 +596,7 @@ def _kill_follower_mid_run(launcher, tmp_path, domain, respawn):
     scenario.write_text(text)
     assert load_scenario(scenario).robots['robot3'].respawn is respawn
     orch = launcher([scenario, '--domain-id', domain, '--quiet'],
-                    env=_env(FASTDDS_BUILTIN_TRANSPORTS='UDPv4'))
+                    env=_env(**UDP_ONLY))
     watch = ClockWatch(domain)
     try:
         watch.wait_for(1.0, timeout=90, proc=orch.proc)
@@ -627,7 +651,7 @@ def test_nothing_outlives_a_killed_orchestrator(launcher):
     """SIGKILL on formation-run itself: the kernel sends SIGTERM to every node (PDEATHSIG)."""
     from formation_control.bag import open_bag
     orch = launcher([PAPER, '--domain-id', 98, '--quiet'],
-                    env=_env(FASTDDS_BUILTIN_TRANSPORTS='UDPv4'))
+                    env=_env(**UDP_ONLY))
     watch = ClockWatch(98)
     try:
         watch.wait_for(1.0, timeout=90, proc=orch.proc)

@@ -23,6 +23,7 @@ import yaml
 from formation_control import bag
 
 pytest.importorskip('rclpy')
+from test_orchestrator import UDP_ONLY  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 N = 300
@@ -82,8 +83,7 @@ PUBLISHER = textwrap.dedent('''
 
 def _env(domain):
     env = dict(os.environ)
-    env.update(ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
-               FASTDDS_BUILTIN_TRANSPORTS='UDPv4',  # nothing left in /dev/shm if killed
+    env.update(UDP_ONLY, ROS_DOMAIN_ID=str(domain),   # nothing left in /dev/shm if killed
                PYTHONUNBUFFERED='1')
     env['PYTHONPATH'] = os.pathsep.join(
         [str(ROOT)] + [p for p in env.get('PYTHONPATH', '').split(os.pathsep) if p])
@@ -229,7 +229,8 @@ def test_output_is_required(processes):
 
 def test_subscription_qos_follows_the_offers():
     from rclpy.duration import Duration
-    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from formation_control.conversions import STATE_QOS
     from formation_control.recorder import offered_qos, RECORD_DEPTH, subscription_qos
     reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
     best_effort = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
@@ -238,6 +239,7 @@ def test_subscription_qos_follows_the_offers():
                          deadline=Duration(seconds=2, nanoseconds=5))
     qos = subscription_qos([reliable, reliable])
     assert qos.reliability == ReliabilityPolicy.RELIABLE and qos.depth == RECORD_DEPTH
+    assert qos.history == HistoryPolicy.KEEP_LAST and RECORD_DEPTH >= STATE_QOS.depth
     assert qos.durability == DurabilityPolicy.VOLATILE
     assert subscription_qos([reliable, best_effort]).reliability == \
         ReliabilityPolicy.BEST_EFFORT
