@@ -16,6 +16,7 @@ Time: ``stamp_ns(sec, nanosec) = sec * 1_000_000_000 + nanosec`` (integers), t =
 """
 
 import math
+import re
 import struct
 import sys
 import time
@@ -212,6 +213,14 @@ def vector_writer(frame_id=''):
     """Return the writer of geometry_msgs/Vector3Stamped; ``data(stamp, x, y, z)``."""
     from geometry_msgs.msg import Vector3Stamped
     return StampedDoublesWriter(Vector3Stamped, frame_id, 3, _set_vector)
+
+
+_NUMBER = re.compile(r'[0-9][0-9.e+-]*')
+
+
+def warning_key(reason):
+    """Return the throttling key of a warning: its text without the numbers (one per cause)."""
+    return _NUMBER.sub('#', reason)
 
 
 class Throttle:

@@ -24,7 +24,6 @@ error line naming the parameter, exit code 2.
 
 from array import array
 import math
-import re
 import sys
 import time
 
@@ -46,12 +45,6 @@ MAX_WAIT_REPEATS = 2
 # realtime: histogram of the control timer's periods, 0.1 ms bins up to 1 s (exit log p50/p99)
 PERIOD_BIN_NS = 100_000
 PERIOD_BINS = 10_000
-_NUMBER = re.compile(r'[0-9][0-9.e+-]*')
-
-
-def warning_key(reason):
-    """Return the throttling key of a braking reason: its text without the numbers."""
-    return _NUMBER.sub('#', reason)
 
 
 def _weighted_percentiles(pairs, fractions):
@@ -337,7 +330,7 @@ class FollowerNode(Node):
             a, b = self.follower.brake(meas)
         self.brakes += 1
         self._publish_command(stamp, a, b, cache)
-        self._warn(warning_key(reason), f'braking: {reason}')
+        self._warn(conv.warning_key(reason), f'braking: {reason}')
 
     def _step(self, stamp):
         """Step the controller with the held pair (both usable) and publish everything."""

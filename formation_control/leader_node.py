@@ -217,7 +217,7 @@ class LeaderNode(Node):
         a, b = (0.0, 0.0) if fields is None else conv.brake(fields[4], fields[6])
         self.brakes += 1
         self._publish_command(stamp, a, b, cache)
-        self._warn(reason.split()[0], f'braking: {reason}')
+        self._warn(conv.warning_key(reason), f'braking: {reason}')
 
     def _read(self, data):
         try:

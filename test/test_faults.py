@@ -414,14 +414,14 @@ REALTIME_FOLLOWER = dict(FOLLOWER, use_sim_time=False, mode='realtime', odom_tim
 
 
 class Recorder:
-    """The test's side of the follower: its commands and errors with their arrival times."""
+    """The test's side of a controller: its commands and errors with their arrival times."""
 
-    def __init__(self, ros):
+    def __init__(self, ros, robot='robot2'):
         self.commands, self.errors = [], []
-        ros.node.create_subscription(AccelStamped, '/robot2/cmd_accel', lambda m: self.commands
+        ros.node.create_subscription(AccelStamped, f'/{robot}/cmd_accel', lambda m: self.commands
                                      .append((time.monotonic(), m.accel.linear.x,
                                               m.accel.angular.z)), QOS)
-        ros.node.create_subscription(Vector3Stamped, '/robot2/formation/error',
+        ros.node.create_subscription(Vector3Stamped, f'/{robot}/formation/error',
                                      lambda m: self.errors.append(time.monotonic()), QOS)
 
     def between(self, start, end):
@@ -431,7 +431,7 @@ class Recorder:
 
 
 def test_follower_rejects_bad_input_and_bad_parameters(nodes, ros_factory):
-    from formation_control.follower_node import warning_key
+    from formation_control.conversions import warning_key
     from formation_control.geometry import place_follower
     domain = 124
     ros = ros_factory(domain)
@@ -534,6 +534,85 @@ BAD_START_MORE = [
     ({'a_max': 0.0}, 'a_max'),
     ({'odom_timeout': -1.0}, 'odom_timeout'),
 ]
+
+
+def test_leader_rejects_bad_input_and_absorbs_a_flood(nodes, ros_factory):
+    """The leader's node in realtime under the bad odometry of row 5.
+
+    Braking on each fault, one law step per period under a flood, finite commands, throttled
+    warnings.
+    """
+    from formation_control.conversions import warning_key
+    domain = 126
+    ros = ros_factory(domain)
+    params = dict(node_tests.LEADER, use_sim_time=False, mode='realtime', odom_timeout=0.3)
+    proc = nodes.start('formation_control.leader_node', '/robot1', params, domain, 'l')
+    ros.watch.append(proc)
+    lead = Robot(ros, 'robot1')
+    seen = Recorder(ros, 'robot1')
+    ros.spin_until(lambda: lead.odom.get_subscription_count() >= 1
+                   and lead.cmd_sub.get_publisher_count() >= 1, 30.0, 'discovery')
+    leader, _, _ = start_pair()
+    ok = odom_fields(leader.state)
+    # braking: a = -2 v, beta = -2 omega, each 0 where its speed is not finite (v = inf here)
+    brakes = {(-2.0 * ok[4], -2.0 * ok[6]), (0.0, -2.0 * ok[6])}
+    clock = ros.node.get_clock()
+    # (name, seconds, rate (Hz), fields, frame, stamp offset (s))
+    phases = [('good', 1.0, 100, ok, 'world', 0.0),
+              ('nan pose', 0.6, 100, (math.nan,) + ok[1:], 'world', 0.0),
+              ('inf speed', 0.6, 100, ok[:4] + (math.inf,) + ok[5:], 'world', 0.0),
+              ('wrong frame', 0.6, 100, ok, 'map', 0.0),
+              ('good again', 0.6, 100, ok, 'world', 0.0),
+              ('time backwards 0.25 s', 0.8, 100, ok, 'world', -0.25),
+              ('flood 10x', 1.0, 1000, ok, 'world', -0.25),
+              ('good at the end', 0.6, 100, ok, 'world', -0.25)]
+    spans = []
+    for name, seconds, rate, fields, frame, offset in phases:
+        start = tick = time.monotonic()
+        sent = 0
+        while time.monotonic() < start + seconds:
+            lead.publish(clock.now().nanoseconds + int(offset * NS), fields=fields, frame=frame)
+            sent += 1
+            tick += 1.0 / rate
+            while time.monotonic() < tick:
+                ros.executor.spin_once(timeout_sec=max(0.0, tick - time.monotonic()))
+        spans.append((name, start, time.monotonic(), sent / (time.monotonic() - start)))
+    ros.spin_until(lambda: time.monotonic() > spans[-1][2] + 0.2, what='the last commands')
+    period = params['control_period']
+
+    def between(start, end):
+        commands = seen.between(start, end)[0]
+        return commands, [c for c in commands if (c[1], c[2]) not in brakes]
+    for name, start, end, rate in spans:
+        commands, steps = between(start + 0.15, end)   # 0.15 s: messages in flight
+        span = end - start - 0.15
+        print(f'{name:24s} {rate:6.0f} odometry/s: {len(commands) / span:5.0f} commands/s, '
+              f'{len(steps) / span:5.0f} law steps/s')
+        assert 0.5 * span / period <= len(commands) <= 1.1 * span / period + 3, name
+        if name.startswith('good') or name.startswith('flood'):
+            assert len(steps) >= 0.5 * span / period, name
+        elif name.startswith('time backwards'):
+            # braking until the stamps pass the last one seen (0.25 s), then stepping again
+            back, stepped = between(start + 0.1, start + 0.2)
+            assert back and not stepped, name
+            assert between(start + 0.45, end)[1], name
+        else:
+            assert steps == [], name                  # braking, no law step
+    assert spans[6][3] >= 5 * spans[0][3], 'the flood was not a flood'
+    assert all(math.isfinite(a) and math.isfinite(b) for _, a, b in seen.commands)
+    assert proc.stop() == 0
+    out = proc.output()
+    warnings = [line.split('braking: ', 1)[1] for line in out.splitlines() if 'braking: ' in line]
+    total = spans[-1][2] - spans[0][1]
+    braked = int(re.search(r'(\d+) braking commands', out).group(1))
+    print(f'{braked} braking commands, {len(warnings)} braking warnings in {total:.1f} s')
+    assert any('went backwards' in w for w in warnings) and any('frame_id' in w for w in warnings)
+    assert any('non-finite' in w for w in warnings)
+    by_cause = {}
+    for text in warnings:
+        by_cause[warning_key(text)] = by_cause.get(warning_key(text), 0) + 1
+    assert all(n <= total / 2.0 + 2 for n in by_cause.values()), by_cause
+    assert len(warnings) * 5 < braked, (len(warnings), braked)
 
 
 def test_bad_start_parameters_beyond_the_node_tests(nodes):
