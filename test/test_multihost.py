@@ -494,11 +494,16 @@ def test_partition_brakes_rejoins_and_reconverges(launcher, tmp_path):
     k = int(np.flatnonzero(own.stamps_ns == last_step)[0])
     v, omega = own.v[k], own.omega[k]
     cmds = run_data.commands['robot2']
+    # the report counts the commands inside the gap of controller steps that are no step
+    in_gap = (cmds.t > eff['gap_start']) & (cmds.t < eff['gap_end']) \
+        & ~np.isin(cmds.stamps_ns, r2.stamps_ns)
+    assert in_gap.sum() == eff['braking_commands'], (in_gap.sum(), eff)
+    # the stale-odometry braking while the link was down
     sel = (cmds.stamps_ns > last_step) & (cmds.t < up)
     a, beta = cmds.a[sel], cmds.beta[sel]
     waited = (cmds.stamps_ns[sel] - last_step) / 1e9
     arrived = (cmds.log_ns[sel] - run_data.origin_ns) / 1e9
-    assert sel.sum() == eff['braking_commands'] and 40 <= sel.sum() <= 60, sel.sum()
+    assert 40 <= sel.sum() <= 60 and sel.sum() <= in_gap.sum(), sel.sum()
     assert waited.min() >= 0.45 and waited.max() <= 1.05, waited
     assert np.allclose(a[:-1], -2 * v) and np.allclose(beta[:-1], -2 * omega), (a, v)
     assert a[-1] == 0.0 and beta[-1] == 0.0
