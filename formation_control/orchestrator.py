@@ -719,8 +719,9 @@ FASTDDS_PROFILE = """\
   </profiles>
 </dds>
 """
-# The recorder must keep up with the lockstep loop (its subscriptions hold 1000 messages per
-# topic, under 2 s of a fast run): when the CPU is short it goes first, if permitted.
+# The recorder must keep up with the lockstep loop (its subscriptions and the publishers hold
+# 20000 messages per topic, recorder.RECORD_DEPTH): when the CPU is short it goes first, if
+# permitted.
 RECORDER_NICENESS = -10
 SHM_SEGMENT_SIZE = 8 * 1024 * 1024   # bytes per participant (default 512 KiB)
 SHM_PORT_QUEUE_CAPACITY = 16384      # messages per receiving port (default 512)
