@@ -417,6 +417,9 @@ def lockstep_rows(scenario, domains, work, followers=(2, 5, 10, 20), duration=10
             continue
         rtf = data['real_time_factor']
         detail = _cpu_detail(cpu_per_step(run_dir / 'logs'), single)
+        if data.get('missed_steps'):     # each one is a step_timeout (2 s) of waiting
+            detail += (f'; {data["missed_steps"]} missed lockstep step(s): the simulator '
+                       'waited its step_timeout and re-sent the odometry')
         rows.append(row(f'lockstep over DDS, RTF at 10 ms, {_label(n, single)}', rtf,
                         '× real time', 'offline closed loop of the same scenario', base,
                         target=target, detail=detail))
