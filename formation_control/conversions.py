@@ -27,6 +27,7 @@ import rclpy
 from rclpy.exceptions import (InvalidParameterTypeException, InvalidParameterValueException,
                               ParameterUninitializedException)
 from rclpy.executors import ExternalShutdownException
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.parameter import Parameter
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message, serialize_message
@@ -485,8 +486,8 @@ def flush_publishers(publishers, timeout=5.0):
         try:
             if not pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9))):
                 return False
-        except Exception:  # noqa: BLE001 - best-effort publishers, a context going away
-            pass
+        except _rclpy.RCLError:        # the context is gone: nothing more can be confirmed
+            return False
     return True
 
 

@@ -413,6 +413,38 @@ REALTIME_FOLLOWER = dict(FOLLOWER, use_sim_time=False, mode='realtime', odom_tim
                          a_max=2.0, beta_max=20.0)
 
 
+def drive_phases(ros, phases, send):
+    """Run each phase (name, seconds, rate (Hz), *args): call send(now_ns, *args) at that rate.
+
+    Spins the test's node between sends; returns [(name, start, end, achieved rate)] once the
+    last phase's commands have had 0.2 s to arrive.
+    """
+    clock = ros.node.get_clock()
+    spans = []
+    for name, seconds, rate, *args in phases:
+        start = tick = time.monotonic()
+        sent = 0
+        while time.monotonic() < start + seconds:
+            send(clock.now().nanoseconds, *args)
+            sent += 1
+            tick += 1.0 / rate
+            while time.monotonic() < tick:
+                ros.executor.spin_once(timeout_sec=max(0.0, tick - time.monotonic()))
+        spans.append((name, start, time.monotonic(), sent / (time.monotonic() - start)))
+    ros.spin_until(lambda: time.monotonic() > spans[-1][2] + 0.2, what='the last commands')
+    return spans
+
+
+def braking_warnings(out):
+    """Return a node's braking warnings (their reasons) and their count per cause."""
+    from formation_control.conversions import warning_key
+    warnings = [line.split('braking: ', 1)[1] for line in out.splitlines() if 'braking: ' in line]
+    by_cause = {}
+    for text in warnings:
+        by_cause[warning_key(text)] = by_cause.get(warning_key(text), 0) + 1
+    return warnings, by_cause
+
+
 class Recorder:
     """The test's side of a controller: its commands and errors with their arrival times."""
 
@@ -431,7 +463,6 @@ class Recorder:
 
 
 def test_follower_rejects_bad_input_and_bad_parameters(nodes, ros_factory):
-    from formation_control.conversions import warning_key
     from formation_control.geometry import place_follower
     domain = 124
     ros = ros_factory(domain)
@@ -445,7 +476,6 @@ def test_follower_rejects_bad_input_and_bad_parameters(nodes, ros_factory):
     lead_ok, own_ok = odom_fields(leader.state), odom_fields(follower.state)
     x, y = place_follower(0.0, 0.0, 0.0, 0.005, 0.0, 0.0, params['robot_radius'])
     on_top = (x, y) + own_ok[2:]                    # its reference point 5 mm from the leader
-    clock = ros.node.get_clock()
     nan_pose = (math.nan,) + own_ok[1:]
     inf_twist = lead_ok[:4] + (math.inf,) + lead_ok[5:]
     # (name, seconds, rate (Hz), leader fields, own fields, own frame, own stamp offset (s))
@@ -458,21 +488,11 @@ def test_follower_rejects_bad_input_and_bad_parameters(nodes, ros_factory):
               ('time backwards 0.25 s', 0.8, 100, lead_ok, own_ok, 'world', -0.25),
               ('flood 10x', 1.0, 1000, lead_ok, own_ok, 'world', -0.25),
               ('good at the end', 0.6, 100, lead_ok, own_ok, 'world', -0.25)]
-    spans = []
-    for name, seconds, rate, lead_fields, own_fields, frame, offset in phases:
-        start = time.monotonic()
-        sent = 0
-        tick = start
-        while time.monotonic() < start + seconds:
-            now = clock.now().nanoseconds
-            lead.publish(now, fields=lead_fields)
-            fol.publish(now + int(offset * NS), fields=own_fields, frame=frame)
-            sent += 1
-            tick += 1.0 / rate
-            while time.monotonic() < tick:
-                ros.executor.spin_once(timeout_sec=max(0.0, tick - time.monotonic()))
-        spans.append((name, start, time.monotonic(), sent / (time.monotonic() - start)))
-    ros.spin_until(lambda: time.monotonic() > spans[-1][2] + 0.2, what='the last commands')
+
+    def send(now, lead_fields, own_fields, frame, offset):
+        lead.publish(now, fields=lead_fields)
+        fol.publish(now + int(offset * NS), fields=own_fields, frame=frame)
+    spans = drive_phases(ros, phases, send)
     period = params['control_period']
     for name, start, end, rate in spans:
         commands, steps = seen.between(start + 0.15, end)   # 0.15 s: messages in flight
@@ -512,10 +532,7 @@ def test_follower_rejects_bad_input_and_bad_parameters(nodes, ros_factory):
                       'a_max') == old
     assert proc.stop() == 0
     out = proc.output()
-    warnings = [line.split('braking: ', 1)[1] for line in out.splitlines() if 'braking: ' in line]
-    by_cause = {}
-    for text in warnings:
-        by_cause[warning_key(text)] = by_cause.get(warning_key(text), 0) + 1
+    warnings, by_cause = braking_warnings(out)
     total = spans[-1][2] - spans[0][1]
     brakes = int(re.search(r'(\d+) braking commands', out).group(1))
     print(f'{brakes} braking commands, {len(warnings)} braking warnings in {total:.1f} s: '
@@ -542,7 +559,6 @@ def test_leader_rejects_bad_input_and_absorbs_a_flood(nodes, ros_factory):
     Braking on each fault, one law step per period under a flood, finite commands, throttled
     warnings.
     """
-    from formation_control.conversions import warning_key
     domain = 126
     ros = ros_factory(domain)
     params = dict(node_tests.LEADER, use_sim_time=False, mode='realtime', odom_timeout=0.3)
@@ -556,7 +572,6 @@ def test_leader_rejects_bad_input_and_absorbs_a_flood(nodes, ros_factory):
     ok = odom_fields(leader.state)
     # braking: a = -2 v, beta = -2 omega, each 0 where its speed is not finite (v = inf here)
     brakes = {(-2.0 * ok[4], -2.0 * ok[6]), (0.0, -2.0 * ok[6])}
-    clock = ros.node.get_clock()
     # (name, seconds, rate (Hz), fields, frame, stamp offset (s))
     phases = [('good', 1.0, 100, ok, 'world', 0.0),
               ('nan pose', 0.6, 100, (math.nan,) + ok[1:], 'world', 0.0),
@@ -566,18 +581,8 @@ def test_leader_rejects_bad_input_and_absorbs_a_flood(nodes, ros_factory):
               ('time backwards 0.25 s', 0.8, 100, ok, 'world', -0.25),
               ('flood 10x', 1.0, 1000, ok, 'world', -0.25),
               ('good at the end', 0.6, 100, ok, 'world', -0.25)]
-    spans = []
-    for name, seconds, rate, fields, frame, offset in phases:
-        start = tick = time.monotonic()
-        sent = 0
-        while time.monotonic() < start + seconds:
-            lead.publish(clock.now().nanoseconds + int(offset * NS), fields=fields, frame=frame)
-            sent += 1
-            tick += 1.0 / rate
-            while time.monotonic() < tick:
-                ros.executor.spin_once(timeout_sec=max(0.0, tick - time.monotonic()))
-        spans.append((name, start, time.monotonic(), sent / (time.monotonic() - start)))
-    ros.spin_until(lambda: time.monotonic() > spans[-1][2] + 0.2, what='the last commands')
+    spans = drive_phases(ros, phases, lambda now, fields, frame, offset: lead.publish(
+        now + int(offset * NS), fields=fields, frame=frame))
     period = params['control_period']
 
     def between(start, end):
@@ -602,15 +607,12 @@ def test_leader_rejects_bad_input_and_absorbs_a_flood(nodes, ros_factory):
     assert all(math.isfinite(a) and math.isfinite(b) for _, a, b in seen.commands)
     assert proc.stop() == 0
     out = proc.output()
-    warnings = [line.split('braking: ', 1)[1] for line in out.splitlines() if 'braking: ' in line]
+    warnings, by_cause = braking_warnings(out)
     total = spans[-1][2] - spans[0][1]
     braked = int(re.search(r'(\d+) braking commands', out).group(1))
     print(f'{braked} braking commands, {len(warnings)} braking warnings in {total:.1f} s')
     assert any('went backwards' in w for w in warnings) and any('frame_id' in w for w in warnings)
     assert any('non-finite' in w for w in warnings)
-    by_cause = {}
-    for text in warnings:
-        by_cause[warning_key(text)] = by_cause.get(warning_key(text), 0) + 1
     assert all(n <= total / 2.0 + 2 for n in by_cause.values()), by_cause
     assert len(warnings) * 5 < braked, (len(warnings), braked)
 
