@@ -257,16 +257,21 @@ def test_a_killed_follower_leaves_the_others_unaffected(respawn_run):
     print('robot2 max |e| before the kill / after it: '
           + ', '.join(f'{k} {b:.4f} / {a:.4f}' for k, (b, a) in worst.items())
           + f'; largest stamp gap of its commands {stamp_gaps(run.commands["robot2"], end):.3f} s')
-    # robot2 kept stepping its law (no braking, no gap) and stayed settled: inside the 5 % band
-    # of its initial error, whose last exit is its settling time (metrics.py). Over shared
-    # memory it did not: a SIGKILLed peer stalled the others 0.3-1 s (test_orchestrator.UDP_ONLY).
-    band = 0.05 * np.array([abs(r2.e_l[0]), abs(r2.e_psi[0])])
-    assert stamp_gaps(r2, end) < 0.5
-    assert worst['e_l'][1] < band[0] and worst['e_psi'][1] < band[1], (worst, band)
+    # No other process paused: over shared memory a SIGKILLed peer stalled the simulator, the
+    # leader or robot2 for 0.33-1 s (test_orchestrator.UDP_ONLY); over UDP the longest pause
+    # seen was 77 ms, the machine's own scheduling (the paper's sign law turns it into up to
+    # 40 mm of e_l, so the error during the run is printed, not bounded). robot2 ends the run
+    # settled: inside the 5 % band of its initial error whose last exit is its settling time.
+    pause = 0.2
     for name in ('robot1', 'robot2', 'robot3'):
-        assert stamp_gaps(run.robots[name], end) < 0.5, name
+        assert stamp_gaps(run.robots[name], end) < pause, name
     for name in ('robot1', 'robot2'):
-        assert stamp_gaps(run.commands[name], end) < 0.5, name
+        assert stamp_gaps(run.commands[name], end) < pause, name
+    assert stamp_gaps(r2, end) < pause
+    band = 0.05 * np.array([abs(r2.e_l[0]), abs(r2.e_psi[0])])
+    last = r2.t >= end - 5.0
+    assert np.max(np.abs(r2.e_l[last])) < band[0] and np.max(np.abs(r2.e_psi[last])) < band[1], \
+        (worst, band)
 
 
 # --- 2. the leader killed ------------------------------------------------------------------------
