@@ -511,14 +511,20 @@ def spin(nodes, stop=None):
         executor.shutdown(timeout_sec=1.0)
 
 
-def run(factories, args=None, name='node', shutdown_timeout=10.0):
+def run(factories, args=None, name='node', shutdown_timeout=7.0, teardown_timeout=5.0):
     """Init rclpy, build one node per factory, spin them together; return the exit code.
 
     0 after Ctrl-C / SIGTERM, 2 when a node refused its parameters (it logged the one error
     line) or the ROS arguments are invalid. SIGINT and SIGTERM end the loop through our own
     handlers, so the context is still up for each node's exit log (``node.summary()``).
-    Should tearing the middleware down hang (seen once, in Fast DDS' participant
-    destruction), a watchdog ends the process after ``shutdown_timeout`` s.
+
+    Two watchdogs dump the Python stacks and end a hung exit: while the nodes log and flush
+    their last messages (``shutdown_timeout`` s), with exit code 1, a failure (messages may
+    be lost); then while the nodes and the context are destroyed (``teardown_timeout`` s), by
+    SIGALRM, which the orchestrator reports as a warning (``teardown_hangs``). Tearing Fast
+    DDS down hung twice in clean-clone CI (once in rmw_destroy_node, once in the
+    participant's destruction), each time after every message had been flushed.
+    Both together stay within the orchestrator's SIGINT and SIGTERM waits (10 s + 3 s).
     """
     import faulthandler
     import signal
@@ -553,8 +559,17 @@ def run(factories, args=None, name='node', shutdown_timeout=10.0):
                     node.get_logger().info(f'exiting: {summary()}')
                 if code == 0 and rclpy.ok():
                     flush_publishers(node.publishers)
+        finally:
+            faulthandler.cancel_dump_traceback_later()
+        # SIGALRM's default action ends the process; faulthandler's handler (chained) dumps the
+        # stacks first. Neither needs the GIL, which a call hung in the middleware may hold.
+        faulthandler.register(signal.SIGALRM, chain=True)
+        signal.setitimer(signal.ITIMER_REAL, teardown_timeout)
+        try:
+            for node in nodes:
                 node.destroy_node()
             rclpy.try_shutdown()
         finally:
-            faulthandler.cancel_dump_traceback_later()
+            signal.setitimer(signal.ITIMER_REAL, 0.0)
+            faulthandler.unregister(signal.SIGALRM)
     return code

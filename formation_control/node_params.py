@@ -96,8 +96,31 @@ def controller_clock_params(mode):
     return params
 
 
+def start_subscribers(scenario, mode):
+    """Return {topic: subscriptions} the simulator's writers must match before it starts.
+
+    A robot's odometry: its own controller, every follower of the robot and the recorder (if
+    it records the topic). /clock in lockstep: the recorder's time source, its recording (if
+    recorded) and the orchestrator's monitor. The simulator counts its writers' matches, so
+    no first message is published before every reader can receive it.
+    """
+    recorded = set(scenario.record_topics)
+
+    def recorder(topic):
+        return 1 if not recorded or topic in recorded else 0
+    counts = {}
+    for name in scenario.robots:
+        topic = f'/{name}/odom'
+        followers = sum(1 for spec in scenario.robots.values() if spec.leader == name)
+        counts[topic] = 1 + followers + recorder(topic)
+    if mode == 'lockstep':
+        counts['/clock'] = 2 + recorder('/clock')
+    return counts
+
+
 def sim_params(scenario, mode):
     """Return the unicycle_sim parameters (the orchestrator starts it with autostart false)."""
+    subscribers = start_subscribers(scenario, mode)
     params = sim_time_params(mode)
     params.update({
         'robots': list(scenario.robots),
@@ -112,6 +135,8 @@ def sim_params(scenario, mode):
         'world_frame': scenario.world_frame,
         'autostart': False,
     })
+    if '/clock' in subscribers:
+        params['clock_subscribers'] = subscribers['/clock']
     for name, spec in scenario.robots.items():
         dist = spec.disturbance
         params[f'{name}.pose'] = _floats(spec.pose)
@@ -123,6 +148,7 @@ def sim_params(scenario, mode):
         if spec.fluctuation is not None:   # else: drawn by the sim from (seed, name)
             params[f'{name}.fluctuation'] = _floats(spec.fluctuation)
         params[f'{name}.controlled'] = True
+        params[f'{name}.odom_subscribers'] = subscribers[f'/{name}/odom']
     return params
 
 

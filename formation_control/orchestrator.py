@@ -19,7 +19,7 @@
    a pid-derived start) and ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST by default.
 4. Waits, from its own rclpy node, until the graph is connected (every expected publisher and
    subscription on every topic, the recorder on all of them, the start service), then calls
-   ``/unicycle_sim/start``.
+   ``/unicycle_sim/start`` until the simulator's writers have matched every subscription.
 5. Shows progress on one line (stderr) unless ``--quiet``; ends when /clock reaches the
    duration (lockstep) or after the wall-clock duration (realtime), and stops the nodes
    gracefully (SIGINT, then SIGTERM, then SIGKILL to each process group), the recorder last.
@@ -612,17 +612,26 @@ class Monitor:
         return lines
 
     def call_start(self, timeout=10.0):
-        """Call /unicycle_sim/start; raise RunError unless it succeeds."""
-        future = self.client.call_async(self._trigger.Request())
+        """Call /unicycle_sim/start until it starts; RunError if it refuses or times out.
+
+        The simulator answers 'waiting for ...' while its writers have not matched every
+        subscription the run needs (node_params.start_subscribers): ask again until they have.
+        """
         deadline = time.monotonic() + timeout
-        while not future.done():
+        while True:
+            future = self.client.call_async(self._trigger.Request())
+            while not future.done():
+                if time.monotonic() > deadline:
+                    raise RunError(f'{START_SERVICE} did not answer within {timeout:g} s')
+                self.spin(0.05)
+            response = future.result()
+            if response.success:
+                return response.message
+            if not response.message.startswith('waiting for '):
+                raise RunError(f'{START_SERVICE} refused to start: {response.message}')
             if time.monotonic() > deadline:
-                raise RunError(f'{START_SERVICE} did not answer within {timeout:g} s')
+                raise RunError(f'{START_SERVICE} still {response.message} after {timeout:g} s')
             self.spin(0.05)
-        response = future.result()
-        if not response.success:
-            raise RunError(f'{START_SERVICE} refused to start: {response.message}')
-        return response.message
 
     def max_errors(self):
         """Return (max |e_l|, max |e_ψ|) over the followers' latest errors (None if none)."""
@@ -1104,11 +1113,23 @@ class Orchestrator:
                     time.sleep(0.05)
         stop_processes(recorder, RECORDER_STOP_TIMEOUTS)
 
+    def teardown_hangs(self):
+        """Return lines about nodes whose teardown watchdog ended them (killed by SIGALRM).
+
+        A node's exit flushes its messages first and then destroys its DDS entities under a
+        watchdog (conversions.run); a hang there loses nothing, so it is a warning.
+        """
+        return [f'warning: node {proc.label} hung in its DDS teardown after flushing its '
+                f'messages and was ended by its watchdog (SIGALRM); last lines of '
+                f'{proc.log_path}:\n' + _indent(proc.tail())
+                for proc in self.procs if proc.stop_code == -signal.SIGALRM]
+
     def shutdown_problems(self):
         """Return lines about nodes that did not stop cleanly (exit code 0 on SIGINT)."""
         lines = []
         for proc in self.procs:
-            if proc.stop_code is None or proc.stop_signal is None:
+            if proc.stop_code is None or proc.stop_signal is None \
+                    or proc.stop_code == -signal.SIGALRM:
                 continue
             if proc.stop_code != 0 or proc.stop_signal != signal.SIGINT:
                 needed = proc.stop_signal.name
@@ -1279,6 +1300,8 @@ def main(argv=None):
         if orch.interrupted:
             progress.say('interrupted: the run was stopped')
             code = EXIT_INTERRUPTED
+        for line in orch.teardown_hangs():
+            progress.say(line)
         for line in orch.shutdown_problems():
             progress.say(line)
             if code == EXIT_OK:

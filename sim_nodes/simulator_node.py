@@ -74,6 +74,8 @@ ROBOT_FIELDS = {
     'fluctuation': (None, 'parameter fluctuation [eps_a, eps_beta], each in (-1, 1); empty or '
                           'absent: drawn from seed and fluctuation_range'),
     'controlled': (True, 'a controller answers this robot: lockstep waits for its commands'),
+    'odom_subscribers': (0, 'subscriptions the odometry writer must have matched before the '
+                            'run starts (0: one, if the robot is controlled)'),
 }
 ARRAY_LENGTHS = {'pose': 3, 'velocity': 2, 'disturbance_amplitude': 3, 'disturbance_offset': 3}
 
@@ -165,13 +167,14 @@ def parse_accel(data):
 class SimRobot:
     """One simulated robot: dynamics, held command, its odometry buffer and publisher."""
 
-    __slots__ = ('name', 'robot', 'controlled', 'initial_cmd', 'cmd', 'answered_ns',
-                 'last_cmd_wall', 'odom', 'packers', 'pub', 'sub', 'published')
+    __slots__ = ('name', 'robot', 'controlled', 'odom_subscribers', 'initial_cmd', 'cmd',
+                 'answered_ns', 'last_cmd_wall', 'odom', 'packers', 'pub', 'sub', 'published')
 
-    def __init__(self, name, robot, controlled, initial_cmd, world_frame):
+    def __init__(self, name, robot, controlled, odom_subscribers, initial_cmd, world_frame):
         self.name = name
         self.robot = robot
         self.controlled = controlled
+        self.odom_subscribers = odom_subscribers
         self.initial_cmd = initial_cmd
         self.cmd = initial_cmd
         self.answered_ns = -1
@@ -333,6 +336,9 @@ class SimulatorNode(Node):
                              read_only=False, int_range=(0, 1_000_000))
         self.cmd_timeout = d('cmd_timeout', 0.5, 'realtime: a robot without commands for this '
                              'long (s) brakes', read_only=False, fp_range=(1e-3, 1e6))
+        self.clock_subscribers = d('clock_subscribers', 0, 'lockstep: subscriptions the /clock '
+                                   'writer must have matched before the run starts',
+                                   int_range=(0, 1_000_000))
         self.autostart = d('autostart', True, 'start once every controlled robot has a command '
                            'publisher and an odometry subscriber; false: wait for ~/start')
         self.period_ns = int(round(self.control_period * 1e9))
@@ -355,9 +361,9 @@ class SimulatorNode(Node):
         for field, (default, description) in ROBOT_FIELDS.items():
             pname = f'{name}.{field}'
             ptype = ParameterType.PARAMETER_DOUBLE_ARRAY if default is None else None
-            fp_range = (0.0, 1e6) if field == 'disturbance_frequency' else None
-            value = self._declare(pname, default, f'{name}: {description}', ptype,
-                                  fp_range=fp_range)
+            ranges = {'fp_range': (0.0, 1e6)} if field == 'disturbance_frequency' else \
+                {'int_range': (0, 1_000_000)} if field == 'odom_subscribers' else {}
+            value = self._declare(pname, default, f'{name}: {description}', ptype, **ranges)
             if field in ARRAY_LENGTHS:
                 if len(value) != ARRAY_LENGTHS[field]:
                     raise ConfigError(pname, f'must have {ARRAY_LENGTHS[field]} entries, got '
@@ -409,8 +415,8 @@ class SimulatorNode(Node):
             # Kinematic robots keep their initial velocity until commanded; dynamic ones coast.
             initial_cmd = (float(p['velocity'][0]), float(p['velocity'][1])) \
                 if self.model == 'kinematic' else (0.0, 0.0)
-            self.robots.append(SimRobot(name, robot, bool(p['controlled']), initial_cmd,
-                                        self.world_frame))
+            self.robots.append(SimRobot(name, robot, bool(p['controlled']),
+                                        p['odom_subscribers'], initial_cmd, self.world_frame))
         self.controlled = [r for r in self.robots if r.controlled]
 
     def _setup_interfaces(self):
@@ -504,16 +510,32 @@ class SimulatorNode(Node):
             + ('waiting for controllers' if self.autostart else 'waiting for ~/start'))
 
     # --- starting ---------------------------------------------------------------------------
-    def _ready(self):
-        for r in self.controlled:
-            if r.sub.get_publisher_count() == 0 or r.pub.get_subscription_count() == 0:
-                return False
-        return True
+    def _unmatched(self):
+        """Return the endpoints not matched yet, as readable lines ([] when ready to start).
+
+        The counts are the writers' own matches (not the graph), so that the first odometry
+        reaches every subscriber: a reader the graph shows may not be matched by the writer
+        yet, and a sample published before that match is lost for it (seen under load: the
+        first odometry of 7 robots missing from the bag).
+        """
+        lines = []
+        for r in self.robots:
+            need = r.odom_subscribers or (1 if r.controlled else 0)
+            have = r.pub.get_subscription_count()
+            if have < need:
+                lines.append(f'/{r.name}/odom: {have} of {need} subscriptions matched')
+            if r.controlled and r.sub.get_publisher_count() == 0:
+                lines.append(f'{r.sub.topic_name}: no publisher matched')
+        if self._clock_pub is not None and \
+                self._clock_pub.get_subscription_count() < self.clock_subscribers:
+            lines.append(f'/clock: {self._clock_pub.get_subscription_count()} of '
+                         f'{self.clock_subscribers} subscriptions matched')
+        return lines
 
     def _check_autostart(self):
         if self.running or self.finished:
             self._cancel_autostart()
-        elif self._ready():
+        elif not self._unmatched():
             self.start()
 
     def _cancel_autostart(self):
@@ -549,8 +571,13 @@ class SimulatorNode(Node):
         elif self.finished:
             response.success, response.message = False, 'the run has finished'
         else:
-            self.start()
-            response.success, response.message = True, 'started'
+            unmatched = self._unmatched()
+            if unmatched:
+                response.success = False
+                response.message = 'waiting for ' + '; '.join(unmatched)
+            else:
+                self.start()
+                response.success, response.message = True, 'started'
         return response
 
     # --- lockstep ---------------------------------------------------------------------------

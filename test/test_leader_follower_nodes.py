@@ -677,6 +677,50 @@ def test_bad_start_parameters_exit_2_naming_the_parameter(nodes):
         assert len(lines) == 1 and name in lines[0] and 'ERROR' in lines[0], (name, err)
 
 
+HUNG_TEARDOWN = """
+import sys, time
+from rclpy.node import Node
+from formation_control import conversions
+
+class HungTeardown(Node):
+    def __init__(self):
+        super().__init__('hung_teardown')
+        self.get_logger().info('up')
+
+    def summary(self):
+        return 'flushed'
+
+    def destroy_node(self):          # a middleware teardown that never returns
+        time.sleep(60.0)
+
+sys.exit(conversions.run([HungTeardown], [], 'hung_teardown', teardown_timeout=0.5))
+"""
+
+
+def test_a_hung_teardown_is_ended_by_sigalrm_after_the_exit_log(tmp_path):
+    """The node logs and flushes, then its teardown hangs: SIGALRM ends it, with its stack."""
+    env = dict(os.environ, ROS_DOMAIN_ID='88', **UDP_ONLY,
+               PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get('PYTHONPATH', '')]))
+    err_path = tmp_path / 'err.log'
+    with open(err_path, 'w', encoding='utf-8') as err:
+        proc = subprocess.Popen([sys.executable, '-c', HUNG_TEARDOWN], env=env, stderr=err,
+                                stdout=subprocess.DEVNULL)
+    deadline = time.monotonic() + 30.0
+    while ']: up' not in err_path.read_text() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    start = time.monotonic()
+    try:
+        code = proc.wait(timeout=20.0)
+    finally:
+        proc.kill()
+    text = err_path.read_text()
+    assert code == -signal.SIGALRM, text
+    assert time.monotonic() - start < 15.0       # the 0.5 s watchdog, not the 60 s sleep
+    assert 'exiting: flushed' in text and 'in destroy_node' in text, text
+    assert text.index('exiting: flushed') < text.index('in destroy_node')
+
+
 # --- leader --------------------------------------------------------------------------------------
 def test_leader_command_equals_the_leader_law(nodes, ros_factory):
     domain = 86

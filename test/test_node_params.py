@@ -14,7 +14,7 @@ import yaml
 
 from formation_control import node_params
 from formation_control.controllers import CONTROLLERS
-from formation_control.scenario import load_scenario
+from formation_control.scenario import load_scenario, parse_scenario
 from formation_control.trajectories import LeaderController
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -171,3 +171,31 @@ def test_schedule_is_passed_on(tmp_path):
     assert p['schedule.t'] == [15.0] and p['schedule.l'] == [0.2]
     assert p['schedule.psi'] == [2 * math.pi / 3] and p['transition_time'] == 2.5
     assert 'schedule.t' not in node_params.follower_params(sc, 'robot3', 'lockstep')
+
+
+def test_the_simulator_waits_for_every_reader_of_its_first_messages(scenario):
+    """The paper's circle: the leader and both followers read robot1, each robot its own."""
+    files = _files(scenario, 'lockstep')
+    _, sim = files['unicycle_sim']
+    # robot1/odom: its leader node, robot2's and robot3's controllers, the recorder.
+    assert [sim[f'{r}.odom_subscribers'] for r in ('robot1', 'robot2', 'robot3')] == [4, 2, 2]
+    # /clock: the recorder's recording and its time source, the orchestrator's monitor.
+    assert sim['clock_subscribers'] == 3
+    assert 'clock_subscribers' not in _files(scenario, 'realtime')['unicycle_sim'][1]
+
+
+def test_start_subscribers_match_the_expected_graph():
+    """A chain (robot3 follows robot2) with a topic list: the counts the graph implies."""
+    from formation_control import orchestrator
+    data = yaml.safe_load(PAPER.read_text(encoding='utf-8'))
+    data['robots']['robot3']['leader'] = 'robot2'
+    data['record'] = {'topics': ['/robot2/odom', '/robot3/cmd_accel']}
+    chain = parse_scenario(data)
+    plan = node_params.node_plan(chain, 'realtime', '/tmp/bag')
+    edges = orchestrator.expected_graph(chain, plan, 'realtime')
+    counts = node_params.start_subscribers(chain, 'realtime')
+    for name in chain.robots:
+        topic = f'/{name}/odom'
+        readers = sum(1 for t, kind, _ in edges if t == topic and kind == 'sub')
+        assert counts[topic] == readers + (topic in chain.record_topics), topic
+    assert counts == {'/robot1/odom': 2, '/robot2/odom': 3, '/robot3/odom': 1}

@@ -24,6 +24,7 @@ import subprocess
 import sys
 import threading
 import time
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -202,6 +203,21 @@ def test_discovery_range_comes_from_the_option_the_variable_or_localhost(capsys)
     assert 'warning' in capsys.readouterr().err
     orchestrator.discovery_range('LOCALHOST', {'FASTDDS_BUILTIN_TRANSPORTS': 'SHM'})
     assert capsys.readouterr().err == ''
+
+
+def test_a_teardown_hang_is_a_warning_and_other_unclean_stops_are_problems():
+    def proc(label, stop_signal, stop_code):
+        return SimpleNamespace(label=label, stop_signal=stop_signal, stop_code=stop_code,
+                               log_path=f'{label}.log', tail=lambda: 'last line')
+    run = SimpleNamespace(procs=[proc('clean', signal.SIGINT, 0),
+                                 proc('hung', signal.SIGINT, -signal.SIGALRM),
+                                 proc('failed', signal.SIGINT, 1),
+                                 proc('killed', signal.SIGKILL, -signal.SIGKILL)])
+    hangs = orchestrator.Orchestrator.teardown_hangs(run)
+    problems = orchestrator.Orchestrator.shutdown_problems(run)
+    assert len(hangs) == 1 and hangs[0].startswith('warning: node hung hung in its DDS teardown')
+    assert [line.split()[1] for line in problems] == ['failed', 'killed']
+    assert 'exit code 1 after SIGINT' in problems[0]
 
 
 def test_overrides_are_validated_and_written(tmp_path):

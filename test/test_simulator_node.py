@@ -264,7 +264,7 @@ def test_parse_accel_matches_rclpy(frame_id):
 
 def test_odometry_buffer_round_trips_through_rclpy():
     robot = UnicycleRobot(1.25, -0.5, 2.5, v=0.3, omega=-0.7, v_lat=0.01)
-    sim_robot = SimRobot('robot7', robot, True, (0.0, 0.0), 'odom_world')
+    sim_robot = SimRobot('robot7', robot, True, 0, (0.0, 0.0), 'odom_world')
     sim_robot.fill(42, 999_999_999)
     msg = deserialize_message(bytes(sim_robot.odom), Odometry)
     assert stamp_ns(msg.header.stamp) == 42 * NS + 999_999_999
@@ -505,7 +505,8 @@ def call(ros, sim, service):
 
 def test_start_and_reset_services(tmp_path, sims, ros_factory):
     params = {'use_sim_time': True, 'robots': ['robot1'], 'autostart': False, 'seed': 8,
-              'robot1.pose': [1.0, 2.0, 0.5], 'robot1.velocity': [0.2, 0.0]}
+              'robot1.pose': [1.0, 2.0, 0.5], 'robot1.velocity': [0.2, 0.0],
+              'robot1.odom_subscribers': 2}
     command, period_ns = (0.5, 0.3), 10_000_000
     ros = ros_factory(73)
     responder = Responder(ros, {'robot1': command})
@@ -515,7 +516,14 @@ def test_start_and_reset_services(tmp_path, sims, ros_factory):
     responder.enable()
     ros.spin_for(0.5)
     assert odom.log['robot1'] == []           # autostart false: waits for ~/start
-    assert call(ros, sim, 'start').success
+    # Its odometry writer must have matched two subscriptions first: one is not enough.
+    refused = call(ros, sim, 'start')
+    assert not refused.success
+    assert re.fullmatch(r'waiting for /robot1/odom: [01] of 2 subscriptions matched',
+                        refused.message), refused.message
+    second = OdomLog(ros, ['robot1'])
+    ros.spin_until(lambda: call(ros, sim, 'start').success, 30.0, 'the start', sim)
+    assert second.log['robot1'] and second.log['robot1'][0][0] == 0   # step 0 reached it
     ros.spin_until(lambda: odom.last_stamp('robot1') >= 30 * period_ns, 30.0, 'steps', sim)
     assert call(ros, sim, 'reset').success
     initial = odom_fields(offline_robot(params, 'robot1').state)
@@ -572,6 +580,8 @@ def test_two_uncontrolled_robots_publish_odometry_and_min_distance(tmp_path, sim
     ({'robot1.posee': [0.0, 0.0, 0.0]}, 'robot1.posee'),
     ({'robot1.pose': [0.0, 0.0]}, 'robot1.pose'),
     ({'robot1.fluctuation': [0.5, 1.5]}, 'robot1.fluctuation'),
+    ({'robot1.odom_subscribers': -1}, 'robot1.odom_subscribers'),
+    ({'clock_subscribers': 0.5}, 'clock_subscribers'),
 ])
 def test_bad_parameters_exit_2_naming_the_parameter(tmp_path, sims, bad, name):
     params = {'robots': ['robot1']}
