@@ -372,14 +372,28 @@ CPU_PER_STEP = re.compile(r'\[([\w.]+)\]: exiting: (\d+) (?:steps done|controlle
                           r'(\d+) µs (?:process )?CPU per step')
 
 
+RECORDER_CPU = re.compile(r"closed: (\d+) messages on .*, ([\d.]+) µs process CPU per message")
+
+
 def cpu_per_step(log_dir):
-    """Return {node: µs of process CPU per step} from the nodes' exit logs."""
-    out = {}
+    """Return {node: µs of process CPU per step} from the nodes' exit logs.
+
+    The recorder logs its CPU per message; per step it is that times its messages over the
+    simulator's steps (key 'recorder').
+    """
+    out, steps, recorder_us = {}, None, None
     for path in sorted(Path(log_dir).glob('*.log')):
         for line in path.read_text(encoding='utf-8', errors='replace').splitlines():
             found = CPU_PER_STEP.search(line)
             if found:
                 out[found.group(1)] = int(found.group(3))
+                if found.group(1) == 'unicycle_sim':
+                    steps = int(found.group(2))
+            found = RECORDER_CPU.search(line)
+            if found:
+                recorder_us = int(found.group(1)) * float(found.group(2))
+    if recorder_us is not None and steps:
+        out['recorder'] = round(recorder_us / steps)
     return out
 
 
@@ -392,8 +406,12 @@ def _cpu_detail(cpu, single):
         return 'CPU per step: not in the logs'
     fol_total = max(fol) if single else sum(fol)
     each = 'one process' if single else f'{statistics.median(fol):.0f} each'
-    return (f'CPU µs/step: sim {sim}, leader {lead}, followers {fol_total} ({each}); '
-            f'these nodes {sim + lead + fol_total} (recorder, orchestrator not counted)')
+    nodes = sim + lead + fol_total
+    text = (f'CPU µs/step: sim {sim}, leader {lead}, followers {fol_total} ({each}); '
+            f'these nodes {nodes}')
+    if 'recorder' in cpu:
+        text += f', with the recorder {nodes + cpu["recorder"]} (recorder {cpu["recorder"]})'
+    return text + ' (orchestrator not counted)'
 
 
 def lockstep_rows(scenario, domains, work, followers=(2, 5, 10, 20), duration=10.0,

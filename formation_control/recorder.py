@@ -157,6 +157,7 @@ class Recorder(Node):
         self._ignored = set()
         self._warned = set()
         self._closed = False
+        self._cpu_start = time.process_time()    # after the imports: the recording's own cost
         self._use_sim_time = bool(self.get_parameter('use_sim_time').value)
         self._sim_ns = 0
         if self._use_sim_time and self._wanted and CLOCK_TOPIC not in self._wanted:
@@ -291,9 +292,12 @@ class Recorder(Node):
         finally:
             self.bag.close()
         counts = self.bag.topic_counts
+        total = sum(counts.values())
+        cpu = (f', {(time.process_time() - self._cpu_start) / total * 1e6:.1f} µs process CPU '
+               'per message' if total else '')
         lines = [f'{topic}: {count} messages' for topic, count in counts.items()]
-        lines.append(f"bag '{self.bag.path}' closed: {sum(counts.values())} messages on "
-                     f'{len(counts)} topics ({drained} taken at shutdown)')
+        lines.append(f"bag '{self.bag.path}' closed: {total} messages on "
+                     f'{len(counts)} topics ({drained} taken at shutdown){cpu}')
         return lines
 
 

@@ -280,7 +280,7 @@ def test_drain_records_what_the_executor_has_not_handed_over(tmp_path, monkeypat
             publisher.publish(msg)
         assert publisher.wait_for_all_acked(Duration(seconds=20))
         lines = recorder.close()  # nothing was spun: every message is still waiting
-        assert lines[-1].endswith('(200 taken at shutdown)'), lines
+        assert 'closed: 200 messages on 1 topics (200 taken at shutdown)' in lines[-1], lines
         assert '/clock: 200 messages' in lines
         other.destroy_node()
         recorder.destroy_node()
