@@ -475,20 +475,21 @@ def flush_publishers(publishers, timeout=5.0):
 
     Called before a node is destroyed (with ``node.publishers``): a reliable reader that lags
     (the recorder on a busy machine) still gets the last messages instead of losing them with
-    the writer. Returns True when everything was acknowledged in time.
+    the writer. Returns the topics whose readers did not acknowledge everything in time
+    ([] when all did); the rest of the budget's publishers are not waited for then.
     """
     from rclpy.duration import Duration
+    publishers = list(publishers)
     deadline = time.monotonic() + timeout
-    for pub in publishers:
+    for k, pub in enumerate(publishers):
         left = deadline - time.monotonic()
-        if left <= 0.0:
-            return False
         try:
-            if not pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9))):
-                return False
+            if left <= 0.0 or not pub.wait_for_all_acked(
+                    Duration(nanoseconds=int(left * 1e9))):
+                return [p.topic_name for p in publishers[k:]]
         except _rclpy.RCLError:        # the context is gone: nothing more can be confirmed
-            return False
-    return True
+            return [p.topic_name for p in publishers[k:]]
+    return []
 
 
 def spin(nodes, stop=None):
@@ -558,7 +559,11 @@ def run(factories, args=None, name='node', shutdown_timeout=7.0, teardown_timeou
                 if code == 0 and summary is not None and rclpy.ok():
                     node.get_logger().info(f'exiting: {summary()}')
                 if code == 0 and rclpy.ok():
-                    flush_publishers(node.publishers)
+                    unconfirmed = flush_publishers(node.publishers)
+                    if unconfirmed:
+                        node.get_logger().warning(
+                            'not every reader acknowledged everything within 5 s (the last '
+                            'messages may be lost to it): ' + ', '.join(unconfirmed))
         finally:
             faulthandler.cancel_dump_traceback_later()
         # SIGALRM's default action ends the process; faulthandler's handler (chained) dumps the

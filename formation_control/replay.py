@@ -235,7 +235,7 @@ class Player:
         publishers = list(self.publishers.values())
         if self.clock_pub is not None:
             publishers.append(self.clock_pub)
-        return flush_publishers(publishers, timeout)
+        return not flush_publishers(publishers, timeout)
 
 
 def build_parser():

@@ -823,7 +823,11 @@ class SimulatorNode(Node):
         """Publish the final minimum distance and log the run's summary."""
         if rclpy.ok(context=self.context):
             self._publish_min_distance()
-            flush_publishers(self.publishers)
+            unconfirmed = flush_publishers(self.publishers)
+            if unconfirmed:
+                self.get_logger().warning('not every reader acknowledged everything within '
+                                          '5 s (the last messages may be lost to it): '
+                                          + ', '.join(unconfirmed))
         counts = [(f'/{r.name}/odom', r.published) for r in self.robots]
         if self._clock_pub is not None:
             counts.append(('/clock', self.clock_published))

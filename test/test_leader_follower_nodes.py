@@ -677,6 +677,45 @@ def test_bad_start_parameters_exit_2_naming_the_parameter(nodes):
         assert len(lines) == 1 and name in lines[0] and 'ERROR' in lines[0], (name, err)
 
 
+ACK_READER = """
+import rclpy
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from std_msgs.msg import Float64
+rclpy.init()
+node = rclpy.create_node('ack_reader')
+node.create_subscription(Float64, '/acked', lambda msg: None,
+                         QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE))
+rclpy.spin(node)
+"""
+
+
+def test_flush_names_the_publishers_a_stopped_reader_has_not_acknowledged(ros_factory):
+    """A reader in a SIGSTOPped process acknowledges nothing: the flush says which topic."""
+    from std_msgs.msg import Float64
+    ros = ros_factory(89)
+    reliable = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+    pub = ros.node.create_publisher(Float64, '/acked', reliable)
+    quiet = ros.node.create_publisher(Float64, '/unread', reliable)   # no reader: nothing owed
+    env = dict(os.environ, ROS_DOMAIN_ID='89')
+    proc = subprocess.Popen([sys.executable, '-c', ACK_READER], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        ros.spin_until(lambda: pub.get_subscription_count() == 1, 30.0, 'the reader')
+        pub.publish(Float64(data=1.0))
+        assert conversions.flush_publishers([quiet, pub], timeout=20.0) == []
+        os.kill(proc.pid, signal.SIGSTOP)
+        for k in range(10):
+            pub.publish(Float64(data=float(k)))
+        start = time.monotonic()
+        assert conversions.flush_publishers([quiet, pub], timeout=1.0) == ['/acked']
+        assert time.monotonic() - start < 5.0
+        os.kill(proc.pid, signal.SIGCONT)
+        assert conversions.flush_publishers([pub, quiet], timeout=20.0) == []
+    finally:
+        proc.kill()
+        proc.wait()
+
+
 HUNG_TEARDOWN = """
 import sys, time
 from rclpy.node import Node
