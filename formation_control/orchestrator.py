@@ -22,7 +22,8 @@
    ``/unicycle_sim/start`` until the simulator's writers have matched every subscription.
 5. Shows progress on one line (stderr) unless ``--quiet``; ends when /clock reaches the
    duration (lockstep) or after the wall-clock duration (realtime), and stops the nodes
-   gracefully (SIGINT, then SIGTERM, then SIGKILL to each process group), the recorder last.
+   gracefully (SIGINT, then SIGTERM, then SIGKILL to each process group): the controllers,
+   then the simulator, the recorder last.
 6. Prints the metrics table (formation_control.metrics, computed from the bag by
    formation_control.run_analysis), the minimum inter-robot distance, the real-time factor,
    missed lockstep steps and the bag's path, and writes metrics.json.
@@ -1098,12 +1099,20 @@ class Orchestrator:
                     self.monitor.close()
 
     def shutdown(self):
-        """Stop the nodes: everything but the recorder first, then the recorder."""
-        others = [p for p in self.procs if p.spec.role != 'recorder']
+        """Stop the controllers, then the simulator (and a discovery server), then the recorder.
+
+        Each stage's exit flush waits for its readers' acknowledgements, so the readers must
+        still be there: stopped together with the simulator, every follower's cmd_accel flush
+        of a 10-follower lockstep run over UDP timed out (8 of 8 runs), in this order none did
+        (3 runs).
+        """
+        controllers = [p for p in self.procs if p.spec.role in ('leader', 'follower')]
         recorder = [p for p in self.procs if p.spec.role == 'recorder']
+        rest = [p for p in self.procs if p not in controllers and p not in recorder]
         for proc in self.procs:
             proc.respawn_at = None
-        stop_processes(others)
+        stop_processes(controllers)
+        stop_processes(rest)
         if recorder and recorder[0].group_alive():
             deadline = time.monotonic() + RECORDER_GRACE
             while time.monotonic() < deadline and recorder[0].poll() is None:
