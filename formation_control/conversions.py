@@ -492,6 +492,16 @@ def flush_publishers(publishers, timeout=5.0):
     return []
 
 
+def flush_and_report(node, timeout=5.0):
+    """Flush ``node``'s publishers; warn on its logger naming the topics not confirmed."""
+    unconfirmed = flush_publishers(node.publishers, timeout)
+    if unconfirmed:
+        node.get_logger().warning(f'not every reader acknowledged everything within '
+                                  f'{timeout:g} s (the last messages may be lost to it): '
+                                  + ', '.join(unconfirmed))
+    return unconfirmed
+
+
 def spin(nodes, stop=None):
     """Drive ``nodes`` with one EventsExecutor until shutdown or until ``stop`` is non-empty."""
     from rclpy.experimental import EventsExecutor
@@ -559,11 +569,7 @@ def run(factories, args=None, name='node', shutdown_timeout=7.0, teardown_timeou
                 if code == 0 and summary is not None and rclpy.ok():
                     node.get_logger().info(f'exiting: {summary()}')
                 if code == 0 and rclpy.ok():
-                    unconfirmed = flush_publishers(node.publishers)
-                    if unconfirmed:
-                        node.get_logger().warning(
-                            'not every reader acknowledged everything within 5 s (the last '
-                            'messages may be lost to it): ' + ', '.join(unconfirmed))
+                    flush_and_report(node)
         finally:
             faulthandler.cancel_dump_traceback_later()
         # SIGALRM's default action ends the process; faulthandler's handler (chained) dumps the

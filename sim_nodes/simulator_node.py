@@ -53,7 +53,7 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from std_msgs.msg import Float64
 from std_srvs.srv import Trigger
 
-from formation_control.conversions import flush_publishers, STATE_QOS
+from formation_control.conversions import flush_and_report, STATE_QOS
 from sim_nodes.unicycle import Disturbance, draw_fluctuation, odom_fields, UnicycleRobot
 
 NODE_NAME = 'unicycle_sim'
@@ -526,10 +526,10 @@ class SimulatorNode(Node):
                 lines.append(f'/{r.name}/odom: {have} of {need} subscriptions matched')
             if r.controlled and r.sub.get_publisher_count() == 0:
                 lines.append(f'{r.sub.topic_name}: no publisher matched')
-        if self._clock_pub is not None and \
-                self._clock_pub.get_subscription_count() < self.clock_subscribers:
-            lines.append(f'/clock: {self._clock_pub.get_subscription_count()} of '
-                         f'{self.clock_subscribers} subscriptions matched')
+        if self._clock_pub is not None:
+            have = self._clock_pub.get_subscription_count()
+            if have < self.clock_subscribers:
+                lines.append(f'/clock: {have} of {self.clock_subscribers} subscriptions matched')
         return lines
 
     def _check_autostart(self):
@@ -823,11 +823,7 @@ class SimulatorNode(Node):
         """Publish the final minimum distance and log the run's summary."""
         if rclpy.ok(context=self.context):
             self._publish_min_distance()
-            unconfirmed = flush_publishers(self.publishers)
-            if unconfirmed:
-                self.get_logger().warning('not every reader acknowledged everything within '
-                                          '5 s (the last messages may be lost to it): '
-                                          + ', '.join(unconfirmed))
+            flush_and_report(self)
         counts = [(f'/{r.name}/odom', r.published) for r in self.robots]
         if self._clock_pub is not None:
             counts.append(('/clock', self.clock_published))

@@ -794,9 +794,9 @@ def test_ten_followers_realtime_with_recording_lose_nothing(tmp_path):
         assert abs(p['p50'] - 0.01) <= 0.002, (node, p)
 
 
-@pytest.mark.xfail(reason='open: 1 of 8 runs since the recorder fix lost 104 of robot1\'s '
-                          'cmd_accel messages (clean-clone CI, all else recorded); see the '
-                          'README "Faults and bad input"', strict=False)
+@pytest.mark.xfail(reason='open: rare losses on topics with several readers (104 of robot1\'s '
+                          'cmd_accel in 1 of 8 runs, the last 412 of robot7\'s formation/error '
+                          'in 1 of 22); see the README "Faults and bad input"', strict=False)
 def test_ten_followers_lockstep_over_udp_lose_nothing(tmp_path, monkeypatch):
     """Lockstep sends about 10,000 messages/s: the recorder may lag the publishers by seconds.
 
