@@ -24,7 +24,7 @@
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
   <!--
-    Also needed at run time, but without rosdep keys (install them with pip, see README.md
+    Also needed at run time, but without rosdep keys (install them with pip, see doc/setup.md
     and setup.py): mcap (MCAP bag writing/reading) and rosbags (reading/typing rosbag2 bags).
   -->
 

@@ -80,7 +80,7 @@ def measure(state):
 
 
 def lumped_disturbance(fs, u_k, u_i, robot_k, robot_i, t):
-    """Return the true d_ℓ = ÿ − G u_k = G Δ_k u_k + L̃ ũ_i + F + P at time t (DERIVATION §7).
+    """Return the true d_ℓ = ÿ − G u_k = G Δ_k u_k + L̃ ũ_i + F + P at t (doc/derivation.md §7).
 
     ``fs.output_acceleration(ũ_k, ũ_i, π_i(t), π_k(t)) − fs.apply_decoupling(*u_k)``, inlined
     with the same operations in the same order (bit-identical; the offline loop's hot path).

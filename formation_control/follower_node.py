@@ -18,7 +18,7 @@ Time modes (parameter ``mode``):
   than ``odom_timeout``, non-finite, with a stamp going backwards or a wrong frame_id gives
   ``Follower.brake`` and a throttled warning.
 
-Parameters: see the README section ``follower_controller``. Bad parameters at start: one
+Parameters: doc/follower_controller.md. Bad parameters at start: one
 error line naming the parameter, exit code 2.
 """
 

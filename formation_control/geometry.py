@@ -1,4 +1,4 @@
-"""Formation geometry and the input–output model of a leader–follower pair (DERIVATION §2–4).
+"""Formation geometry and input–output model of a leader–follower pair (doc/derivation.md §2–4).
 
 Pure Python floats (no numpy, no rclpy): one pair's geometry costs a few microseconds.
 
@@ -66,7 +66,7 @@ class RobotMeasurement:
 
 
 class FormationState:
-    """Measured formation variables of one pair (DERIVATION §2–3).
+    """Measured formation variables of one pair (doc/derivation.md §2–3).
 
     l (m), psi (rad, wrapped), gamma (rad), l_dot (m/s), psi_dot (rad/s), alpha (rad, world
     bearing of p̄_k from p_i) and alpha_dot (rad/s).
@@ -121,7 +121,7 @@ class FormationState:
         return ((-math.cos(self.psi), 0.0), (math.sin(self.psi) / self.l, -1.0))
 
     def velocity_products(self):
-        """Return F = (F1, F2), the velocity-product term of ÿ (slip allowed, DERIVATION §4).
+        """Return F = (F1, F2), the velocity-product term of ÿ (with slip, doc/derivation.md §4).
 
         With c_n = ω_n J ṗ_n and δc = c_k − c_i:
         F1 = l α̇² + δc·e(α) − r ω_k² cos γ,
@@ -139,7 +139,7 @@ class FormationState:
         return f1, f2
 
     def disturbance_term(self, pi_leader, pi_follower):
-        """Return P = (P1, P2) for the robots' disturbances π = (π_x, π_y, π_θ) (DERIVATION §4).
+        """Return P = (P1, P2) for the disturbances π = (π_x, π_y, π_θ) (doc/derivation.md §4).
 
         P1 = (π_k,xy − π_i,xy)·e(α) + r π_kθ sin γ,
         P2 = ((π_k,xy − π_i,xy)·e⊥(α) + r π_kθ cos γ) / l − π_iθ.

@@ -14,7 +14,7 @@ Time modes (parameter ``mode``):
   first odometry stamp); odometry older than ``odom_timeout`` gives a braking command
   (a = −2 v, β = −2 ω) and a throttled warning.
 
-Parameters: see the README section ``leader_trajectory``.
+Parameters: doc/leader_trajectory.md.
 """
 
 import math

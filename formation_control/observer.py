@@ -1,4 +1,4 @@
-"""Sampled-data nonlinear disturbance observer (NDOB) of DERIVATION §7.
+"""Sampled-data nonlinear disturbance observer (NDOB) of doc/derivation.md §7.
 
 The formation output obeys ÿ = G u + d_ℓ, with d_ℓ = L̃ũ_i + F + P + GΔ_k u the lumped
 disturbance (leader's unknown accelerations, velocity products, both robots' disturbances and

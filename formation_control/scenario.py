@@ -1,4 +1,4 @@
-"""Scenario files: one YAML file drives a whole formation run (DESIGN §5).
+"""Scenario files: one YAML file drives a whole formation run (doc/design.md §5).
 
 ``load_scenario(path)`` reads and validates a file and returns a ``Scenario``; any problem
 raises ``ScenarioError`` naming the key (e.g. ``robots.robot2.desired.l``) and the reason,
@@ -32,7 +32,7 @@ before anything starts. Angles may be written as numbers or as simple expression
         disturbance: {amplitude: [0.2, 0.2, 0.2], frequency: 0.5}
     record: {topics: []}        # empty: every topic
 
-Optional hosts (formation_control.hosts, README "Running across hosts"): ``host: NAME`` per
+Optional hosts (formation_control.hosts, doc/hosts.md): ``host: NAME`` per
 robot (default ``local``: this machine's own network) and, at the top level::
 
     hosts:                      # network namespaces the run creates, one per host

@@ -9,7 +9,7 @@ Leader law (LeaderController), accelerations for the dynamic unicycle:
     a = v̇_r + k_v (v_c − v),      β = ω̇_r + k_ω (ω_c − ω),
 
 with (v_c, ω_c) = (v_r, ω_r) for velocity references — for the paper's circle this is
-a = 5 (0.5 − v), β = 5 (1 − ω) (DERIVATION §8) — and, for pose references, Kanayama's
+a = 5 (0.5 − v), β = 5 (1 − ω) (doc/derivation.md §8) — and, for pose references, Kanayama's
 tracking law on the pose error expressed in the leader's body frame,
 
     e_x = cos θ (x_r − x) + sin θ (y_r − y),  e_y = −sin θ (x_r − x) + cos θ (y_r − y),

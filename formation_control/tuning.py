@@ -4,7 +4,7 @@ Run ``python -m formation_control.tuning [SCENARIO]``. The rule, the same for ev
 
 1. the convergence speed is fixed beforehand, not tuned: baselines on the linear surface
    s = ė0 + c_s e0 use c_s = 1 s⁻¹, so the error decays as exp(−t) and reaches 2 % after
-   ln 50 ≈ 3.9 s, beside the DIT-SMC's 3.5 s set by (γ, λ, a1, a2) (DERIVATION §5);
+   ln 50 ≈ 3.9 s, beside the DIT-SMC's 3.5 s set by (γ, λ, a1, a2) (doc/derivation.md §5);
    ``dit_smc`` keeps the paper's surface;
 2. the robustness gains (K, or super-twisting's k1, k2) are picked from the grid below at the
    scenario's control period: the set with the smallest worst steady error

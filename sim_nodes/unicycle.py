@@ -3,7 +3,7 @@
 Pure Python (no rclpy): the simulator node and the offline closed loop both step robots
 through this module, which is what makes a lockstep run reproduce the offline loop exactly.
 
-Model (DERIVATION.md §1), for one robot with effective input ũ = (I + Δ)u, u = [a, β]
+Model (doc/derivation.md §1), for one robot with effective input ũ = (I + Δ)u, u = [a, β]
 (m/s², rad/s²) and disturbance π = [π_x, π_y, π_θ]:
 
     p̈ = ã e(θ) + ω J ṗ + π_xy,        θ̈ = β̃ + π_θ,

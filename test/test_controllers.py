@@ -1,4 +1,4 @@
-"""Controllers and the NDOB against DERIVATION §5–7.
+"""Controllers and the NDOB against doc/derivation.md §5–7.
 
 Closed forms, an independent numpy implementation of the law, the paper's sign error, and
 parameter validation.
@@ -115,12 +115,12 @@ def test_printed_sign_diverges_where_the_corrected_law_converges(paper, monkeypa
         bad = printed.followers[name]
         assert abs(good['e_l'][-1]) < 2e-3
         assert abs(good['e_psi'][-1]) < 5e-3
-        # as printed, the follower leaves the formation (DERIVATION §6: l ≈ 2.2–2.4 m)
+        # as printed, the follower leaves the formation (doc/derivation.md §6: l ≈ 2.2–2.4 m)
         assert np.nanmax(np.abs(bad['e_l'])) > 5 * desired_l
 
 
 def test_settling_time_matches_the_analytic_estimate(paper):
-    """2 % settling of dit_smc_ndob within 10 % of t1 (1 − 0.02^{1−a2}) (DERIVATION §5)."""
+    """2 % settling of dit_smc_ndob within 10 % of t1 (1 − 0.02^{1−a2}) (doc/derivation.md §5)."""
     run = simulate(paper)
     metrics = run.metrics()
     ctrl = CONTROLLERS['dit_smc_ndob']
@@ -134,7 +134,7 @@ def test_settling_time_matches_the_analytic_estimate(paper):
         measured = metrics[name]['settling_time_2pct']
         assert measured is not None
         assert abs(measured - estimate) <= 0.1 * estimate, (name, measured, estimate)
-    # the paper scenario's own numbers (DERIVATION §5): 3.51 s (f2) and 3.37 s (f3)
+    # the paper scenario's own numbers (doc/derivation.md §5): 3.51 s (f2) and 3.37 s (f3)
     assert settling_estimate(0.3 * math.pi, 4.0, 1.0, 7 / 9) == pytest.approx(3.51, abs=0.01)
 
 

@@ -1,6 +1,6 @@
 """Faults and bad input (issue 5): the formation keeps working, the bag keeps its data.
 
-One test per fault of the README's table (section "Faults and bad input"); each injects the
+One test per fault of the table in doc/faults.md; each injects the
 fault into real processes talking DDS and checks the defined behaviour from what they
 recorded (the MCAP bag), logged and returned:
 
@@ -796,7 +796,7 @@ def test_ten_followers_realtime_with_recording_lose_nothing(tmp_path):
 
 @pytest.mark.xfail(reason='open: rare losses on topics with several readers (104 of robot1\'s '
                           'cmd_accel in 1 of 8 runs, the last 412 of robot7\'s formation/error '
-                          'in 1 of 22); see the README "Faults and bad input"', strict=False)
+                          'in 1 of 22); see doc/faults.md', strict=False)
 def test_ten_followers_lockstep_over_udp_lose_nothing(tmp_path, monkeypatch):
     """Lockstep sends about 10,000 messages/s: the recorder may lag the publishers by seconds.
 

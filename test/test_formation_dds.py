@@ -55,5 +55,5 @@ def test_smooth_controller_through_dds_equals_offline(tmp_path):
     scenario = load_scenario(PAPER).with_controller('smooth_dit_smc_ndob')
     dds, _ = _run_and_offline([PAPER, '--controller', 'smooth_dit_smc_ndob', '--domain-id', 109],
                               scenario, 9.0, tmp_path / 'runs')
-    for follower in ('robot2', 'robot3'):    # it settles (DERIVATION §5: about 3.5 s)
+    for follower in ('robot2', 'robot3'):    # it settles (doc/derivation.md §5: about 3.5 s)
         assert 3.0 < dds[follower]['settling_time_2pct'] < 4.0, dds[follower]

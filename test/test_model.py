@@ -1,4 +1,4 @@
-"""The robot model and the input–output model ÿ = G ũ_k + L̃ ũ_i + F + P (DERIVATION §1–4).
+"""The robot model and the input–output model ÿ = G ũ_k + L̃ ũ_i + F + P (doc/derivation.md §1–4).
 
 Second derivatives of l and ψ are taken by finite differences of positions along simulated
 trajectories and compared with the closed forms; the Jacobians of ÿ with respect to the inputs

@@ -12,8 +12,8 @@
   lost; the real-time factors are printed.
 * Realtime, one host against three hosts, the same scenario one after the other: both
   converge (|e_l| < 2 cm, |e_psi| < 0.1 rad over the last 2 s), both hold the control
-  period (p50); the test prints the metrics and the loop timing side by side (README
-  "Running across hosts").
+  period (p50); the test prints the metrics and the loop timing side by side
+  (doc/hosts.md).
 * A partition in realtime: robot2's host loses its link for 2 s; the follower brakes on its
   stale odometry, its commands and formation topics have a gap in the bag, it rejoins when the
   link is back and the formation re-converges; the orchestrator's summary reports all that.

@@ -111,7 +111,7 @@ def test_dit_smc_ndob_settles_for_both_followers(study):
         for follower in FOLLOWERS:
             m = data[period]['dit_smc_ndob'][follower]
             assert m['settling_time_2pct'] is not None, (period, follower)
-            # DERIVATION §5/§9: ≈3.5 s, fixed by the surface, nearly independent of the period
+            # doc/derivation.md §5, §9: ≈3.5 s, fixed by the surface, nearly independent of T_c
             assert 2.5 < m['settling_time_2pct'] < 5.0, (period, follower, m)
 
 

@@ -3,7 +3,7 @@
 # follows the leader itself: as a chain (each behind the one before) the column is not string
 # stable under l-psi control — a follower directly behind must turn at (l/r) times its
 # leader's yaw acceleration to keep the bearing, so yaw motion grows about tenfold per level
-# and the offline loop diverges from the fifth robot on (see the README). Followers start
+# and the offline loop diverges from the fifth robot on (see doc/controllers.md). Followers start
 # 5 cm off their places; disturbances as the paper's (36).
 name: column10
 description: Ten-robot column behind the leader on a figure-eight

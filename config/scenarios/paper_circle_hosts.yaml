@@ -1,12 +1,13 @@
 # The paper scenario (paper_circle.yaml) on three hosts: the simulator, the leader and the
 # recorder on host base, each follower's controller on its own host (pc2, pc3). formation-run
 # makes the hosts as network namespaces joined by a bridge (formation_control.hosts); DDS
-# between them runs over UDPv4 only. README "Running across hosts".
+# between them runs over UDPv4 only. See doc/hosts.md.
 # The seed paper's Section 4 scenario: a leader on a circle (v = 0.5 m/s, ω = 1 rad/s) and two
 # followers that converge to l = 0.13 m / 0.26 m at ψ = π/2, under parameter fluctuations
-# (35) and sinusoidal disturbances (36). Values the paper leaves out are ours (DERIVATION §8,
-# §10 item 18): NDOB gain c = 50 rad/s, leader loop gains 5, robots start at rest with the
-# leader's heading, Δ drawn once per robot from the seed, eq. (2) literally (slip allowed).
+# (35) and sinusoidal disturbances (36). Values the paper leaves out are ours
+# (doc/derivation.md §8, §10 item 18): NDOB gain c = 50 rad/s, leader loop gains 5, robots
+# start at rest with the leader's heading, Δ drawn once per robot from the seed, eq. (2)
+# literally (slip allowed).
 name: paper_circle_hosts
 description: Seed paper Section 4, three robots on a circle, on three hosts
 duration: 30.0

@@ -3,8 +3,8 @@
 A controller maps the measured formation state of one leader–follower pair and the reference
 (l_d, ψ_d and their first two derivatives) to the follower's acceleration command
 u = (a, β) (m/s², rad/s²). Every law here is written in the output space: it chooses a
-virtual input v (the wanted ÿ) and applies u = G(l, γ)⁻¹ v (DERIVATION §6). Internals (errors,
-sliding variables s, disturbance estimate d̂) stay on the object for logging.
+virtual input v (the wanted ÿ) and applies u = G(l, γ)⁻¹ v (doc/derivation.md §6). Internals
+(errors, sliding variables s, disturbance estimate d̂) stay on the object for logging.
 
 Parameters are plain Python values; ``spec`` lists each one's default and kind so nodes can
 declare ROS parameters from it and scenarios can be checked before anything starts.

@@ -1,6 +1,6 @@
 """Derivative-and-integral terminal sliding mode control (DIT-SMC), with and without the NDOB.
 
-The corrected law of DERIVATION §5–6 (the paper's (25)/(31) have the sign of K sign(s) + η s
+The corrected law of doc/derivation.md §5–6 (the paper's (25)/(31) have the sign of K sign(s) + η s
 reversed, which diverges). Per channel K ∈ {l, ψ}, a1 = p1/q1 ∈ (1, 2), a2 = q2/p2 ∈ (0, 1):
 
     e0 = y − y_d (ψ wrapped),   e1 = sig^{a1}(ė0) + Γ e0,
@@ -28,7 +28,7 @@ def settling_estimate(e0, gamma, lam, a2, level=0.02):
 
     During stage 1, e1 follows ė1 = −λ^{a2} sig^{a2}(e1) down to zero and e0 tracks e1/γ, so
     the error reaches the level near t1 (1 − level^{1−a2}), with
-    t1 = |e1(0)|^{1−a2} / (λ (1 − a2)) and e1(0) = γ e0(0) (DERIVATION §5; ė0(0) = 0).
+    t1 = |e1(0)|^{1−a2} / (λ (1 − a2)) and e1(0) = γ e0(0) (doc/derivation.md §5; ė0(0) = 0).
     """
     e1 = abs(gamma * e0)
     t1 = e1 ** (1.0 - a2) / (lam * (1.0 - a2))
@@ -92,7 +92,7 @@ class DitSmc(FormationController):
         # Anti-wind-up: a clipped step restarts the surface through the current state
         # (e_I = −e1/λ at the next step, so s = 0 there, as at t = 0). Freezing e_I instead
         # (conditional integration) leaves s away from 0 after a long saturation and was
-        # measured to diverge; plain integration winds up (README, "Input limits").
+        # measured to diverge; plain integration winds up (doc/controllers.md, "Input limits").
         if saturated:
             self.e_integral = None
         else:
@@ -153,7 +153,7 @@ class DitSmcNdob(DitSmc):
 
     name = 'dit_smc_ndob'
     uses_observer = True
-    # the paper's K = 2 on both channels; NDOB gain c = 50 rad/s (DERIVATION §7)
+    # the paper's K = 2 on both channels; NDOB gain c = 50 rad/s (doc/derivation.md §7)
     spec = dict(DitSmc.spec, K=('pair', (2.0, 2.0), 0.0), c=('pair', (50.0, 50.0), 0.0))
 
     def _configure(self):
@@ -183,7 +183,7 @@ class SmoothDitSmcNdob(DitSmcNdob):
     Same surface, observer and terms as ``dit_smc_ndob``, but sign(s_K) → sat(s_K / Φ_K) and
     s / ‖s‖₁ → s / max(‖s‖₁, Φ₁ + Φ₂): inside the layer the law is linear in s with gain K/Φ
     (plus η), outside it is the paper's law. The command is then continuous in the state, so
-    G⁻¹ no longer maps a ±K switching into ±K sin γ / r yaw accelerations (DERIVATION §6).
+    G⁻¹ no longer maps a ±K switching into ±K sin γ / r yaw accelerations (doc/derivation.md §6).
     The width is proportional to the control period, Φ_K = layer_rate_K · T_c, so the sampled
     loop gain T_c K/Φ = K/layer_rate is the same at every period (a fixed Φ tuned at 10 ms
     chatters again at 20 ms, measured).
@@ -195,7 +195,7 @@ class SmoothDitSmcNdob(DitSmcNdob):
     (layer_rate = (5, 8) s⁻¹, K = (2, 12), c = 100 rad/s) were chosen on the paper scenario
     at 10 ms: the ψ channel's layer gain K/Φ = 150 s⁻¹ keeps its steady error within 2× of
     ``dit_smc_ndob``, and a faster observer (c T_c = 1, stable with the exact sampled NDOB)
-    lowers the ripple it leaves. The README's controller table has the measured figures.
+    lowers the ripple it leaves. doc/controllers.md has the measured figures.
     """
 
     name = 'smooth_dit_smc_ndob'

@@ -1,7 +1,7 @@
 """DIT-SMC + NDOB written with small numpy arrays: an independent reference implementation.
 
-The same law as ``dit_smc.DitSmcNdob`` (DERIVATION §5–7), written the way the equations read,
-with 2-vectors and 2×2 matrices:
+The same law as ``dit_smc.DitSmcNdob`` (doc/derivation.md §5–7), written the way the equations
+read, with 2-vectors and 2×2 matrices:
 
     e1 = sig^{a1}(ė0) + Γ e0,  s = e1 + Λ e_I,  φ = Γ ė0 + Λ sig^{a2}(e1),  A = max(J, ε),
     v = ÿ_d − d̂ − K sign(s) − η s − k_e ‖φ‖₂ D⁻¹ A⁻¹ s / ‖s‖₁,   u = G⁻¹ v,

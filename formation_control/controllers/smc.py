@@ -1,7 +1,7 @@
 """Conventional sliding mode control on a linear surface, with and without the NDOB.
 
 Baselines for the DIT-SMC (the paper compares with the SMC and SMC + NDOB of its ref. [18],
-whose parameters it does not give; ours are tuned and reported in the README). Per channel:
+whose parameters it does not give; ours are tuned and reported in doc/controllers.md). Per channel:
 
     s = ė0 + c_s e0,     v = ÿ_d − F_ff − d̂ − c_s ė0 − K sign(s) − η s,     u = G⁻¹ v,
 
