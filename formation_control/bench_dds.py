@@ -28,7 +28,6 @@ import json
 import math
 import os
 from pathlib import Path
-import re
 import signal
 import statistics
 import struct
@@ -36,6 +35,8 @@ import subprocess
 import sys
 import tempfile
 import time
+
+from formation_control import exit_report
 
 NS = 1_000_000_000
 PING_TOPIC = '/bench/odom'
@@ -368,30 +369,21 @@ def _label(followers, one_process):
     return f'{followers} followers, {where}'
 
 
-CPU_PER_STEP = re.compile(r'\[([\w.]+)\]: exiting: (\d+) (?:steps done|controller steps).*? '
-                          r'(\d+) µs (?:process )?CPU per step')
-
-
-RECORDER_CPU = re.compile(r"closed: (\d+) messages on .*, ([\d.]+) µs process CPU per message")
-
-
 def cpu_per_step(log_dir):
-    """Return {node: µs of process CPU per step} from the nodes' exit logs.
+    """Return {node: µs of process CPU per step} from the nodes' exit reports.
 
-    The recorder logs its CPU per message; per step it is that times its messages over the
-    simulator's steps (key 'recorder').
+    The recorder reports its CPU per message; per step it is that times its messages over
+    the simulator's steps (key 'recorder'). The simulator's key is 'unicycle_sim'.
     """
     out, steps, recorder_us = {}, None, None
-    for path in sorted(Path(log_dir).glob('*.log')):
-        for line in path.read_text(encoding='utf-8', errors='replace').splitlines():
-            found = CPU_PER_STEP.search(line)
-            if found:
-                out[found.group(1)] = int(found.group(3))
-                if found.group(1) == 'unicycle_sim':
-                    steps = int(found.group(2))
-            found = RECORDER_CPU.search(line)
-            if found:
-                recorder_us = int(found.group(1)) * float(found.group(2))
+    for r in exit_report.read(log_dir):
+        if r.get('role') == 'simulator':
+            out['unicycle_sim'] = round(r.get('cpu_per_step_us', 0))
+            steps = r.get('steps')
+        elif r.get('role') == 'recorder' and 'cpu_per_message_us' in r:
+            recorder_us = sum(r['recorded'].values()) * r['cpu_per_message_us']
+        elif 'cpu_per_step_us' in r:
+            out[r['node'].lstrip('/').replace('/', '.')] = round(r['cpu_per_step_us'])
     if recorder_us is not None and steps:
         out['recorder'] = round(recorder_us / steps)
     return out
@@ -452,30 +444,24 @@ def lockstep_rows(scenario, domains, work, followers=(2, 5, 10, 20), duration=10
     return rows
 
 
-FOLLOWER_TIMING = re.compile(
-    r'\[([\w.]+)\]: exiting: .*period error p50 ([\d.]+) ms, p99 ([\d.]+) ms, max ([\d.]+) '
-    r'ms, timer rate ([\d.]+) Hz, odometry-to-command latency p50 ([\d.]+) ms, p99 ([\d.]+) ms')
-
-
 def follower_timing(log_dir):
     """Return the followers' own realtime timing (medians over the followers), in s and Hz.
 
-    From each follower's exit log: its control timer's rate and period error |Δt − T|
+    From each follower's exit report: its control timer's rate and period error |Δt − T|
     p50/p99/max, and the odometry-to-command latency p50/p99 (system time after the step's
     publications minus the odometry stamp, which the simulator takes from the system clock).
     """
     found = []
-    for path in sorted(Path(log_dir).glob('*.log')):
-        for line in path.read_text(encoding='utf-8', errors='replace').splitlines():
-            match = FOLLOWER_TIMING.search(line)
-            if match:
-                found.append([float(match.group(i)) for i in range(2, 8)])
+    for r in exit_report.of_role(exit_report.read(log_dir), 'follower'):
+        if 'period_error_s' in r and 'latency_s' in r:
+            e, lat = r['period_error_s'], r['latency_s']
+            found.append([e['p50'], e['p99'], e['max'], r['timer_rate_hz'], lat['p50'],
+                          lat['p99']])
     if not found:
-        raise RuntimeError(f'no follower timing in the exit logs of {log_dir}')
+        raise RuntimeError(f'no follower timing in the exit reports of {log_dir}')
     med = [statistics.median(column) for column in zip(*found)]
-    return {'followers': len(found), 'err_p50': med[0] / 1e3, 'err_p99': med[1] / 1e3,
-            'err_max': med[2] / 1e3, 'rate': med[3], 'lat_p50': med[4] / 1e3,
-            'lat_p99': med[5] / 1e3}
+    return {'followers': len(found), 'err_p50': med[0], 'err_p99': med[1],
+            'err_max': med[2], 'rate': med[3], 'lat_p50': med[4], 'lat_p99': med[5]}
 
 
 def recorder_loss(run_dir):

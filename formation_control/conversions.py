@@ -32,6 +32,7 @@ from rclpy.parameter import Parameter
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message, serialize_message
 
+from formation_control import exit_report
 from formation_control.controllers import ParameterError
 from formation_control.controllers.base import check_value
 
@@ -527,7 +528,8 @@ def run(factories, args=None, name='node', shutdown_timeout=7.0, teardown_timeou
 
     0 after Ctrl-C / SIGTERM, 2 when a node refused its parameters (it logged the one error
     line) or the ROS arguments are invalid. SIGINT and SIGTERM end the loop through our own
-    handlers, so the context is still up for each node's exit log (``node.summary()``).
+    handlers, so the context is still up for each node's exit log (``node.summary()``) and
+    its structured report (``node.exit_report()``, formation_control.exit_report).
 
     Two watchdogs dump the Python stacks and end a hung exit: while the nodes log and flush
     their last messages (``shutdown_timeout`` s), with exit code 1, a failure (messages may
@@ -565,9 +567,10 @@ def run(factories, args=None, name='node', shutdown_timeout=7.0, teardown_timeou
         faulthandler.dump_traceback_later(shutdown_timeout, exit=True)
         try:
             for node in nodes:
-                summary = getattr(node, 'summary', None)
-                if code == 0 and summary is not None and rclpy.ok():
-                    node.get_logger().info(f'exiting: {summary()}')
+                if code == 0 and hasattr(node, 'exit_report') and rclpy.ok():
+                    report = node.exit_report()
+                    node.get_logger().info(f'exiting: {node.summary(report)}')
+                    exit_report.write(report)
                 if code == 0 and rclpy.ok():
                     flush_and_report(node)
         finally:

@@ -262,36 +262,53 @@ class FollowerNode(Node):
             conv.finite('schedule.psi', psi)
         return list(zip(columns['t'], columns['l'], columns['psi']))
 
-    def summary(self):
-        """Return the exit log line: steps, brakes, saturation, CPU, periods, publications.
+    def exit_report(self):
+        """Return this node's exit figures (see formation_control.exit_report for the keys).
 
-        ``published:`` lists every topic with the number of messages this node published on
-        it (what a recorder of the run must hold).
+        ``published`` holds every topic with the number of messages this node published on
+        it: what a recorder of the run must hold.
         """
-        text = (f'{self.steps} controller steps, {self.brakes} braking commands, '
-                f'{self.follower.controller.saturation_count} saturated steps')
+        report = {'node': self.get_fully_qualified_name(), 'role': 'follower',
+                  'steps': self.steps, 'braking_commands': self.brakes,
+                  'saturated_steps': self.follower.controller.saturation_count}
         if self._cpu0 is not None and self.steps > 1:
-            cpu = (time.process_time() - self._cpu0) / (self.steps - 1)
-            text += f', {cpu * 1e6:.0f} µs process CPU per step'
+            report['cpu_per_step_us'] = (time.process_time() - self._cpu0) / (self.steps - 1) * 1e6
         ticks = sum(self._periods)
         if ticks:
             p50, p99, p100 = period_percentiles(self._periods, (0.5, 0.99, 1.0))
-            text += (f', control period p50 {p50 * 1e3:.1f} ms, p99 {p99 * 1e3:.1f} ms, '
-                     f'max {p100 * 1e3:.1f} ms ({ticks} periods)')
+            report['period_s'] = {'p50': p50, 'p99': p99, 'max': p100, 'count': ticks}
             e50, e99, e100 = error_percentiles(self._periods, self.period_ns, (0.5, 0.99, 1.0))
-            rate = ticks * 1e9 / (self._tick_ns - self._first_tick_ns)
-            text += (f', period error p50 {e50 * 1e3:.2f} ms, p99 {e99 * 1e3:.2f} ms, max '
-                     f'{e100 * 1e3:.1f} ms, timer rate {rate:.2f} Hz')
+            report['period_error_s'] = {'p50': e50, 'p99': e99, 'max': e100}
+            report['timer_rate_hz'] = ticks * 1e9 / (self._tick_ns - self._first_tick_ns)
         measured = sum(self._latency)
         if measured:
             l50, l99 = period_percentiles(self._latency, (0.5, 0.99))
-            text += (f', odometry-to-command latency p50 {l50 * 1e3:.2f} ms, p99 '
-                     f'{l99 * 1e3:.2f} ms ({measured} steps)')
+            report['latency_s'] = {'p50': l50, 'p99': l99, 'count': measured}
         ns = self.get_namespace().rstrip('/')
         counts = [('cmd_accel', self.commands_sent)]
         counts += [(f'formation/{name}', self.steps) for name in FORMATION_TOPICS]
         counts.append((SATURATION_TOPIC, self.saturated))
-        return text + '; published: ' + ', '.join(f'{ns}/{topic} {n}' for topic, n in counts)
+        report['published'] = {f'{ns}/{topic}': n for topic, n in counts}
+        return report
+
+    def summary(self, report=None):
+        """Return the exit log line: the exit report in words."""
+        r = self.exit_report() if report is None else report
+        text = (f'{r["steps"]} controller steps, {r["braking_commands"]} braking commands, '
+                f'{r["saturated_steps"]} saturated steps')
+        if 'cpu_per_step_us' in r:
+            text += f', {r["cpu_per_step_us"]:.0f} µs process CPU per step'
+        if 'period_s' in r:
+            p, e = r['period_s'], r['period_error_s']
+            text += (f', control period p50 {p["p50"] * 1e3:.1f} ms, p99 {p["p99"] * 1e3:.1f} '
+                     f'ms, max {p["max"] * 1e3:.1f} ms ({p["count"]} periods)')
+            text += (f', period error p50 {e["p50"] * 1e3:.2f} ms, p99 {e["p99"] * 1e3:.2f} ms, '
+                     f'max {e["max"] * 1e3:.1f} ms, timer rate {r["timer_rate_hz"]:.2f} Hz')
+        if 'latency_s' in r:
+            lat = r['latency_s']
+            text += (f', odometry-to-command latency p50 {lat["p50"] * 1e3:.2f} ms, p99 '
+                     f'{lat["p99"] * 1e3:.2f} ms ({lat["count"]} steps)')
+        return text + '; published: ' + ', '.join(f'{t} {n}' for t, n in r['published'].items())
 
     # --- helpers ---------------------------------------------------------------------------
     def _warn(self, key, text):

@@ -53,6 +53,8 @@ import sys
 import threading
 import time
 
+from formation_control import exit_report
+
 LOCAL = 'local'
 PREFIX = 'fc'
 SWITCH = 'switch'
@@ -727,7 +729,7 @@ def partition_effects(run, cut_t, restore_t, period):
 
 
 def _follower_log_brakes(orch, follower):
-    """Return (braking warnings, braking commands at exit) from a follower's log."""
+    """Return (braking warnings in its log, braking commands of its exit report)."""
     import re
     path = orch.run_dir / 'logs' / f'{follower}_follower_controller.log'
     try:
@@ -735,8 +737,9 @@ def _follower_log_brakes(orch, follower):
     except OSError:
         return None, None
     warnings = len(re.findall(r'braking: ', text))
-    found = re.findall(r'(\d+) braking commands', text)
-    return warnings, (int(found[-1]) if found else None)
+    reports = [r for r in exit_report.read(orch.run_dir / 'logs')
+               if r.get('node') == f'/{follower}/follower_controller']
+    return warnings, (reports[-1]['braking_commands'] if reports else None)
 
 
 def timing_lines(timing):

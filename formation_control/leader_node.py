@@ -187,15 +187,24 @@ class LeaderNode(Node):
         self._path_pub.publish(msg)
         self.paths_sent += 1
 
-    def summary(self):
-        """Return the exit log line: steps, braking commands, CPU per step, publications."""
-        text = f'{self.steps} controller steps, {self.brakes} braking commands'
+    def exit_report(self):
+        """Return this node's exit figures (see formation_control.exit_report for the keys)."""
+        report = {'node': self.get_fully_qualified_name(), 'role': 'leader',
+                  'steps': self.steps, 'braking_commands': self.brakes}
         if self._cpu0 is not None and self.steps > 1:
-            cpu = (time.process_time() - self._cpu0) / (self.steps - 1)
-            text += f', {cpu * 1e6:.0f} µs process CPU per step'
+            report['cpu_per_step_us'] = (time.process_time() - self._cpu0) / (self.steps - 1) * 1e6
         ns = self.get_namespace().rstrip('/')
-        return (text + f'; published: {ns}/cmd_accel {self.commands_sent}, '
-                f'{ns}/path {self.paths_sent}')
+        report['published'] = {f'{ns}/cmd_accel': self.commands_sent,
+                               f'{ns}/path': self.paths_sent}
+        return report
+
+    def summary(self, report=None):
+        """Return the exit log line: the exit report in words."""
+        r = self.exit_report() if report is None else report
+        text = f'{r["steps"]} controller steps, {r["braking_commands"]} braking commands'
+        if 'cpu_per_step_us' in r:
+            text += f', {r["cpu_per_step_us"]:.0f} µs process CPU per step'
+        return text + '; published: ' + ', '.join(f'{t} {n}' for t, n in r['published'].items())
 
     # --- helpers ---------------------------------------------------------------------------
     def _warn(self, key, text):

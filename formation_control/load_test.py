@@ -8,12 +8,12 @@ Writes a scenario of one leader (a circle, v = 0.5 m/s, ω = 0.25 rad/s) and ``-
 followers in a V behind it (pair k at l = 0.4 k m, ψ = ±3π/4, starting 5 cm off their places,
 ``smooth_dit_smc_ndob``, the paper's disturbances), runs it with ``formation-run`` in realtime
 (or ``--mode lockstep``; every node a process, the recorder recording every topic) and then
-compares, per
-topic, the messages each publisher says it published (the ``published ...`` lists of the
-nodes' exit logs: unicycle_sim, leader_trajectory, follower_controller) with the messages in
-the bag. It also reports each follower's control period (p50, p99, max: the node's own timer
-periods, from its exit log), the same percentiles of a bare Python loop at the control period
-run meanwhile in this process (what the machine's pauses alone cost), the run's CPU use and
+compares, per topic, the messages each publisher says it published (the ``published``
+counts of the nodes' exit reports, formation_control.exit_report: unicycle_sim,
+leader_trajectory, follower_controller) with the messages in the bag. It also reports each
+follower's control period (p50, p99, max: the node's own timer periods, from its exit
+report), the same percentiles of a bare Python loop at the control period run meanwhile in
+this process (what the machine's pauses alone cost), the run's CPU use and
 the formation's errors over the last third.
 
 Exit code 0 when every topic of every publisher is in the bag complete, 1 otherwise (or when
@@ -25,7 +25,6 @@ import json
 import math
 import os
 from pathlib import Path
-import re
 import subprocess
 import sys
 import tempfile
@@ -34,9 +33,7 @@ import time
 
 import yaml
 
-PUBLISHED = re.compile(r'published: (.*)$')
-PERIODS = re.compile(r'\[([\w.]+)\]: exiting: .*control period p50 ([\d.]+) ms, '
-                     r'p99 ([\d.]+) ms, max ([\d.]+) ms \((\d+) periods\)')
+from formation_control import exit_report
 
 
 def scenario_data(followers=10, duration=60.0, period=0.01, controller='smooth_dit_smc_ndob',
@@ -64,34 +61,17 @@ def scenario_data(followers=10, duration=60.0, period=0.01, controller='smooth_d
 
 
 def published_counts(log_dir):
-    """Return {topic: messages published} from the nodes' exit logs in ``log_dir``."""
-    counts = {}
-    for path in sorted(Path(log_dir).glob('*.log')):
-        if path.name == 'recorder.log':
-            continue
-        for line in path.read_text(encoding='utf-8', errors='replace').splitlines():
-            if 'exiting:' not in line:
-                continue
-            found = PUBLISHED.search(line)
-            if not found:
-                continue
-            for item in found.group(1).split(', '):
-                topic, _, number = item.rpartition(' ')
-                if topic.startswith('/') and number.isdigit():
-                    counts[topic] = counts.get(topic, 0) + int(number)
-    return counts
+    """Return {topic: messages published} from the nodes' exit reports in ``log_dir``."""
+    return exit_report.published_counts(exit_report.read(log_dir))
 
 
 def control_periods(log_dir):
-    """Return {node: (p50, p99, max, periods)} (s) from the followers' exit logs."""
+    """Return {node: (p50, p99, max, periods)} (s) from the followers' exit reports."""
     out = {}
-    for path in sorted(Path(log_dir).glob('*.log')):
-        for line in path.read_text(encoding='utf-8', errors='replace').splitlines():
-            found = PERIODS.search(line)
-            if found:
-                node = found.group(1)
-                out[node] = tuple(float(found.group(i)) / 1e3 for i in (2, 3, 4)) \
-                    + (int(found.group(5)),)
+    for r in exit_report.of_role(exit_report.read(log_dir), 'follower'):
+        if 'period_s' in r:
+            p = r['period_s']
+            out[r['node']] = (p['p50'], p['p99'], p['max'], p['count'])
     return out
 
 

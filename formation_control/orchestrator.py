@@ -53,7 +53,7 @@ import time
 
 import yaml
 
-from formation_control import hosts, node_params
+from formation_control import exit_report, hosts, node_params
 from formation_control.controllers import CONTROLLERS
 from formation_control.scenario import load_scenario, parse_scenario, ScenarioError
 
@@ -769,6 +769,7 @@ def child_environment(domain_id, discovery_range, run_dir):
         'PYTHONUNBUFFERED': '1',
         'ROS_LOG_DIR': str(Path(run_dir) / 'logs' / 'ros'),
         'RCUTILS_COLORIZED_OUTPUT': '0',
+        exit_report.ENV_VAR: str(Path(run_dir) / 'logs' / exit_report.FILE_NAME),
     })
     env.pop('ROS_LOCALHOST_ONLY', None)
     profile = fastdds_profile(run_dir, env)
@@ -818,25 +819,13 @@ def group_followers(procs, run_dir, env):
     return rest[:index] + [group] + rest[index:]
 
 
-def sim_report(log_path):
-    """Return what the simulator logged: {'steps', 'missed_steps', 'resends'} when found.
+def sim_report(log_dir):
+    """Return the simulator's exit report from the run's ``log_dir`` ({} when it has none).
 
-    Reads its exit summary (``N steps done ..., M missed steps``) and counts the re-published
-    odometry (``publishing the odometry again``) lines.
+    Keys as formation_control.exit_report lists them: 'steps', 'missed_steps', 'resends', ...
     """
-    import re
-    try:
-        text = Path(log_path).read_text(encoding='utf-8', errors='replace')
-    except OSError:
-        return {}
-    report = {}
-    for key, pattern in (('steps', r'(\d+) steps done'), ('missed_steps', r'(\d+) missed steps')):
-        found = re.findall(pattern, text)
-        if found:
-            report[key] = int(found[-1])
-    if 'steps' in report:
-        report['resends'] = len(re.findall(r'publishing the odometry again', text))
-    return report
+    sims = exit_report.of_role(exit_report.read(log_dir), 'simulator')
+    return sims[-1] if sims else {}
 
 
 class Orchestrator:
@@ -1170,8 +1159,7 @@ def report(orch, summary_out=sys.stdout):
     wall = None
     if orch.stepping and orch.stepping[1] is not None:
         wall = orch.stepping[1] - orch.stepping[0]
-    sim_log = next(p.log_path for p in orch.procs if p.spec.role == 'sim')
-    sim = sim_report(sim_log)
+    sim = sim_report(orch.run_dir / 'logs')
     result = {'scenario': sc.name, 'source': str(orch.args.scenario), 'mode': orch.mode,
               'overrides': orch.overrides, 'run_dir': str(orch.run_dir),
               'bag': str(orch.bag_dir), 'domain_id': orch.domain_id,

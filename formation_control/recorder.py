@@ -43,6 +43,7 @@ from rclpy.validate_full_topic_name import validate_full_topic_name
 
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
 
+from formation_control import exit_report
 from formation_control.bag import (
     BagWriter, COMPRESSIONS, get_message_class, qos_profile, qos_profiles_yaml)
 
@@ -157,6 +158,8 @@ class Recorder(Node):
         self._ignored = set()
         self._warned = set()
         self._closed = False
+        self._fqn = self.get_fully_qualified_name()
+        self.report = None                       # the exit report, once the bag is closed
         self._cpu_start = time.process_time()    # after the imports: the recording's own cost
         self._use_sim_time = bool(self.get_parameter('use_sim_time').value)
         self._sim_ns = 0
@@ -295,6 +298,11 @@ class Recorder(Node):
         total = sum(counts.values())
         cpu = (f', {(time.process_time() - self._cpu_start) / total * 1e6:.1f} µs process CPU '
                'per message' if total else '')
+        self.report = {'node': self._fqn, 'role': 'recorder', 'recorded': dict(counts),
+                       'taken_at_shutdown': drained}
+        if total:
+            self.report['cpu_per_message_us'] = (
+                (time.process_time() - self._cpu_start) / total * 1e6)
         lines = [f'{topic}: {count} messages' for topic, count in counts.items()]
         lines.append(f"bag '{self.bag.path}' closed: {total} messages on "
                      f'{len(counts)} topics ({drained} taken at shutdown){cpu}')
@@ -360,6 +368,8 @@ def main(args=None):
             logger = rclpy.logging.get_logger('recorder')
             for line in lines:
                 logger.info(line)
+            if getattr(node, "report", None) is not None:
+                exit_report.write(node.report)
         rclpy.try_shutdown()
         if previous is not None:
             signal.signal(signal.SIGINT, previous)

@@ -53,6 +53,7 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from std_msgs.msg import Float64
 from std_srvs.srv import Trigger
 
+from formation_control import exit_report
 from formation_control.conversions import flush_and_report, STATE_QOS
 from sim_nodes.unicycle import Disturbance, draw_fluctuation, odom_fields, UnicycleRobot
 
@@ -453,6 +454,7 @@ class SimulatorNode(Node):
         self.resends = 0
         self.published_at = 0.0
         self.missed_steps = 0
+        self.total_resends = 0         # odometry re-publications of the whole run
         self.ignored_commands = 0
         self.rejected_commands = 0
         self.clock_published = 0
@@ -684,6 +686,7 @@ class SimulatorNode(Node):
             return
         self.missed_steps += 1
         self.resends += 1
+        self.total_resends += 1
         missing = ', '.join(r.name for r in self.controlled if r.answered_ns != self.t_ns)
         t = self.t_ns / 1e9
         if self.resends <= self.max_resends:
@@ -824,12 +827,25 @@ class SimulatorNode(Node):
         if rclpy.ok(context=self.context):
             self._publish_min_distance()
             flush_and_report(self)
-        counts = [(f'/{r.name}/odom', r.published) for r in self.robots]
-        if self._clock_pub is not None:
-            counts.append(('/clock', self.clock_published))
-        counts.append((self._min_pub.topic_name, self.min_distance_published))
+        report = self.exit_report()
         self.get_logger().info(f'exiting: {self._summary()}; published: '
-                               + ', '.join(f'{topic} {n}' for topic, n in counts))
+                               + ', '.join(f'{t} {n}' for t, n in report['published'].items()))
+        exit_report.write(report)
+
+    def exit_report(self):
+        """Return the simulator's exit figures (see formation_control.exit_report)."""
+        counts = {f'/{r.name}/odom': r.published for r in self.robots}
+        if self._clock_pub is not None:
+            counts['/clock'] = self.clock_published
+        counts[self._min_pub.topic_name] = self.min_distance_published
+        report = {'node': self.get_fully_qualified_name(), 'role': 'simulator',
+                  'mode': self.mode, 'steps': self.steps_done,
+                  'missed_steps': self.missed_steps, 'resends': self.total_resends,
+                  'min_distance_m': self.min_distance, 'published': counts}
+        if self.steps_done and self.wall_start is not None:
+            cpu = (self.cpu_end or time.process_time()) - self.cpu_start
+            report['cpu_per_step_us'] = cpu / self.steps_done * 1e6
+        return report
 
 
 def main(args=None):

@@ -726,7 +726,10 @@ class HungTeardown(Node):
         super().__init__('hung_teardown')
         self.get_logger().info('up')
 
-    def summary(self):
+    def exit_report(self):
+        return {'node': self.get_fully_qualified_name(), 'role': 'test'}
+
+    def summary(self, report):
         return 'flushed'
 
     def destroy_node(self):          # a middleware teardown that never returns
