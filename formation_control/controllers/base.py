@@ -13,7 +13,7 @@ declare ROS parameters from it and scenarios can be checked before anything star
 import abc
 import math
 
-from formation_control.geometry import wrap_angle
+from formation_control.geometry import TWO_PI, wrap_angle
 
 
 class ParameterError(ValueError):
@@ -65,6 +65,35 @@ def check_value(name, kind, value, minimum=None):
             raise ParameterError(name, f'must be odd positive integers, got {list(out)}')
         return out
     raise ValueError(f'unknown parameter kind {kind!r}')
+
+
+class ContinuousAngle:
+    """An angle tracked continuously from its wrapped samples (doc/bearing_wrap.md).
+
+    Fed the wrapped error e_w,n ∈ (−π, π] once per control step, it returns
+    e_n = e_w,n + 2π k_n, where the turn count k changes by ∓1 whenever consecutive wrapped
+    samples differ by more than π (a wrap, not a motion: at the control period that would
+    need |ė| > π / T). So e_n is continuous through ±π, and equals e_w,n bit for bit until the
+    first wrap (k = 0).
+    """
+
+    __slots__ = ('_last', 'turns')
+
+    def __init__(self):
+        self._last = None
+        self.turns = 0
+
+    def update(self, wrapped):
+        """Return the continuous angle (rad) for the next wrapped sample ``wrapped`` (rad)."""
+        last = self._last
+        if last is not None:
+            jump = wrapped - last
+            if jump > math.pi:
+                self.turns -= 1
+            elif jump < -math.pi:
+                self.turns += 1
+        self._last = wrapped
+        return wrapped + TWO_PI * self.turns if self.turns else wrapped
 
 
 def sign(x):
@@ -147,14 +176,24 @@ class FormationController(abc.ABC):
         self.s = (0.0, 0.0)
         self.dhat = (0.0, 0.0)
         self.v = (0.0, 0.0)
+        self._bearing = ContinuousAngle()
         self._reset_state()
 
     def _reset_state(self):
         """Reset the subclass's state (override)."""
 
+    def bearing_error(self, psi, psi_d):
+        """Return the bearing error e0_ψ = ψ − ψ_d (rad), continuous through ±π.
+
+        wrap(ψ − ψ_d) unwrapped step to step (ContinuousAngle), so the law's states
+        (integrals, sliding variables) never see the 2π jump of the wrapped error; call it once
+        per control step.
+        """
+        return self._bearing.update(wrap_angle(psi - psi_d))
+
     def errors(self, fs, ref):
-        """Return e0 = y − y_d (ψ part wrapped) and ė0 = ẏ − ẏ_d."""
-        return (fs.l - ref[0], wrap_angle(fs.psi - ref[1]),
+        """Return e0 = y − y_d (ψ part continuous, ``bearing_error``) and ė0 = ẏ − ẏ_d."""
+        return (fs.l - ref[0], self.bearing_error(fs.psi, ref[1]),
                 fs.l_dot - ref[2], fs.psi_dot - ref[3])
 
     def step(self, fs, ref):

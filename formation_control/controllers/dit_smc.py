@@ -3,7 +3,7 @@
 The corrected law of DERIVATION §5–6 (the paper's (25)/(31) have the sign of K sign(s) + η s
 reversed, which diverges). Per channel K ∈ {l, ψ}, a1 = p1/q1 ∈ (1, 2), a2 = q2/p2 ∈ (0, 1):
 
-    e0 = y − y_d (ψ wrapped),   e1 = sig^{a1}(ė0) + Γ e0,
+    e0 = y − y_d (ψ continuous through ±π),   e1 = sig^{a1}(ė0) + Γ e0,
     ė_I = sig^{a2}(e1),  e_I(0) = −Λ⁻¹ e1(0),   s = e1 + Λ e_I      (so s(0) = 0),
     φ = Γ ė0 + Λ sig^{a2}(e1),  A_K = max(|ė0_K|^{a1−1}, ε),
     v = ÿ_d − F_ff − d̂ − K sign(s) − η s − k_e ‖φ‖₂ D⁻¹ A⁻¹ s / ‖s‖₁,    u = G(l, γ)⁻¹ v,
@@ -19,7 +19,6 @@ d̂ = 0 and needs K above the disturbance bound.
 import math
 
 from formation_control.controllers.base import FormationController, ParameterError
-from formation_control.geometry import wrap_angle
 from formation_control.observer import SampledNDOB
 
 
@@ -112,7 +111,7 @@ class DitSmc(FormationController):
          feedforward) = self._k
         copysign = math.copysign
         e01 = fs.l - ref[0]
-        e02 = wrap_angle(fs.psi - ref[1])
+        e02 = self.bearing_error(fs.psi, ref[1])
         de1 = fs.l_dot - ref[2]
         de2 = fs.psi_dot - ref[3]
         # e1 = sig^{a1}(ė0) + Γ e0

@@ -31,6 +31,7 @@ class NumpyDitSmcNdob:
         self.a_obs = np.exp(-np.array(p['c']) * period)
         self.k_d = (1.0 - self.a_obs) / period
         self.e_integral = None
+        self.e_psi = None
         self.z = None
         self.s = np.zeros(2)
         self.dhat = np.zeros(2)
@@ -40,6 +41,9 @@ class NumpyDitSmcNdob:
         ref = np.asarray(ref, dtype=float)
         e0 = np.array([fs.l, fs.psi]) - ref[:2]
         e0[1] = (e0[1] + np.pi) % (2.0 * np.pi) - np.pi
+        if self.e_psi is not None:   # unwrapped: the nearest 2π branch to the last error
+            e0[1] = self.e_psi + (e0[1] - self.e_psi + np.pi) % (2.0 * np.pi) - np.pi
+        self.e_psi = e0[1]
         y_dot = np.array([fs.l_dot, fs.psi_dot])
         de0 = y_dot - ref[2:4]
         e1 = np.sign(de0) * np.abs(de0) ** self.a1 + self.gamma * e0
