@@ -964,8 +964,10 @@ def offline_topics(scenario):
     return topics
 
 
-def offline_messages(scenario):
+def offline_messages(scenario, run=None):
     """Yield (topic, type, log_time_ns, CDR bytes) of the offline run of ``scenario``.
+
+    ``run`` is its closed_loop.Run when already simulated (default: simulate it here).
 
     The messages and their order are those of a lockstep run (closed_loop.simulate computes
     the same numbers bit for bit): per step n, /clock = t_n, every robot's odometry at t_n,
@@ -974,7 +976,8 @@ def offline_messages(scenario):
     """
     from formation_control.closed_loop import min_distance, simulate
     from sim_nodes.unicycle import odom_fields
-    run = simulate(scenario)
+    if run is None:
+        run = simulate(scenario)
     period_ns = scenario.period_ns
     names = list(scenario.robots)
     frame = scenario.world_frame

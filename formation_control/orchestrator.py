@@ -1,7 +1,10 @@
 """formation-run: run a whole formation from one scenario file (ROS 2 launch's role here).
 
     formation-run SCENARIO [--mode lockstep|realtime] [--duration S] [--out DIR]
-                  [--domain-id N] [--controller NAME] [--quiet]
+                  [--domain-id N] [--controller NAME] [--quiet] [--offline]
+
+(``--offline``: the closed loop in this process, no nodes nor DDS, the same run directory;
+formation_control.offline_run.)
 
 1. Validates the scenario (and the overrides) before anything starts: a bad file is one line
    on stderr naming the file, the key and the reason, exit code 2.
@@ -176,6 +179,10 @@ def build_parser():
                         help="discover through Fast DDS's fast-discovery-server (on the "
                              "scenario's network.discovery_server host, or 127.0.0.1) instead "
                              'of multicast; see formation_control.hosts')
+    parser.add_argument('--offline', action='store_true',
+                        help='run the closed loop in this process without DDS (no nodes): '
+                             'the same run directory, bag topics and metrics as a lockstep '
+                             'run (formation_control.offline_run); DDS options are ignored')
     parser.add_argument('--followers-in-one-process', action='store_true',
                         help='host every follower_controller in one process (follower_node '
                              '--robots: one executor, one DDS participant)')
@@ -1286,6 +1293,17 @@ def main(argv=None):
     except UsageError as exc:
         print(f'{PROG}: error: {exc}', file=sys.stderr)
         return EXIT_USAGE
+    if args.offline:
+        if scenario.time_mode == 'realtime' and args.mode == 'realtime':
+            print(f'{PROG}: error: --offline runs in lockstep, not with --mode realtime',
+                  file=sys.stderr)
+            return EXIT_USAGE
+        from formation_control.offline_run import run_offline
+        try:
+            return run_offline(args, scenario, data, overrides)
+        except OSError as exc:
+            print(f'{PROG}: error: cannot write the run directory: {exc}', file=sys.stderr)
+            return EXIT_FAILED
     progress = Progress(args.quiet)
     orch = Orchestrator(args, scenario, data, overrides, progress)
     old_term = signal.signal(signal.SIGTERM, _raise_interrupt)
