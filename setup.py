@@ -39,6 +39,7 @@ CONSOLE_SCRIPTS = {
     'formation-analyze': 'formation_control.analyze:main',
     'formation-replay': 'formation_control.replay:main',
     'formation-bench': 'formation_control.bench:main',
+    'formation-sweep': 'formation_control.sweep:main',
 }
 
 LAUNCHER_MARKER = 'formation_control ros2-run launcher'
@@ -122,6 +123,8 @@ setup(
         # the bag writer compresses chunks itself (formation_control/bag.py)
         'zstandard==0.26.0',
         'lz4==4.4.5',
+        # formation-sweep runs its cases on a Dask distributed cluster with --scheduler
+        'dask[distributed]==2026.8.0',
     ],
     extras_require={
         'test': [
