@@ -120,7 +120,7 @@ def test_every_law_reaches_the_formation_from_every_initial_bearing(kind):
     data = yaml.safe_load(PAPER.read_text(encoding='utf-8'))
     del data['robots']['robot3']
     failures = []
-    for l0 in (0.2, 1.0):
+    for l0 in (0.2, 0.6, 1.0):
         for e0 in BEARINGS:
             sc = _follower_case(data, kind, l0, e0, 8.0)
             run = simulate(sc)
