@@ -25,7 +25,8 @@
   <exec_depend>python3-matplotlib</exec_depend>
   <!--
     Also needed at run time, but without rosdep keys (install them with pip, see README.md
-    and setup.py): mcap (MCAP bag writing/reading) and rosbags (reading/typing rosbag2 bags).
+    and setup.py): mcap (MCAP bag writing/reading), rosbags (reading/typing rosbag2 bags) and
+    dask[distributed] (formation-sweep on a Dask cluster).
   -->
 
   <test_depend>python3-pytest</test_depend>
