@@ -9,13 +9,15 @@ lockstep run bit for bit) and the run directory is written as formation-run writ
         metrics.json      the same keys as a lockstep run's; metrics from the bag
 
 so ``formation-analyze`` and ``formation-replay`` read it unchanged. The bag holds, per control
-step n (log time t_n): /clock, every robot's odometry, every command, the followers' formation
-topics (measured, desired, error, sliding, disturbance_estimate) and, on a clipped step,
-formation/saturation as the follower node publishes it; then /clock and odometry at t_N, each
-leader's reference path once (nav_msgs/Path, at t = 0, sampled as leader_node does) and the
-minimum distance. /rosout and /parameter_events are declared (a lockstep bag has them: the
-recorder takes every topic) but empty: nothing logs offline. Unlike a lockstep bag there is no
-command at t_N (the controllers' answer to the final state, which no metric uses).
+step n = 0..N (log time t_n, N = duration / T): /clock, every robot's odometry, every command,
+the followers' formation topics (measured, desired, error, sliding, disturbance_estimate) and,
+on a clipped step, formation/saturation as the follower node publishes it; each leader's
+reference path once (nav_msgs/Path, at t = 0, sampled as leader_node does) and the minimum
+distance at t_N. Step N is the controllers' answer to the final state, which a lockstep run
+records too (no metric uses it; the loop runs one step more and drops the state after it), so
+every data topic has the lockstep bag's message count. /rosout and /parameter_events are
+declared (a lockstep bag has them: the recorder takes every topic) but empty: nothing logs
+offline.
 """
 
 import datetime
@@ -27,6 +29,7 @@ import time
 from formation_control import analyze, run_analysis
 from formation_control.bag import BagWriter, qos_profile, qos_profiles_yaml
 from formation_control.closed_loop import build_leader, min_distance, simulate
+from formation_control.run_analysis import MIN_DISTANCE_TOPIC
 
 MODE = 'offline'
 PATH_TYPE = 'nav_msgs/msg/Path'
@@ -94,8 +97,27 @@ def saturation_messages(scenario, run):
                 float(not -b_max < b < b_max), float(clipped))
 
 
+class _Truncated:
+    """The states of a Run up to step N (what closed_loop.min_distance reads)."""
+
+    def __init__(self, run, steps):
+        self.states = {name: s[:steps + 1] for name, s in run.states.items()}
+
+
+def simulate_with_final_answer(scenario):
+    """Return the offline Run of ``scenario`` with one control step more (the answer at t_N)."""
+    return simulate(scenario, steps=scenario.steps + 1)
+
+
 def write_bag(bag_dir, scenario, run, compression='zstd'):
-    """Write the lockstep-layout bag of the offline ``run`` to ``bag_dir``; return the count."""
+    """Write the lockstep-layout bag of ``run`` to ``bag_dir``; return the message count.
+
+    ``run`` is ``simulate_with_final_answer(scenario)``: its steps 0..N go in the bag, the
+    state after step N does not.
+    """
+    if len(run.t) != scenario.steps + 1:
+        raise ValueError(f'the run has {len(run.t)} steps, expected {scenario.steps + 1} '
+                         '(simulate_with_final_answer)')
     topics = bag_topics(scenario)
     qos = qos_profiles_yaml([qos_profile(history='keep_last', depth=1000,
                                          reliability='reliable', durability='volatile')])
@@ -103,6 +125,7 @@ def write_bag(bag_dir, scenario, run, compression='zstd'):
     for name, n, data in saturation_messages(scenario, run):
         saturation.setdefault(n, []).append((f'/{name}/formation/{SATURATION}', data))
     period_ns = scenario.period_ns
+    end_ns = scenario.steps * period_ns
     with BagWriter(bag_dir, compression=compression) as writer:
         for topic, type_name in topics.items():
             writer.add_topic(topic, type_name, qos)
@@ -119,8 +142,13 @@ def write_bag(bag_dir, scenario, run, compression='zstd'):
                     if sat_topic in topics:
                         writer.write(sat_topic, sat, last_n * period_ns, last_n * period_ns)
                 last_n = n
+            if log_ns > end_ns or topic == MIN_DISTANCE_TOPIC:
+                continue    # the state after step N, and the minimum distance including it
             if topic in topics:
                 writer.write(topic, data, log_ns, log_ns)
+        if MIN_DISTANCE_TOPIC in topics:
+            writer.write(MIN_DISTANCE_TOPIC, analyze.cdr_float64(
+                min_distance(_Truncated(run, scenario.steps))), end_ns, end_ns)
         return writer.message_count
 
 
@@ -140,7 +168,7 @@ def run_offline(args, scenario, data, overrides, out=sys.stdout, err=sys.stderr)
         print(f'{scenario.name} ({MODE}, {scenario.duration:g} s) in {run_dir}', file=err)
     try:
         start = time.monotonic()
-        run = simulate(scenario)
+        run = simulate_with_final_answer(scenario)
         wall = time.monotonic() - start
         write_bag(bag_dir, scenario, run, args.compression or 'zstd')
     except KeyboardInterrupt:
@@ -167,8 +195,7 @@ def run_offline(args, scenario, data, overrides, out=sys.stdout, err=sys.stderr)
     print(run_analysis.format_table(metrics), file=out)
     md = loaded.min_distance()
     if md is not None:
-        print(f'minimum inter-robot distance: {md:.4f} m (offline loop: '
-              f'{min_distance(run):.4f} m)', file=out)
+        print(f'minimum inter-robot distance: {md:.4f} m', file=out)
     if wall > 0:
         print(f'real-time factor: {scenario.duration / wall:.2f} ({scenario.duration:g} s '
               f'simulated in {wall:.2f} s of wall time, offline)', file=out)

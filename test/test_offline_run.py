@@ -2,8 +2,9 @@
 
 * Its metrics.json metrics equal the lockstep run's (paper scenario, 12 s: test_analyze's
   ``lockstep_run``) within 1e-9, and so does the minimum distance.
-* Its bag has the lockstep bag's topic/type set; ``formation-analyze metrics`` reads it with
-  the numbers of metrics.json; formation-replay plays it into the recorder message for message.
+* Its bag has the lockstep bag's topic/type set and message counts; ``formation-analyze
+  metrics`` reads it with the numbers of metrics.json; formation-replay plays it into the
+  recorder message for message.
 * Without DDS: the run directory's layout, and the bag's saturation messages on a scenario
   with input limits against the controller's own count of clipped steps.
 
@@ -68,7 +69,7 @@ def test_saturation_messages_count_the_clipped_steps(tmp_path):
     data['duration'] = 2.0
     data['robots']['robot2']['limits'] = {'a_max': 3.0, 'beta_max': 40.0}
     sc = parse_scenario(data)
-    run = closed_loop.simulate(sc)
+    run = offline_run.simulate_with_final_answer(sc)
     clipped = run.followers['robot2']['saturation_count']
     assert clipped > 0
     bag = tmp_path / 'bag'
@@ -110,8 +111,20 @@ def test_offline_metrics_equal_the_lockstep_run(lockstep_run, offline_dir):  # n
     assert offline['min_distance'] == pytest.approx(lockstep['min_distance'], abs=1e-12)
 
 
-def test_offline_bag_has_the_lockstep_topics_and_types(lockstep_run, offline_dir):  # noqa: F811
+def bag_counts(bag):
+    with open_bag(bag) as reader:
+        return {info.name: info.count for info in reader.topics()}
+
+
+def test_offline_bag_has_the_lockstep_topics_types_and_counts(
+        lockstep_run, offline_dir):  # noqa: F811
     assert bag_types(offline_dir / 'bag') == bag_types(lockstep_run / 'bag')
+    # every data topic message for message; not the nodes' logs nor the simulator's
+    # minimum distance (published on a wall-clock timer in a lockstep run)
+    skip = OWN_TOPICS | {'/unicycle_sim/min_distance'}
+    offline, lockstep = bag_counts(offline_dir / 'bag'), bag_counts(lockstep_run / 'bag')
+    assert {t: c for t, c in offline.items() if t not in skip} == \
+        {t: c for t, c in lockstep.items() if t not in skip}
 
 
 def test_formation_analyze_reads_the_offline_bag(offline_dir):
