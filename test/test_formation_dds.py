@@ -4,13 +4,19 @@
   references) in a 5-robot leader tree (robot4 and robot5 follow followers), with the smooth
   DIT-SMC + NDOB.
 * The paper scenario with every follower on ``smooth_dit_smc_ndob`` (``--controller``).
+* The paper scenario with robot2 starting 1e-6 rad short of the ±π cut of its bearing error:
+  its error crosses ±π at once and the follower node's law stays continuous through it
+  (doc/bearing_wrap.md), as the offline loop's.
 """
 
 import copy
 import json
+import math
 from pathlib import Path
 
+import numpy as np
 import pytest
+import yaml
 
 from formation_control import closed_loop
 from formation_control.scenario import load_scenario
@@ -57,3 +63,16 @@ def test_smooth_controller_through_dds_equals_offline(tmp_path):
                               scenario, 9.0, tmp_path / 'runs')
     for follower in ('robot2', 'robot3'):    # it settles (DERIVATION §5: about 3.5 s)
         assert 3.0 < dds[follower]['settling_time_2pct'] < 4.0, dds[follower]
+
+
+def test_a_start_at_the_pi_cut_through_dds_equals_offline(tmp_path):
+    data = yaml.safe_load(PAPER.read_text(encoding='utf-8'))
+    data['robots']['robot2']['initial'].update(l=1.0, psi=-math.pi / 2 + 1e-6)
+    path = tmp_path / 'paper_at_the_cut.yaml'
+    path.write_text(yaml.safe_dump(data), encoding='utf-8')
+    dds, offline = _run_and_offline([path, '--domain-id', 107], load_scenario(path), 6.0,
+                                    tmp_path / 'runs')
+    e_psi = offline.followers['robot2']['e_psi']
+    assert np.min(e_psi) < -math.pi          # it crossed (the wrapped error would be > 0 there)
+    assert not offline.followers['robot2']['braking'].any()
+    assert dds['robot2']['settling_time_2pct'] is not None   # within 2 % at the end
