@@ -542,13 +542,17 @@ def distributions_figure(path, records, follower):
     plt.close(fig)
 
 
-def assemble(out, cases, records, keys, group_keys, figures=True):
-    """Write results.csv, summary.json and the figures from the case records."""
+def assemble(out, cases, records, keys, group_keys, figures=True, study=None):
+    """Write results.csv, summary.json and the figures from the case records.
+
+    ``study`` (what was swept: scenario, --vary values, seeds, tolerances) heads summary.json.
+    """
     out = Path(out)
     (out / 'results.csv').write_text(results_csv(cases, records, keys), encoding='utf-8')
-    (out / 'summary.json').write_text(
-        json.dumps(_json_safe(summary(cases, records, group_keys)), indent=1) + '\n',
-        encoding='utf-8')
+    content = dict(study or {})
+    content.update(summary(cases, records, group_keys))
+    (out / 'summary.json').write_text(json.dumps(_json_safe(content), indent=1) + '\n',
+                                      encoding='utf-8')
     written = []
     if figures and records:
         for f in records[0]['followers']:
@@ -688,7 +692,10 @@ def main(argv=None):
         return EXIT_FAILED
     bar.close()
     records = load_results(out, cases)
-    figures = assemble(out, cases, records, keys, group_keys, not args.no_figures)
+    study = {'scenario': str(args.scenario), 'duration': base.get('duration'),
+             'vary': {k: v for k, v in varies}, 'seeds': args.seeds,
+             'tolerances': {'l': args.tol_l, 'psi': args.tol_psi}, 'cases': len(cases)}
+    figures = assemble(out, cases, records, keys, group_keys, not args.no_figures, study)
     if not args.quiet:
         print(f'{PROG}: wrote {out / "results.csv"}, {out / "summary.json"}'
               + (', ' + ', '.join(figures) if figures else ''), file=sys.stderr)

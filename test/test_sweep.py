@@ -90,6 +90,8 @@ def test_summary_statistics_are_numpys_on_the_csv(local_sweep):
     data = json.loads((local_sweep / 'summary.json').read_text())
     keys = ['robots.robot2.initial.psi', 'robots.robot2.initial.l', 'controller']
     assert data['group_by'] == keys
+    assert data['cases'] == CASES and data['seeds'] == 2
+    assert data['vary']['robots.robot2.initial.l'] == [0.3, 0.9]
     assert len(data['groups']) == CASES // 2 and all(g['cases'] == 2 for g in data['groups'])
     group = data['groups'][5]
     members = [r for r in table if all(str(group['params'][k]) == r[k] for k in keys)]
