@@ -55,6 +55,7 @@ import math
 import multiprocessing
 import os
 from pathlib import Path
+import signal
 import sys
 import time
 
@@ -334,6 +335,11 @@ def _json_safe(value):
     return value
 
 
+def _ignore_sigint():
+    """Leave Ctrl-C to the sweep process (a terminal signals the whole process group)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def run_local(todo, out, tolerances, workers, bar):
     """Run ``todo`` cases on a local process pool (in this process for one worker)."""
     if workers == 1:
@@ -342,8 +348,8 @@ def run_local(todo, out, tolerances, workers, bar):
             bar.step()
         return
     context = multiprocessing.get_context('spawn')
-    with concurrent.futures.ProcessPoolExecutor(max_workers=workers,
-                                                mp_context=context) as pool:
+    with concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=context,
+                                                initializer=_ignore_sigint) as pool:
         futures = {pool.submit(run_case, case.data, tolerances): case for case in todo}
         try:
             for future in concurrent.futures.as_completed(futures):

@@ -148,7 +148,7 @@ def test_a_killed_sweep_reruns_only_the_missing_cases(tmp_path, sig, workers, lo
     proc = _start(out, '--workers', workers)
     try:
         _wait_for_cases(out, 3, proc)
-        os.killpg(proc.pid, sig) if sig == signal.SIGKILL else proc.send_signal(sig)
+        os.killpg(proc.pid, sig)     # the whole group, as a terminal's Ctrl-C does
         _, err = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
