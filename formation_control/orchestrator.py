@@ -1294,12 +1294,15 @@ def main(argv=None):
         print(f'{PROG}: error: {exc}', file=sys.stderr)
         return EXIT_USAGE
     if args.offline:
-        if scenario.time_mode == 'realtime' and args.mode == 'realtime':
+        if args.mode == 'realtime':
             print(f'{PROG}: error: --offline runs in lockstep, not with --mode realtime',
                   file=sys.stderr)
             return EXIT_USAGE
         from formation_control.offline_run import run_offline
         try:
+            if scenario.time_mode != 'lockstep':   # the offline loop is lockstep's time
+                scenario, data, overrides = effective_scenario(
+                    args.scenario, 'lockstep', args.duration, args.controller)
             return run_offline(args, scenario, data, overrides)
         except OSError as exc:
             print(f'{PROG}: error: cannot write the run directory: {exc}', file=sys.stderr)
