@@ -119,7 +119,7 @@ setup(
         'rosbags==0.11.9',
         'matplotlib==3.11.2',
         'PyYAML==6.0.4',
-        # the bag writer compresses chunks itself (formation_control/bag.py)
+        # the bag writer compresses chunks itself (formation_control/bag/writer.py)
         'zstandard==0.26.0',
         'lz4==4.4.5',
     ],
