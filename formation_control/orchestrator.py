@@ -53,7 +53,8 @@ import time
 
 import yaml
 
-from formation_control import exit_report, hosts, node_params
+from formation_control import exit_report, node_params
+from formation_control.orchestration import host_report, hosts
 from formation_control.controllers import CONTROLLERS
 from formation_control.scenario import load_scenario, parse_scenario, ScenarioError
 
@@ -1214,7 +1215,7 @@ def report(orch, summary_out=sys.stdout):
                          + (str(missed) if missed is not None else 'not reported'))
         lines.extend(gap_notes)
         print('\n'.join(lines), file=summary_out)
-    hosts.report(orch, run, result, summary_out)
+    host_report.report(orch, run, result, summary_out)
     print(f'bag: {orch.bag_dir}', file=summary_out)
     result['problems'] = problems
     write_metrics_json(orch, result)

@@ -36,7 +36,8 @@ import numpy as np
 import pytest
 import yaml
 
-from formation_control import closed_loop, hosts
+from formation_control import closed_loop
+from formation_control.orchestration import hosts
 from formation_control.scenario import load_scenario, parse_scenario, ScenarioError
 
 from test_analyze import assert_metrics_equal
@@ -288,7 +289,7 @@ def _reapers(prefix):
             argv = (entry / 'cmdline').read_bytes().split(b'\0')
         except OSError:
             continue
-        if b'formation_control.hosts' in argv and prefix.encode() in argv:
+        if b'formation_control.orchestration.hosts' in argv and prefix.encode() in argv:
             found.append(int(entry.name))
     return found
 
@@ -614,7 +615,8 @@ def test_static_peers_without_multicast(launcher, tmp_path):
 
 _NO_IP = """
 import sys
-from formation_control import hosts, orchestrator
+from formation_control import orchestrator
+from formation_control.orchestration import hosts
 hosts.ip_command = lambda: '/bin/false'          # every ip command fails
 sys.argv[0] = 'formation-run'
 sys.exit(orchestrator.main(sys.argv[1:]))

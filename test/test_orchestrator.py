@@ -30,7 +30,8 @@ import numpy as np
 import pytest
 import yaml
 
-from formation_control import closed_loop, hosts, orchestrator
+from formation_control import closed_loop, orchestrator
+from formation_control.orchestration import hosts
 from formation_control.metrics import METRIC_KEYS
 from formation_control.scenario import load_scenario
 

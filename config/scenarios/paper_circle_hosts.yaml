@@ -1,7 +1,7 @@
 # The paper scenario (paper_circle.yaml) on three hosts: the simulator, the leader and the
 # recorder on host base, each follower's controller on its own host (pc2, pc3). formation-run
-# makes the hosts as network namespaces joined by a bridge (formation_control.hosts); DDS
-# between them runs over UDPv4 only. See doc/hosts.md.
+# makes the hosts as network namespaces joined by a bridge (formation_control.orchestration.hosts);
+# DDS between them runs over UDPv4 only. See doc/hosts.md.
 # The seed paper's Section 4 scenario: a leader on a circle (v = 0.5 m/s, ω = 1 rad/s) and two
 # followers that converge to l = 0.13 m / 0.26 m at ψ = π/2, under parameter fluctuations
 # (35) and sinusoidal disturbances (36). Values the paper leaves out are ours

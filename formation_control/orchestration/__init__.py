@@ -1,0 +1,1 @@
+"""Orchestration: one formation run from a scenario (processes, hosts, the run's report)."""
