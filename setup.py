@@ -36,9 +36,9 @@ CONSOLE_SCRIPTS = {
     'recorder': 'formation_control.recorder:main',
     'formation-run': 'formation_control.orchestrator:main',
     'formation-paper': 'formation_control.paper:main',
-    'formation-analyze': 'formation_control.analyze:main',
+    'formation-analyze': 'formation_control.cli.analyze:main',
     'formation-replay': 'formation_control.replay:main',
-    'formation-bench': 'formation_control.bench:main',
+    'formation-bench': 'formation_control.bench.benchmark:main',
 }
 
 LAUNCHER_MARKER = 'formation_control ros2-run launcher'

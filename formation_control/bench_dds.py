@@ -409,7 +409,7 @@ def _cpu_detail(cpu, single):
 def lockstep_rows(scenario, domains, work, followers=(2, 5, 10, 20), duration=10.0,
                   one_process=(10,)):
     """Row 3: lockstep real-time factor over DDS against the offline loop (and the floor)."""
-    from formation_control.bench import row
+    from formation_control.bench.rows import row
     rows = []
     configs = [(n, False) for n in followers] + [(n, True) for n in one_process
                                                  if n in followers]
@@ -504,7 +504,7 @@ def writer_rate(bag_dir, repeat=2):
 def realtime_rows(scenario, domains, work, followers=(2, 5, 10, 20), duration=6.0,
                   one_process=(2, 5, 10, 20)):
     """Rows 4 and 5: realtime 100 Hz against the bare timer and the ping-pong; the recorder."""
-    from formation_control.bench import row
+    from formation_control.bench.rows import row
     rows = []
     pong = ping_pong(domains)
     # each size: the bare timer alone, then the formation with a process per follower and

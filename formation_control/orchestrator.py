@@ -1154,7 +1154,7 @@ def _json_value(value):
 
 def report(orch, summary_out=sys.stdout):
     """Analyse the run's bag, print the summary and write metrics.json; return problems."""
-    from formation_control import run_analysis
+    from formation_control.analysis import runs as run_analysis
     problems = []
     sc = orch.scenario
     wall = None

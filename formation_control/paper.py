@@ -152,7 +152,7 @@ def markdown_report(scenario, metrics):
 
 def figure_tasks(runs, metrics, period_ms, scenario):
     """Return [(file name, plotting function name, args, kwargs)] of fig3–fig9."""
-    from formation_control import plotting
+    from formation_control.analysis import plotting
     tag = f'{scenario.name}, {float(period_ms):g} ms control period'
     main = MAIN_CONTROLLER if MAIN_CONTROLLER in runs else next(iter(runs))
     label = plotting.controller_label(main)
@@ -195,7 +195,7 @@ _TASKS = []  # the figure tasks, inherited by forked workers (nothing is pickled
 
 
 def _render(index, out_dir):
-    from formation_control import plotting
+    from formation_control.analysis import plotting
     name, func, args, kwargs = _TASKS[index]
     fig = getattr(plotting, func)(*args, **kwargs)
     return str(plotting.save(fig, Path(out_dir) / name))

@@ -35,7 +35,7 @@ import time
 
 from formation_control.bag import (BagError, get_message_class, INFINITE_DURATION_NS,
                                    open_bag, parse_qos_profiles)
-from formation_control.run_analysis import bag_problems
+from formation_control.analysis.runs import bag_problems
 
 PROG = 'formation-replay'
 CLOCK_TOPIC = '/clock'

@@ -12,7 +12,7 @@
   the PNGs; ``report`` is one self-contained HTML page (images inline).
 * Memory: peak − output of the analysis does not grow with the bag's length (tracemalloc).
 
-The offline bags are written by ``analyze.write_offline_bag`` (the messages a lockstep run
+The offline bags are written by ``offline_bag.write_offline_bag`` (the messages a lockstep run
 records, computed by closed_loop.simulate), in formation-run's directory layout.
 """
 
@@ -31,8 +31,10 @@ from mcap.reader import make_reader
 import numpy as np
 import pytest
 
-from formation_control import analyze, closed_loop
+from formation_control import closed_loop
+from formation_control.analysis import export, offline_bag
 from formation_control.bag import BagWriter, message_definition, open_bag
+from formation_control.bench import analysis as bench_analysis
 from formation_control.metrics import METRIC_KEYS
 from formation_control.orchestrator import effective_scenario
 
@@ -52,7 +54,7 @@ def _env():
 
 def cli(*args, timeout=180):
     """Run formation-analyze; return (exit code, stdout, stderr); never a traceback."""
-    proc = subprocess.run([sys.executable, '-m', 'formation_control.analyze',
+    proc = subprocess.run([sys.executable, '-m', 'formation_control.cli.analyze',
                            *[str(a) for a in args]], cwd=ROOT, env=_env(), text=True,
                           capture_output=True, timeout=timeout)
     assert 'Traceback' not in proc.stderr, proc.stderr
@@ -106,8 +108,8 @@ def lockstep_run(tmp_path_factory):
 def offline_run(tmp_path_factory):
     """Write an offline run of the paper scenario (3 s) as a run directory, 32 KiB chunks."""
     run_dir = tmp_path_factory.mktemp('offline') / 'run'
-    scenario, bag, count = analyze.write_offline_bag(run_dir, PAPER, duration=OFFLINE_DURATION,
-                                                     chunk_size=32 * 1024)
+    scenario, bag, count = offline_bag.write_offline_bag(
+        run_dir, PAPER, duration=OFFLINE_DURATION, chunk_size=32 * 1024)
     return {'dir': run_dir, 'bag': bag, 'count': count, 'scenario': scenario,
             'sim': closed_loop.simulate(scenario)}
 
@@ -456,7 +458,7 @@ def test_export_csv_equals_the_series(offline_run, tmp_path):
         [f'robot_{r}.csv' for r in sc.robots] + [f'follower_{f}.csv' for f in sc.followers])
     for r in sc.robots:
         header, rows = _read_csv(tmp_path / f'robot_{r}.csv')
-        assert tuple(header) == analyze.ROBOT_COLUMNS
+        assert tuple(header) == export.ROBOT_COLUMNS
         col = {h: rows[:, i] for i, h in enumerate(header)}
         assert len(rows) == sc.steps + 1
         assert np.array_equal(col['stamp_ns'], np.arange(sc.steps + 1) * sc.period_ns)
@@ -468,7 +470,7 @@ def test_export_csv_equals_the_series(offline_run, tmp_path):
         assert np.isnan(col['a'][-1])          # no command at the final odometry
     for f in sc.followers:
         header, rows = _read_csv(tmp_path / f'follower_{f}.csv')
-        assert tuple(header) == analyze.FOLLOWER_COLUMNS
+        assert tuple(header) == export.FOLLOWER_COLUMNS
         col = {h: rows[:, i] for i, h in enumerate(header)}
         ref = sim.followers[f]
         assert np.array_equal(col['t'], sim.t)
@@ -524,9 +526,9 @@ def test_report_is_one_self_contained_page(offline_run, tmp_path):
 def test_memory_beyond_the_output_does_not_grow_with_the_bag(tmp_path):
     measured = []
     for duration in (3.0, 12.0):   # 64 KiB chunks: both bags hold many (one is in memory)
-        _, bag, count = analyze.write_offline_bag(tmp_path / f'r{duration:g}', PAPER,
-                                                  duration=duration, chunk_size=64 * 1024)
-        peak, output = analyze.memory_of_load(bag)
+        _, bag, count = offline_bag.write_offline_bag(tmp_path / f'r{duration:g}', PAPER,
+                                                      duration=duration, chunk_size=64 * 1024)
+        peak, output = bench_analysis.memory_of_load(bag)
         measured.append((count, peak, output))
         print(f'{duration:g} s bag, {count} messages: tracemalloc peak {peak / 2**20:.2f} MiB, '
               f'output arrays {output / 2**20:.2f} MiB, peak − output '
@@ -537,8 +539,8 @@ def test_memory_beyond_the_output_does_not_grow_with_the_bag(tmp_path):
 
 
 def test_bench_rows_have_the_formation_bench_shape():
-    from formation_control.bench import row
-    rows = analyze.bench_rows(PAPER, steps=100, repeat=1)
+    from formation_control.bench.rows import row
+    rows = bench_analysis.bench_rows(PAPER, steps=100, repeat=1)
     assert len(rows) == 1
     assert set(rows[0]) == set(row('x', 1.0, 'u', 'b', 1.0))
     assert rows[0]['unit'] == 'msg/s' and rows[0]['value'] > 0 and rows[0]['baseline_value'] > 0

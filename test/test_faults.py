@@ -51,7 +51,8 @@ from rcl_interfaces.srv import GetParameters, SetParameters  # noqa: E402
 import test_orchestrator as run_tests  # noqa: E402
 from test_orchestrator import _env, _pid_of, assert_nothing_left, PAPER  # noqa: E402
 
-from formation_control import load_test, run_analysis  # noqa: E402
+from formation_control import load_test  # noqa: E402
+from formation_control.analysis import runs as run_analysis  # noqa: E402
 from formation_control.bag import open_bag  # noqa: E402
 from formation_control.scenario import load_scenario  # noqa: E402
 from sim_nodes.unicycle import odom_fields  # noqa: E402

@@ -360,7 +360,7 @@ def offline():
                                                ('server', 151)])
 def test_lockstep_on_hosts_reproduces_the_offline_loop(launcher, offline, discovery, domain):
     """One host (the reference), three hosts with multicast, three with the discovery server."""
-    from formation_control import run_analysis
+    from formation_control.analysis import runs as run_analysis
     args = [PAPER if discovery == 'local' else HOSTS, '--mode', 'lockstep', '--domain-id',
             domain, '--quiet']
     if discovery == 'server':
@@ -432,7 +432,7 @@ def _timing_table(rows):
 @needs_netns
 def test_realtime_one_host_against_three_hosts(launcher, offline):
     """The same scenario in realtime, on one host and on three; both converge and keep time."""
-    from formation_control import run_analysis
+    from formation_control.analysis import runs as run_analysis
     rows = []
     for name, scenario, domain in (('1 host', PAPER, 152), ('3 hosts', HOSTS, 153)):
         run = launcher([scenario, '--mode', 'realtime', '--duration', REALTIME_DURATION,
@@ -460,7 +460,7 @@ def test_realtime_one_host_against_three_hosts(launcher, offline):
 
 @needs_netns
 def test_partition_brakes_rejoins_and_reconverges(launcher, tmp_path):
-    from formation_control import run_analysis
+    from formation_control.analysis import runs as run_analysis
     cut_at, cut_for = 5.0, 2.0
     scenario = tmp_path / 'partition.yaml'
     scenario.write_text(HOSTS.read_text().replace('name: paper_circle_hosts',

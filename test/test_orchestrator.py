@@ -321,7 +321,7 @@ def _first_divergence(run, offline):
 
 
 def test_lockstep_run_reproduces_the_offline_loop(paper_run, offline):
-    from formation_control import run_analysis
+    from formation_control.analysis import runs as run_analysis
     run = run_analysis.load_run(paper_run['run_dir'] / 'bag')
     sc = offline.scenario
     assert run.scenario.robots.keys() == sc.robots.keys()
@@ -472,7 +472,7 @@ def _baseline_periods(stop, out, period=0.01):
 
 
 def test_realtime_run_holds_its_period_and_converges(launcher, tmp_path):
-    from formation_control import run_analysis
+    from formation_control.analysis import runs as run_analysis
     from formation_control.bag import open_bag
     duration = 8.0
     orch = launcher([PAPER, '--mode', 'realtime', '--duration', duration, '--domain-id', 91,
@@ -645,7 +645,7 @@ def test_respawn_keeps_the_run_going(launcher, tmp_path):
     run_dir = orch.run_dir()
     log = (run_dir / 'logs' / 'robot3_follower_controller.log').read_text()
     assert 'respawned (1)' in log
-    from formation_control import run_analysis
+    from formation_control.analysis import runs as run_analysis
     run = run_analysis.load_run(run_dir / 'bag')
     series = run.followers['robot3']
     assert series.t[-1] == pytest.approx(30.0 - 0.01)    # it answered up to the end

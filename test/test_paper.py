@@ -1,4 +1,4 @@
-"""formation-paper (formation_control.paper) and its figures (formation_control.plotting).
+"""formation-paper (formation_control.paper) and its figures (formation_control.analysis.plotting).
 
 The study runs once per module on a 6-second copy of paper_circle.yaml at 10 and 20 ms (every
 controller), which takes a few seconds; the checks then read what it wrote.
@@ -16,7 +16,8 @@ import numpy as np
 import pytest
 import yaml
 
-from formation_control import paper, plotting
+from formation_control import paper
+from formation_control.analysis import plotting
 from formation_control.closed_loop import simulate
 from formation_control.controllers import CONTROLLERS
 from formation_control.metrics import METRIC_KEYS

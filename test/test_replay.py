@@ -29,7 +29,7 @@ import time
 import numpy as np
 import pytest
 
-from formation_control import analyze
+from formation_control.analysis import offline_bag
 from formation_control.bag import BagWriter, open_bag
 
 pytest.importorskip('rclpy', reason='the replay tests need rclpy')
@@ -105,8 +105,8 @@ def record_replay(bag, out, domain, *replay_args):
 @pytest.fixture(scope='module')
 def source(tmp_path_factory):
     """Write the offline run of the paper scenario, 2 s, as a bag."""
-    _, bag, count = analyze.write_offline_bag(tmp_path_factory.mktemp('src') / 'run', PAPER,
-                                              duration=2.0)
+    _, bag, count = offline_bag.write_offline_bag(tmp_path_factory.mktemp('src') / 'run', PAPER,
+                                                  duration=2.0)
     return bag
 
 

@@ -11,7 +11,8 @@ Rows:
    of the calls it is made of (3 RK4 robot steps + 2 controller steps + 3 odometry round trips
    per control step) timed alone.
 3.-5. lockstep and realtime formations over DDS and the recorder (formation_control.bench_dds);
-6. ``formation-analyze metrics`` against rosbags' AnyReader (formation_control.analyze).
+6. ``formation-analyze metrics`` against rosbags' AnyReader
+   (formation_control.bench.analysis).
 
     formation-bench [--quick] [--rows GROUP ...] [--json FILE] [--followers N ...]
 
@@ -31,30 +32,12 @@ from formation_control.closed_loop import simulate
 from formation_control.controllers import CONTROLLERS, make_controller
 from formation_control.controllers.numpy_reference import NumpyDitSmcNdob
 from formation_control.geometry import FormationState, RobotMeasurement
+from formation_control.bench.rows import default_scenario, row
 from formation_control.scenario import load_scenario
-
-
-def default_scenario():
-    """Return the paper scenario's path (installed share/ first, then the source tree)."""
-    for base in (os.path.join(sys.prefix, 'share', 'formation_control'),
-                 os.path.join(os.path.dirname(os.path.abspath(__file__)), '..')):
-        path = os.path.join(base, 'config', 'scenarios', 'paper_circle.yaml')
-        if os.path.exists(path):
-            return path
-    raise FileNotFoundError('config/scenarios/paper_circle.yaml not found')
 
 
 def _median_time(fn, number, repeat):
     return statistics.median(timeit.repeat(fn, number=number, repeat=repeat)) / number
-
-
-def row(name, value, unit, baseline_name, baseline, target=None, higher_is_better=True,
-        detail=None):
-    """Return one table row; ratio = value / baseline; ``detail``: what else was measured."""
-    ratio = value / baseline if value is not None and baseline else None
-    return {'row': name, 'value': value, 'unit': unit, 'baseline': baseline_name,
-            'baseline_value': baseline, 'ratio': ratio, 'target': target,
-            'higher_is_better': higher_is_better, 'detail': detail}
 
 
 def controller_rows(repeat=7, number=20000):
@@ -130,7 +113,7 @@ def _realtime_group(args, domains, work):
 
 
 def _analysis_group(args, domains, work):
-    from formation_control.analyze import bench_rows
+    from formation_control.bench.analysis import bench_rows
     return bench_rows(args.scenario, steps=args.analysis_steps, repeat=args.repeat)
 
 
@@ -231,7 +214,7 @@ def compare(args, argv):
     """
     import subprocess
     import tempfile
-    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    here = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     trees = {'other': os.path.abspath(args.against), 'this': here}
     rest, skip = [], False
     for item in argv:     # this command line without --against/--runs/--json

@@ -1,0 +1,1 @@
+"""Benchmarks: measured speed of each part beside its limit or baseline (formation-bench)."""

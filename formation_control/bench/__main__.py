@@ -1,0 +1,7 @@
+"""``python -m formation_control.bench``: formation-bench."""
+
+import sys
+
+from formation_control.bench.benchmark import main
+
+sys.exit(main())

@@ -1,0 +1,1 @@
+"""Command-line tools: one module per console script (argument parsing, exit codes)."""
