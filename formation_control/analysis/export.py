@@ -3,6 +3,7 @@
 import csv
 import math
 from pathlib import Path
+from typing import List, Union
 
 import numpy as np
 
@@ -23,7 +24,7 @@ def _cell(value):
     return repr(float(value)) if math.isfinite(value) else 'nan'
 
 
-def export_csv(bag, out_dir, scenario=None):
+def export_csv(bag, out_dir: Union[str, Path], scenario=None) -> List[Path]:
     """Write ``robot_<name>.csv`` and ``follower_<name>.csv`` into ``out_dir``; return paths.
 
     Robot files: one row per odometry stamp with the pose, twist and the robot's command at

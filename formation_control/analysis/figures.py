@@ -6,6 +6,7 @@ formation_control.analysis.plotting draws it as it draws an offline run.
 
 import io
 from pathlib import Path
+from typing import Dict, List, Optional, Sequence, Union
 
 import numpy as np
 
@@ -108,7 +109,7 @@ def _controller_of(run):
     return kinds.pop() if len(kinds) == 1 else None
 
 
-def run_labels(runs, labels=None):
+def run_labels(runs: Sequence[RunData], labels: Optional[Sequence[str]] = None) -> List[str]:
     """Return a unique label per run: the followers' controller, else the bag's name."""
     if labels:
         if len(labels) != len(runs):
@@ -140,7 +141,7 @@ def _gain_levels(run, follower):
         return None
 
 
-def figure_specs(view, label):
+def figure_specs(view: RunView, label: str) -> List[tuple]:
     """Return [(file name, function or plotting's function name, args, kwargs)] of a run."""
     name = bag_name(view.run.bag_path)
     tag = f'{name}, {view.run.mode}'
@@ -214,7 +215,7 @@ def disturbance_figure(view, title='', window=None):
     return finish(fig)
 
 
-def compare_specs(views):
+def compare_specs(views: Dict[str, RunView]) -> List[tuple]:
     """Return the figure specs overlaying several runs ({label: RunView}): Figs. 4–6."""
     followers = None
     for view in views.values():
@@ -240,7 +241,7 @@ class _Restricted:
         self.followers = {f: view.followers[f] for f in followers}
 
 
-def render(specs, out_dir=None):
+def render(specs: Sequence[tuple], out_dir: Optional[Union[str, Path]] = None) -> dict:
     """Draw the figure specs; write PNGs into ``out_dir`` or return {name: PNG bytes}."""
     from formation_control.analysis import plotting
     out = {}
@@ -255,7 +256,8 @@ def render(specs, out_dir=None):
     return out
 
 
-def plot(bags, out_dir, compare=(), labels=None, scenario=None):
+def plot(bags, out_dir: Union[str, Path], compare: Sequence = (),
+         labels: Optional[Sequence[str]] = None, scenario=None) -> List[Path]:
     """Write the figures of one bag, or the comparison of several, into ``out_dir``.
 
     ``bags``: one bag (path or RunData) or a list; with ``compare`` (more bags) or more than

@@ -4,6 +4,7 @@ import base64
 import html
 from pathlib import Path
 import time
+from typing import Optional, Sequence, Union
 
 from formation_control.analysis.figures import compare_specs, figure_specs, render, \
     run_labels, RunView
@@ -62,7 +63,8 @@ def _img(name, png):
     return f'<img alt="{html.escape(name)}" src="data:image/png;base64,{data}">'
 
 
-def report(bags, out_file, labels=None, scenario=None):
+def report(bags, out_file: Union[str, Path], labels: Optional[Sequence[str]] = None,
+           scenario=None) -> Path:
     """Write one self-contained HTML page (figures embedded as base64 PNG); return its path.
 
     Per bag: what it holds, the metrics table, loop timing and saturation, the minimum

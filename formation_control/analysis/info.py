@@ -3,6 +3,7 @@
 from pathlib import Path
 import struct
 import time
+from typing import Any, Dict, Union
 
 from formation_control.analysis.loading import UsageError
 from formation_control.analysis.runs import bag_problems, NS_PER_S
@@ -28,7 +29,7 @@ def _chunk_compressions(reader):
     return found
 
 
-def info(bag):
+def info(bag: Union[str, Path]) -> Dict[str, Any]:
     """Return what ``ros2 bag info`` shows about ``bag``, as a dict.
 
     Keys: path, files [{path, size}], size (bytes), storage, profile, ros_distro,
@@ -87,7 +88,7 @@ def _time_text(ns):
     return f'{ns / 1e9:.9f} s (simulated time)'
 
 
-def format_info(data):
+def format_info(data: Dict[str, Any]) -> str:
     """Return the info dict as text laid out like ``ros2 bag info``."""
     chunks = data['compression']['chunks']
     comp = ', '.join(f'{name or "none"} ({n} chunk{"s" if n != 1 else ""})'

@@ -6,17 +6,19 @@ examples analyse it like a recorded run.
 """
 
 from pathlib import Path
+from typing import Dict, Iterator, Optional, Tuple, Union
 
 from formation_control.analysis.runs import (
     ACCEL_TYPE, CLOCK_TYPE, FLOAT64_TYPE, FORMATION_TOPICS, MIN_DISTANCE_TOPIC, ODOM_TYPE,
     VECTOR_TYPE)
 from formation_control.bag.cdr import cdr_accel, cdr_clock, cdr_float64, cdr_odometry, \
     cdr_vector
+from formation_control.scenario import Scenario
 
 __all__ = ['offline_messages', 'offline_topics', 'write_offline_bag']
 
 
-def offline_topics(scenario):
+def offline_topics(scenario: Scenario) -> Dict[str, str]:
     """Return {topic: type} of the bag an orchestrated run of ``scenario`` records."""
     topics = {'/clock': CLOCK_TYPE,
               MIN_DISTANCE_TOPIC: FLOAT64_TYPE}
@@ -29,7 +31,7 @@ def offline_topics(scenario):
     return topics
 
 
-def offline_messages(scenario):
+def offline_messages(scenario: Scenario) -> Iterator[Tuple[str, str, int, bytes]]:
     """Yield (topic, type, log_time_ns, CDR bytes) of the offline run of ``scenario``.
 
     The messages and their order are those of a lockstep run (closed_loop.simulate computes
@@ -73,8 +75,10 @@ def offline_messages(scenario):
            cdr_float64(min_distance(run)))
 
 
-def write_offline_bag(run_dir, scenario_path, duration=None, compression='zstd',
-                      chunk_size=None, controller=None):
+def write_offline_bag(run_dir: Union[str, Path], scenario_path: Union[str, Path],
+                      duration: Optional[float] = None, compression: str = 'zstd',
+                      chunk_size: Optional[int] = None, controller: Optional[str] = None
+                      ) -> Tuple[Scenario, Path, int]:
     """Write the offline run of a scenario file as a formation-run directory.
 
     ``run_dir`` gets ``scenario.yaml`` (the effective scenario, with ``duration`` and

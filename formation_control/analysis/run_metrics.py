@@ -13,12 +13,13 @@ import json
 import math
 import operator
 import re
+from typing import Any, Dict, Iterable, List, Tuple
 
 import numpy as np
 import yaml
 
 from formation_control.analysis.loading import as_run, UsageError
-from formation_control.analysis.runs import format_table
+from formation_control.analysis.runs import format_table, RunData
 from formation_control.metrics import format_metric, METRIC_KEYS
 
 __all__ = ['check_requirements', 'compute_metrics', 'format_metrics', 'json_ready', 'lookup',
@@ -110,7 +111,7 @@ def _lockstep_steps(run):
     return missed, missing
 
 
-def compute_metrics(run):
+def compute_metrics(run: RunData) -> Dict[str, Any]:
     """Return the metrics dict of a loaded run (see :func:`metrics`)."""
     table = run.metrics()
     robots = {}
@@ -154,7 +155,7 @@ def compute_metrics(run):
         'problems': list(run.problems)}
 
 
-def metrics(bag, scenario=None):
+def metrics(bag, scenario=None) -> Dict[str, Any]:
     """Return the metrics of ``bag`` (a path or a loaded RunData) as a JSON-ready dict.
 
     ``metrics``: {follower: offline metric dict}; ``robots``: per robot its role, for
@@ -171,7 +172,7 @@ def metrics(bag, scenario=None):
     return compute_metrics(as_run(bag, scenario))
 
 
-def json_ready(value):
+def json_ready(value: Any) -> Any:
     """Return ``value`` with non-finite floats replaced by None (strict JSON)."""
     if isinstance(value, dict):
         return {str(k): json_ready(v) for k, v in value.items()}
@@ -190,7 +191,7 @@ def ms_text(value) -> str:
     return '—' if value is None else f'{value * 1e3:.2f} ms'
 
 
-def format_metrics(data):
+def format_metrics(data: Dict[str, Any]) -> str:
     """Return the metrics dict as text: the offline table, then timing, saturation, distance."""
     lines = [format_table(data['metrics'])] if data['metrics'] else \
         ['no follower data']
@@ -230,7 +231,7 @@ _OPERATORS = {'<': operator.lt, '<=': operator.le, '>': operator.gt, '>=': opera
               '==': operator.eq}
 
 
-def parse_requirement(text):
+def parse_requirement(text: str) -> Tuple[str, str, float]:
     """Parse ``KEY<VALUE`` (or <=, >, >=, ==) into (key, op, value); UsageError if malformed."""
     match = _REQUIREMENT.match(text)
     if not match:
@@ -244,7 +245,7 @@ def parse_requirement(text):
     return key, op, number
 
 
-def lookup(data, key):
+def lookup(data: Dict[str, Any], key: str) -> Any:
     """Return the value of a metric key: a dotted JSON path, ``<robot>.<k>`` or ``run.<k>``.
 
     Raises KeyError (with the known keys) when the key names nothing.
@@ -263,7 +264,7 @@ def lookup(data, key):
     raise KeyError(key)
 
 
-def metric_keys(data):
+def metric_keys(data: Dict[str, Any]) -> List[str]:
     """Return the keys ``lookup`` accepts in short form (<robot>.<metric>, run.<metric>)."""
     keys = [f'{r}.{k}' for r, entry in data['robots'].items() for k, v in entry.items()
             if not isinstance(v, (dict, list, str))]
@@ -271,7 +272,8 @@ def metric_keys(data):
     return keys
 
 
-def check_requirements(data, requirements):
+def check_requirements(data: Dict[str, Any], requirements: Iterable
+                       ) -> List[Tuple[str, Any, bool]]:
     """Return [(text, value, passed)] for ``requirements`` (texts or (key, op, value)).
 
     A value that is None (never settled, no data) or NaN fails. Raises UsageError for a

@@ -5,6 +5,7 @@ examples) are written from the closed loop's arrays directly.
 """
 
 import struct
+from typing import Sequence
 
 __all__ = ['cdr_accel', 'cdr_clock', 'cdr_float64', 'cdr_odometry', 'cdr_vector']
 
@@ -22,7 +23,7 @@ def _header(stamp_ns, frame):
     return _ENCAPSULATION + struct.pack('<iII', sec, nsec, len(text)) + text
 
 
-def cdr_odometry(stamp_ns, frame, child, fields):
+def cdr_odometry(stamp_ns: int, frame: str, child: str, fields: Sequence[float]) -> bytes:
     """Return the CDR bytes of a nav_msgs/Odometry with (x, y, q_z, q_w, v, v_lat, ω)."""
     x, y, qz, qw, v, v_lat, w = fields
     text = child.encode('utf-8') + b'\0'
@@ -31,21 +32,21 @@ def cdr_odometry(stamp_ns, frame, child, fields):
                                       *([0.0] * 36), v, v_lat, 0.0, 0.0, 0.0, w, *([0.0] * 36))
 
 
-def cdr_accel(stamp_ns, frame, a, beta):
+def cdr_accel(stamp_ns: int, frame: str, a: float, beta: float) -> bytes:
     """Return the CDR bytes of a geometry_msgs/AccelStamped (linear.x = a, angular.z = β)."""
     return _pad(_header(stamp_ns, frame), 8) + struct.pack('<6d', a, 0.0, 0.0, 0.0, 0.0, beta)
 
 
-def cdr_vector(stamp_ns, frame, x, y, z=0.0):
+def cdr_vector(stamp_ns: int, frame: str, x: float, y: float, z: float = 0.0) -> bytes:
     """Return the CDR bytes of a geometry_msgs/Vector3Stamped."""
     return _pad(_header(stamp_ns, frame), 8) + struct.pack('<3d', x, y, z)
 
 
-def cdr_clock(stamp_ns):
+def cdr_clock(stamp_ns: int) -> bytes:
     """Return the CDR bytes of a rosgraph_msgs/Clock."""
     return _ENCAPSULATION + struct.pack('<iI', *divmod(stamp_ns, NS_PER_S))
 
 
-def cdr_float64(value):
+def cdr_float64(value: float) -> bytes:
     """Return the CDR bytes of a std_msgs/Float64."""
     return _ENCAPSULATION + struct.pack('<d', value)

@@ -9,6 +9,7 @@ import statistics
 import sys
 import tempfile
 import time
+from typing import Dict, List, Optional, Sequence, Tuple, Union
 
 from formation_control.analysis.offline_bag import write_offline_bag
 from formation_control.analysis.run_metrics import compute_metrics, metrics
@@ -18,7 +19,7 @@ __all__ = ['anyreader_pass', 'bench', 'bench_rows', 'child_rss', 'format_bench',
            'memory_of_load', 'throughput']
 
 
-def anyreader_pass(bag):
+def anyreader_pass(bag: Union[str, Path]) -> int:
     """Read and deserialise every message of ``bag`` with rosbags' AnyReader; return count."""
     from rosbags.highlevel import AnyReader
     count = 0
@@ -39,7 +40,7 @@ def _best_seconds(fn, repeat):
     return statistics.median(times)
 
 
-def throughput(bag, count, repeat=3):
+def throughput(bag: Union[str, Path], count: int, repeat: int = 3) -> Tuple[float, float]:
     """Return (messages/s of ``metrics``, messages/s of AnyReader) on the same bag.
 
     ``metrics`` reads the whole bag (decoding the topics the series use), builds the series,
@@ -55,7 +56,7 @@ def throughput(bag, count, repeat=3):
     return count / statistics.median(ours), count / statistics.median(theirs)
 
 
-def memory_of_load(bag):
+def memory_of_load(bag: Union[str, Path]) -> Tuple[int, int]:
     """Return (tracemalloc peak of ``load_run`` + metrics in bytes, bytes of its output arrays).
 
     The peak counts every Python allocation made while reading, decoding and computing; the
@@ -94,7 +95,7 @@ print(base, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, rss(), run.nbyte
 """
 
 
-def child_rss(bag):
+def child_rss(bag: Union[str, Path]) -> Tuple[int, int, int, int]:
     """Return the RSS of a fresh process analysing ``bag``, in bytes (Linux, glibc).
 
     (RSS after the imports, peak RSS, RSS once the analysis is done and the allocator's free
@@ -108,7 +109,8 @@ def child_rss(bag):
     return base * 1024, peak * 1024, trimmed * 1024, output
 
 
-def bench(scenario_path, durations=(30.0, 120.0), repeat=3):
+def bench(scenario_path: Union[str, Path], durations: Sequence[float] = (30.0, 120.0),
+          repeat: int = 3) -> List[Dict[str, float]]:
     """Measure throughput and memory on offline bags of the scenario; return result dicts.
 
     One dict per duration: duration, messages, bag bytes, msg/s of ``metrics`` and of
@@ -134,7 +136,7 @@ def bench(scenario_path, durations=(30.0, 120.0), repeat=3):
     return results
 
 
-def format_bench(results):
+def format_bench(results: Sequence[Dict[str, float]]) -> str:
     """Return the bench results as a plain text table (MiB = 2^20 bytes)."""
     mib = 1 << 20
     lines = ['bag (s)  messages  bag MiB  metrics msg/s  AnyReader msg/s  ratio  '
@@ -150,7 +152,8 @@ def format_bench(results):
     return '\n'.join(lines)
 
 
-def bench_rows(scenario_path, steps=None, repeat=3):
+def bench_rows(scenario_path: Union[str, Path], steps: Optional[int] = None,
+               repeat: int = 3) -> List[Dict[str, object]]:
     """Return the formation-bench row: metrics throughput against AnyReader on one bag.
 
     The bag is the offline run of the scenario (``steps`` control periods, default its

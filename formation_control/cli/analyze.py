@@ -26,6 +26,7 @@ import json
 import os
 from pathlib import Path
 import sys
+from typing import Optional, Sequence
 
 from formation_control.analysis.export import export_csv
 from formation_control.analysis.figures import plot
@@ -38,7 +39,7 @@ from formation_control.analysis.run_metrics import check_requirements, compute_m
 PROG = 'formation-analyze'
 
 
-def build_parser():
+def build_parser() -> argparse.ArgumentParser:
     """Return the argument parser of formation-analyze."""
     parser = argparse.ArgumentParser(
         prog=PROG, description='Information, metrics, figures, CSV and HTML reports of '
@@ -193,7 +194,7 @@ COMMANDS = {'info': _cmd_info, 'metrics': _cmd_metrics, 'plot': _cmd_plot,
             'export': _cmd_export, 'report': _cmd_report, 'bench': _cmd_bench}
 
 
-def main(argv=None):
+def main(argv: Optional[Sequence[str]] = None) -> int:
     """Run formation-analyze; return the exit code (0, 1 threshold, 2 usage, 3 damaged bag)."""
     args = build_parser().parse_args(argv)
     try:

@@ -6,8 +6,10 @@ formation_control.orchestration.hosts) add, from the bag, each follower's gap in
 steps, its braking commands, and the time it took to re-converge after the link came back.
 """
 
+from pathlib import Path
 import re
 import struct
+from typing import Dict, List, Optional, Sequence, TextIO, Union
 
 from formation_control import exit_report
 
@@ -22,7 +24,9 @@ def _header_stamp(raw):
     return sec * 1_000_000_000 + nanosec
 
 
-def loop_timing(bag_dir, robots, start_ns=None, end_ns=None):
+def loop_timing(bag_dir: Union[str, Path], robots: Sequence[str],
+                start_ns: Optional[int] = None, end_ns: Optional[int] = None
+                ) -> Dict[str, Optional[Dict[str, float]]]:
     """Return per robot the timing of its cmd_accel as recorded (realtime runs).
 
     Only commands that reached the recorder from ``start_ns`` to ``end_ns`` (wall clock, the
@@ -62,7 +66,8 @@ def _band_exit(t, e, band):
     return float(t[np.flatnonzero(outside)[-1]]) if outside.any() else None
 
 
-def partition_effects(run, cut_t, restore_t, period):
+def partition_effects(run, cut_t: float, restore_t: float, period: float
+                      ) -> Dict[str, Dict[str, object]]:
     """Return, per follower, what a link cut from ``cut_t`` to ``restore_t`` (run time) did.
 
     For each follower whose controller steps have a gap (more than GAP_PERIODS periods)
@@ -124,7 +129,7 @@ def _follower_log_brakes(orch, follower):
     return warnings, (reports[-1]['braking_commands'] if reports else None)
 
 
-def timing_lines(timing):
+def timing_lines(timing: Dict[str, Optional[Dict[str, float]]]) -> List[str]:
     """Return the summary lines of ``loop_timing``'s result."""
     lines = []
     for robot, t in timing.items():
@@ -137,7 +142,7 @@ def timing_lines(timing):
     return lines
 
 
-def report(orch, run, result, out):
+def report(orch, run, result: Dict[str, object], out: TextIO) -> None:
     """Add the loop timing (realtime runs) and the network section to the run's summary.
 
     Both go to metrics.json too (``loop_timing``, ``network``); a local lockstep run gets
