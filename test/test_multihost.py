@@ -37,7 +37,7 @@ import pytest
 import yaml
 
 from formation_control import closed_loop
-from formation_control.orchestration import hosts
+from formation_control.orchestration import host_plan, hosts
 from formation_control.scenario import load_scenario, parse_scenario, ScenarioError
 
 from test_analyze import assert_metrics_equal
@@ -157,30 +157,30 @@ def test_host_plan_environment(hosts_data):
     sc = load_scenario(HOSTS)
     env = {'ROS_DOMAIN_ID': '7', 'FASTRTPS_DEFAULT_PROFILES_FILE': '/x/fastdds.xml',
            'ROS_STATIC_PEERS': 'stale', 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}
-    plan = hosts.HostPlan(sc)
+    plan = host_plan.HostPlan(sc)
     got = plan.environment(env, 'follower')
     assert got['FASTDDS_BUILTIN_TRANSPORTS'].startswith('UDPv4')   # no shared memory
     assert got['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'SUBNET'
     assert 'FASTRTPS_DEFAULT_PROFILES_FILE' not in got and 'ROS_STATIC_PEERS' not in got
     assert 'ROS_DISCOVERY_SERVER' not in got and got['ROS_DOMAIN_ID'] == '7'
     assert plan.multicast is True and plan.server is None
-    peers = hosts.HostPlan(parse_scenario(_with(
+    peers = host_plan.HostPlan(parse_scenario(_with(
         hosts_data, lambda d: d['network'].update(discovery='peers'))))
     assert peers.environment(env, 'sim')['ROS_STATIC_PEERS'] == \
         '10.201.0.1;10.201.0.2;10.201.0.3'
     assert peers.multicast is False
-    server = hosts.HostPlan(sc, discovery_server=True)
-    assert server.server == ('base', '10.201.0.1', hosts.SERVER_PORT)
+    server = host_plan.HostPlan(sc, discovery_server=True)
+    assert server.server == ('base', '10.201.0.1', host_plan.SERVER_PORT)
     for role, super_client in (('follower', False), ('sim', False), ('recorder', True),
                                ('monitor', True)):
         got = server.environment(env, role)
-        assert got['ROS_DISCOVERY_SERVER'] == f'10.201.0.1:{hosts.SERVER_PORT}'
+        assert got['ROS_DISCOVERY_SERVER'] == f'10.201.0.1:{host_plan.SERVER_PORT}'
         assert ('ROS_SUPER_CLIENT' in got) is super_client, role
     assert server.multicast is False
-    local = hosts.HostPlan(load_scenario(PAPER), discovery_server=True, domain_id=33)
-    assert local.server == ('local', '127.0.0.1', hosts.LOCAL_SERVER_PORT_BASE + 33)
+    local = host_plan.HostPlan(load_scenario(PAPER), discovery_server=True, domain_id=33)
+    assert local.server == ('local', '127.0.0.1', host_plan.LOCAL_SERVER_PORT_BASE + 33)
     assert 'FASTDDS_BUILTIN_TRANSPORTS' not in local.environment(env, 'sim')
-    assert not hosts.HostPlan(load_scenario(PAPER)).active
+    assert not host_plan.HostPlan(load_scenario(PAPER)).active
 
 
 # --- the namespaces -----------------------------------------------------------------------------
@@ -400,7 +400,7 @@ def test_lockstep_on_hosts_reproduces_the_offline_loop(launcher, offline, discov
     assert 'FASTDDS_BUILTIN_TRANSPORTS=' in script and 'follower_node' in script
     assert f'ROS_DOMAIN_ID={domain}' in script
     if discovery == 'server':
-        assert f'ROS_DISCOVERY_SERVER=10.201.0.1:{hosts.SERVER_PORT}' in script
+        assert f'ROS_DISCOVERY_SERVER=10.201.0.1:{host_plan.SERVER_PORT}' in script
         server_log = (run_dir / 'logs' / 'discovery_server.log').read_text()
         assert 'Server is running' in server_log and '10.201.0.1' in server_log
     assert not (run_dir / 'fastdds.xml').exists()    # no shared-memory profile
@@ -578,7 +578,7 @@ def test_discovery_server_on_one_host(launcher):
     run = launcher([PAPER, '--duration', 2.0, '--discovery-server', '--domain-id', 158,
                     '--quiet'])
     run_dir, out, result = _finish(run, timeout=120)
-    port = hosts.LOCAL_SERVER_PORT_BASE + 158
+    port = host_plan.LOCAL_SERVER_PORT_BASE + 158
     assert result['missed_steps'] == 0 and result['problems'] == []
     assert result['network']['discovery'] == 'server'
     assert f'network: discovery server on 127.0.0.1:{port} (local run)' in out
@@ -616,7 +616,7 @@ def test_static_peers_without_multicast(launcher, tmp_path):
 _NO_IP = """
 import sys
 from formation_control import orchestrator
-from formation_control.orchestration import hosts
+from formation_control.orchestration import host_plan, hosts
 hosts.ip_command = lambda: '/bin/false'          # every ip command fails
 sys.argv[0] = 'formation-run'
 sys.exit(orchestrator.main(sys.argv[1:]))

@@ -31,7 +31,7 @@ import pytest
 import yaml
 
 from formation_control import closed_loop, orchestrator
-from formation_control.orchestration import hosts
+from formation_control.orchestration import host_plan
 from formation_control.metrics import METRIC_KEYS
 from formation_control.scenario import load_scenario
 
@@ -51,8 +51,8 @@ TYPES = {'odom': 'nav_msgs/msg/Odometry', 'cmd_accel': 'geometry_msgs/msg/AccelS
 # Under LOCALHOST rmw_fastrtps adds shared memory whatever the builtin transports say (see
 # orchestrator.discovery_range), and a SIGKILLed process leaves its ports in /dev/shm: its peers
 # then stalled 0.3 s (the likely cause, not proven, of a node that once hung at start in CI).
-# 4 MiB socket buffers, as across hosts (hosts.UDP_TRANSPORTS).
-UDP_ONLY = {'FASTDDS_BUILTIN_TRANSPORTS': hosts.UDP_TRANSPORTS,
+# 4 MiB socket buffers, as across hosts (host_plan.UDP_TRANSPORTS).
+UDP_ONLY = {'FASTDDS_BUILTIN_TRANSPORTS': host_plan.UDP_TRANSPORTS,
             'ROS_AUTOMATIC_DISCOVERY_RANGE': 'SUBNET'}
 
 
