@@ -36,9 +36,9 @@ CONSOLE_SCRIPTS = {
     'recorder': 'formation_control.recorder:main',
     'formation-run': 'formation_control.orchestrator:main',
     'formation-paper': 'formation_control.paper:main',
-    'formation-analyze': 'formation_control.analyze:main',
+    'formation-analyze': 'formation_control.cli.analyze:main',
     'formation-replay': 'formation_control.replay:main',
-    'formation-bench': 'formation_control.bench:main',
+    'formation-bench': 'formation_control.bench.benchmark:main',
     'formation-sweep': 'formation_control.sweep:main',
 }
 
@@ -120,7 +120,7 @@ setup(
         'rosbags==0.11.9',
         'matplotlib==3.11.2',
         'PyYAML==6.0.4',
-        # the bag writer compresses chunks itself (formation_control/bag.py)
+        # the bag writer compresses chunks itself (formation_control/bag/writer.py)
         'zstandard==0.26.0',
         'lz4==4.4.5',
         # formation-sweep runs its cases on a Dask distributed cluster with --scheduler

@@ -22,12 +22,12 @@ offline.
 
 import datetime
 import math
-import struct
 import sys
 import time
 
-from formation_control import analyze, run_analysis
-from formation_control.bag import BagWriter, qos_profile, qos_profiles_yaml
+from formation_control import run_analysis
+from formation_control.analysis import offline_bag
+from formation_control.bag import BagWriter, cdr, qos_profile, qos_profiles_yaml
 from formation_control.closed_loop import build_leader, min_distance, simulate
 from formation_control.run_analysis import MIN_DISTANCE_TOPIC
 
@@ -44,7 +44,7 @@ def bag_topics(scenario):
 
     ``record.topics``, when given, restricts it as it restricts the recorder.
     """
-    topics = dict(analyze.offline_topics(scenario))
+    topics = dict(offline_bag.offline_topics(scenario))
     for name, spec in scenario.robots.items():
         if spec.leader is None:
             topics[f'/{name}/path'] = PATH_TYPE
@@ -54,18 +54,6 @@ def bag_topics(scenario):
     if scenario.record_topics:
         topics = {t: kind for t, kind in topics.items() if t in scenario.record_topics}
     return dict(sorted(topics.items()))
-
-
-def cdr_path(stamp_ns, frame, poses):
-    """Return the CDR bytes of a nav_msgs/Path of (x, y, θ) poses (each stamped 0, in frame)."""
-    pad = analyze._pad
-    buf = pad(analyze._header(stamp_ns, frame), 4) + struct.pack('<I', len(poses))
-    text = frame.encode('utf-8') + b'\0'
-    for x, y, th in poses:
-        buf = pad(buf, 4) + struct.pack('<iII', 0, 0, len(text)) + text
-        buf = pad(buf, 8) + struct.pack('<7d', float(x), float(y), 0.0, 0.0, 0.0,
-                                        math.sin(0.5 * th), math.cos(0.5 * th))
-    return buf
 
 
 def leader_path(scenario, name):
@@ -92,7 +80,7 @@ def saturation_messages(scenario, run):
             if braking[n] or not (abs(a) == a_max or abs(b) == b_max):
                 continue
             clipped += 1
-            yield name, n, analyze.cdr_vector(
+            yield name, n, cdr.cdr_vector(
                 n * scenario.period_ns, '', float(not -a_max < a < a_max),
                 float(not -b_max < b < b_max), float(clipped))
 
@@ -132,10 +120,10 @@ def write_bag(bag_dir, scenario, run, compression='zstd'):
         for name in scenario.leaders:
             topic = f'/{name}/path'
             if topic in topics:
-                writer.write(topic, cdr_path(0, scenario.world_frame,
-                                             leader_path(scenario, name)), 0, 0)
+                writer.write(topic, cdr.cdr_path(0, scenario.world_frame,
+                                                 leader_path(scenario, name)), 0, 0)
         last_n = -1
-        for topic, _, log_ns, data in analyze.offline_messages(scenario, run):
+        for topic, _, log_ns, data in offline_bag.offline_messages(scenario, run):
             n = log_ns // period_ns
             if n != last_n:
                 for sat_topic, sat in saturation.get(last_n, ()):
@@ -147,7 +135,7 @@ def write_bag(bag_dir, scenario, run, compression='zstd'):
             if topic in topics:
                 writer.write(topic, data, log_ns, log_ns)
         if MIN_DISTANCE_TOPIC in topics:
-            writer.write(MIN_DISTANCE_TOPIC, analyze.cdr_float64(
+            writer.write(MIN_DISTANCE_TOPIC, cdr.cdr_float64(
                 min_distance(_Truncated(run, scenario.steps))), end_ns, end_ns)
         return writer.message_count
 

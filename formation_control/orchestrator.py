@@ -56,7 +56,8 @@ import time
 
 import yaml
 
-from formation_control import exit_report, hosts, node_params
+from formation_control import exit_report, node_params
+from formation_control.orchestration import host_report, hosts
 from formation_control.controllers import CONTROLLERS
 from formation_control.scenario import load_scenario, parse_scenario, ScenarioError
 
@@ -1160,7 +1161,7 @@ def _json_value(value):
 
 def report(orch, summary_out=sys.stdout):
     """Analyse the run's bag, print the summary and write metrics.json; return problems."""
-    from formation_control import run_analysis
+    from formation_control.analysis import runs as run_analysis
     problems = []
     sc = orch.scenario
     wall = None
@@ -1221,7 +1222,7 @@ def report(orch, summary_out=sys.stdout):
                          + (str(missed) if missed is not None else 'not reported'))
         lines.extend(gap_notes)
         print('\n'.join(lines), file=summary_out)
-    hosts.report(orch, run, result, summary_out)
+    host_report.report(orch, run, result, summary_out)
     print(f'bag: {orch.bag_dir}', file=summary_out)
     result['problems'] = problems
     write_metrics_json(orch, result)

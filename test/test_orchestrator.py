@@ -30,7 +30,8 @@ import numpy as np
 import pytest
 import yaml
 
-from formation_control import closed_loop, hosts, orchestrator
+from formation_control import closed_loop, orchestrator
+from formation_control.orchestration import host_plan
 from formation_control.metrics import METRIC_KEYS
 from formation_control.scenario import load_scenario
 
@@ -50,8 +51,8 @@ TYPES = {'odom': 'nav_msgs/msg/Odometry', 'cmd_accel': 'geometry_msgs/msg/AccelS
 # Under LOCALHOST rmw_fastrtps adds shared memory whatever the builtin transports say (see
 # orchestrator.discovery_range), and a SIGKILLed process leaves its ports in /dev/shm: its peers
 # then stalled 0.3 s (the likely cause, not proven, of a node that once hung at start in CI).
-# 4 MiB socket buffers, as across hosts (hosts.UDP_TRANSPORTS).
-UDP_ONLY = {'FASTDDS_BUILTIN_TRANSPORTS': hosts.UDP_TRANSPORTS,
+# 4 MiB socket buffers, as across hosts (host_plan.UDP_TRANSPORTS).
+UDP_ONLY = {'FASTDDS_BUILTIN_TRANSPORTS': host_plan.UDP_TRANSPORTS,
             'ROS_AUTOMATIC_DISCOVERY_RANGE': 'SUBNET'}
 
 
@@ -320,7 +321,7 @@ def _first_divergence(run, offline):
 
 
 def test_lockstep_run_reproduces_the_offline_loop(paper_run, offline):
-    from formation_control import run_analysis
+    from formation_control.analysis import runs as run_analysis
     run = run_analysis.load_run(paper_run['run_dir'] / 'bag')
     sc = offline.scenario
     assert run.scenario.robots.keys() == sc.robots.keys()
@@ -471,7 +472,7 @@ def _baseline_periods(stop, out, period=0.01):
 
 
 def test_realtime_run_holds_its_period_and_converges(launcher, tmp_path):
-    from formation_control import run_analysis
+    from formation_control.analysis import runs as run_analysis
     from formation_control.bag import open_bag
     duration = 8.0
     orch = launcher([PAPER, '--mode', 'realtime', '--duration', duration, '--domain-id', 91,
@@ -644,7 +645,7 @@ def test_respawn_keeps_the_run_going(launcher, tmp_path):
     run_dir = orch.run_dir()
     log = (run_dir / 'logs' / 'robot3_follower_controller.log').read_text()
     assert 'respawned (1)' in log
-    from formation_control import run_analysis
+    from formation_control.analysis import runs as run_analysis
     run = run_analysis.load_run(run_dir / 'bag')
     series = run.followers['robot3']
     assert series.t[-1] == pytest.approx(30.0 - 0.01)    # it answered up to the end
