@@ -31,15 +31,15 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 
 CONSOLE_SCRIPTS = {
     'unicycle_sim': 'sim_nodes.simulator_node:main',
-    'leader_trajectory': 'formation_control.leader_node:main',
-    'follower_controller': 'formation_control.follower_node:main',
-    'recorder': 'formation_control.recorder:main',
-    'formation-run': 'formation_control.orchestrator:main',
-    'formation-paper': 'formation_control.paper:main',
+    'leader_trajectory': 'formation_control.nodes.leader_trajectory:main',
+    'follower_controller': 'formation_control.nodes.follower_controller:main',
+    'recorder': 'formation_control.nodes.recorder:main',
+    'formation-run': 'formation_control.cli.run:main',
+    'formation-paper': 'formation_control.cli.paper:main',
     'formation-analyze': 'formation_control.cli.analyze:main',
-    'formation-replay': 'formation_control.replay:main',
+    'formation-replay': 'formation_control.cli.replay:main',
     'formation-bench': 'formation_control.bench.benchmark:main',
-    'formation-sweep': 'formation_control.sweep:main',
+    'formation-sweep': 'formation_control.cli.sweep:main',
 }
 
 LAUNCHER_MARKER = 'formation_control ros2-run launcher'

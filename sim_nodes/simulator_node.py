@@ -1,7 +1,7 @@
 """The ``unicycle_sim`` node: N unicycle robots stepped in lockstep with their controllers.
 
 A thin rclpy wrapper around ``sim_nodes.unicycle``: the robots are built from ROS parameters
-exactly as ``formation_control.closed_loop.build_robot`` builds them from a scenario, and in
+exactly as ``formation_control.core.closed_loop.build_robot`` builds them from a scenario, and in
 lockstep mode they are stepped with the very call the offline loop makes,
 ``robot.step(command, n * period_ns / 1e9, period_ns / 1e9, substeps)``, so a lockstep run
 reproduces the offline closed loop bit for bit.
@@ -53,8 +53,8 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from std_msgs.msg import Float64
 from std_srvs.srv import Trigger
 
-from formation_control import exit_report
-from formation_control.conversions import flush_and_report, STATE_QOS
+from formation_control.ros import exit_report
+from formation_control.ros.conversions import flush_and_report, STATE_QOS
 from sim_nodes.unicycle import Disturbance, draw_fluctuation, odom_fields, UnicycleRobot
 
 NODE_NAME = 'unicycle_sim'
@@ -833,7 +833,7 @@ class SimulatorNode(Node):
         exit_report.write(report)
 
     def exit_report(self):
-        """Return the simulator's exit figures (see formation_control.exit_report)."""
+        """Return the simulator's exit figures (see formation_control.ros.exit_report)."""
         counts = {f'/{r.name}/odom': r.published for r in self.robots}
         if self._clock_pub is not None:
             counts['/clock'] = self.clock_published

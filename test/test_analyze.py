@@ -31,12 +31,12 @@ from mcap.reader import make_reader
 import numpy as np
 import pytest
 
-from formation_control import closed_loop
+from formation_control.core import closed_loop
 from formation_control.analysis import export, offline_bag
 from formation_control.bag import BagWriter, message_definition, open_bag
 from formation_control.bench import analysis as bench_analysis
-from formation_control.metrics import METRIC_KEYS
-from formation_control.orchestrator import effective_scenario
+from formation_control.core.metrics import METRIC_KEYS
+from formation_control.orchestration.orchestrator import effective_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / 'config' / 'scenarios' / 'paper_circle.yaml'
@@ -89,7 +89,7 @@ def lockstep_run(tmp_path_factory):
     """Run the paper scenario with formation-run in lockstep over DDS, 12 s, recorded."""
     out = tmp_path_factory.mktemp('lockstep') / 'runs'
     proc = subprocess.Popen(
-        [sys.executable, '-m', 'formation_control.orchestrator', str(PAPER), '--mode',
+        [sys.executable, '-m', 'formation_control.cli.run', str(PAPER), '--mode',
          'lockstep', '--duration', str(LOCKSTEP_DURATION), '--domain-id', '110', '--quiet',
          '--out', str(out)], cwd=ROOT, env=_env(), text=True, stdout=subprocess.PIPE,
         stderr=subprocess.PIPE, start_new_session=True)

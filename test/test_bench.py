@@ -19,7 +19,7 @@ KEYS = {'row', 'value', 'unit', 'baseline', 'baseline_value', 'ratio', 'target',
 
 
 def bench(tmp_path, *args, timeout=240):
-    return subprocess.run([sys.executable, '-m', 'formation_control.bench',
+    return subprocess.run([sys.executable, '-m', 'formation_control.bench.benchmark',
                            '--json', str(tmp_path / 'bench.json'), '--domain-id', '190',
                            *args], capture_output=True, text=True, timeout=timeout, cwd=ROOT)
 

@@ -1,9 +1,9 @@
-"""formation_control.bench_page: the performance page's table is a formation-bench result."""
+"""formation_control.bench.page: the performance page's table is a formation-bench result."""
 
 import json
 import pathlib
 
-from formation_control import bench_page
+from formation_control.bench import page as bench_page
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 

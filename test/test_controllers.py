@@ -9,14 +9,14 @@ import math
 import numpy as np
 import pytest
 
-from formation_control.closed_loop import simulate
+from formation_control.core.closed_loop import simulate
 from formation_control.controllers import CONTROLLERS, make_controller, ParameterError
 from formation_control.controllers.base import sig
 from formation_control.controllers.dit_smc import DitSmcNdob, settling_estimate
-from formation_control.controllers.numpy_reference import NumpyDitSmcNdob
-from formation_control.geometry import FormationState, RobotMeasurement
-from formation_control.observer import SampledNDOB
-from formation_control.scenario import load_scenario
+from formation_control.bench.numpy_reference import NumpyDitSmcNdob
+from formation_control.core.geometry import FormationState, RobotMeasurement
+from formation_control.core.observer import SampledNDOB
+from formation_control.core.scenario import load_scenario
 
 PAPER = 'config/scenarios/paper_circle.yaml'
 
@@ -47,7 +47,8 @@ def measurement_pair(rng):
 
 def test_dit_smc_ndob_matches_the_numpy_reference_along_a_run(paper):
     """Step the float law and the numpy reference on the same states of a closed-loop run."""
-    from formation_control.closed_loop import build_follower, build_leader, build_robot, measure
+    from formation_control.core.closed_loop import (build_follower, build_leader, build_robot,
+                                                    measure)
     fol = build_follower(paper, 'robot2')
     ref_ctrl = NumpyDitSmcNdob(fol.controller.period, fol.controller.params)
     leader_law = build_leader(paper, 'robot1')
@@ -228,7 +229,7 @@ def test_smooth_dit_smc_meets_its_target(paper):
 
 
 def test_formation_change_follows_a_minimum_jerk_reference():
-    from formation_control.follower import Follower
+    from formation_control.core.follower import Follower
     fol = Follower(make_controller('dit_smc_ndob', 0.01, 0.05), (0.2, 0.0),
                    transition_time=2.0, schedule=[(1.0, 0.4, math.pi)])
     assert fol.reference(0.5) == (0.2, 0.0, 0.0, 0.0, 0.0, 0.0)
@@ -267,7 +268,7 @@ def test_formation_change_in_closed_loop(paper):
 
 def large_error_with_limits(paper, controller, limits):
     import copy
-    from formation_control.geometry import place_follower
+    from formation_control.core.geometry import place_follower
     sc = copy.deepcopy(paper.with_controller(controller))
     for name, l0 in (('robot2', 2.0), ('robot3', 2.5)):
         spec = sc.robots[name]
@@ -309,7 +310,7 @@ def test_anti_windup_keeps_the_surface_under_long_saturation(paper, monkeypatch)
 def test_a_diverged_state_brakes_instead_of_raising():
     # |ė0|^(9/7) overflows a float for |ė0| > ~1e239: seen in a realtime run whose follower
     # diverged on a saturated machine (the node died with OverflowError).
-    from formation_control.follower import Follower
+    from formation_control.core.follower import Follower
     fol = Follower(make_controller('dit_smc_ndob', 0.01, 0.05, a_max=2.0, beta_max=20.0),
                    (0.5, 2.3))
     leader = RobotMeasurement(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)

@@ -51,10 +51,10 @@ from rcl_interfaces.srv import GetParameters, SetParameters  # noqa: E402
 import test_orchestrator as run_tests  # noqa: E402
 from test_orchestrator import _env, _pid_of, assert_nothing_left, PAPER  # noqa: E402
 
-from formation_control import load_test  # noqa: E402
+from formation_control.bench import load_test  # noqa: E402
 from formation_control.analysis import runs as run_analysis  # noqa: E402
 from formation_control.bag import open_bag  # noqa: E402
-from formation_control.scenario import load_scenario  # noqa: E402
+from formation_control.core.scenario import load_scenario  # noqa: E402
 from sim_nodes.unicycle import odom_fields  # noqa: E402
 
 # the fixtures of the other modules: formation-run as a child process, single nodes
@@ -346,7 +346,7 @@ def test_leader_killed_followers_brake_and_the_run_says_who_and_when(launcher, t
 # --- 3. the simulator killed ---------------------------------------------------------------------
 
 def test_simulator_killed_controllers_stop_commanding(launcher, tmp_path):
-    from formation_control.conversions import BRAKE_GAIN
+    from formation_control.ros.conversions import BRAKE_GAIN
     scenario = realtime_scenario(tmp_path, 'sim_dies')
     timeout = load_scenario(scenario).robots['robot2'].odom_timeout
     orch, killed_at = start_and_kill(launcher, scenario, 122, 'unicycle_sim', 5.0,
@@ -445,7 +445,7 @@ def drive_phases(ros, phases, send):
 
 def braking_warnings(out):
     """Return a node's braking warnings (their reasons) and their count per cause."""
-    from formation_control.conversions import warning_key
+    from formation_control.ros.conversions import warning_key
     warnings = [line.split('braking: ', 1)[1] for line in out.splitlines() if 'braking: ' in line]
     by_cause = {}
     for text in warnings:
@@ -471,11 +471,11 @@ class Recorder:
 
 
 def test_follower_rejects_bad_input_and_bad_parameters(nodes, ros_factory):
-    from formation_control.geometry import place_follower
+    from formation_control.core.geometry import place_follower
     domain = 124
     ros = ros_factory(domain)
     params = REALTIME_FOLLOWER
-    proc = nodes.start('formation_control.follower_node', '/robot2', params, domain, 'f')
+    proc = nodes.start(node_tests.FOLLOWER_MODULE, '/robot2', params, domain, 'f')
     ros.watch.append(proc)
     lead, fol = Robot(ros, 'robot1'), Robot(ros, 'robot2', formation=True)
     seen = Recorder(ros)
@@ -570,7 +570,7 @@ def test_leader_rejects_bad_input_and_absorbs_a_flood(nodes, ros_factory):
     domain = 126
     ros = ros_factory(domain)
     params = dict(node_tests.LEADER, use_sim_time=False, mode='realtime', odom_timeout=0.3)
-    proc = nodes.start('formation_control.leader_node', '/robot1', params, domain, 'l')
+    proc = nodes.start(node_tests.LEADER_MODULE, '/robot1', params, domain, 'l')
     ros.watch.append(proc)
     lead = Robot(ros, 'robot1')
     seen = Recorder(ros, 'robot1')
@@ -629,7 +629,7 @@ def test_bad_start_parameters_beyond_the_node_tests(nodes):
     """The cases test_leader_follower_nodes' BAD_START table does not have."""
     procs = []
     for i, (change, name) in enumerate(BAD_START_MORE):
-        procs.append((nodes.start('formation_control.follower_node', '/robot2',
+        procs.append((nodes.start(node_tests.FOLLOWER_MODULE, '/robot2',
                                   dict(FOLLOWER, **change), 125, f'bad{i}'), name))
     for proc, name in procs:
         code = proc.wait(timeout=60)
@@ -649,7 +649,7 @@ def _refuse(*args, **kwargs):
         marker.write(repr(args) + '\\n')
     raise SystemExit(99)
 subprocess.Popen = _refuse
-from formation_control import orchestrator
+from formation_control.orchestration import orchestrator
 sys.argv[0] = 'formation-run'
 sys.exit(orchestrator.main(sys.argv[1:]))
 """
@@ -719,7 +719,7 @@ def test_malformed_scenarios_exit_2_naming_the_key_and_start_nothing(tmp_path):
 # --- 8. actuator limits --------------------------------------------------------------------------
 
 def test_limits_clip_are_recorded_and_the_paper_scenario_still_converges(launcher, tmp_path):
-    from formation_control import closed_loop
+    from formation_control.core import closed_loop
     a_max, beta_max = 2.0, 20.0
     limits = f'    limits: {{a_max: {a_max}, beta_max: {beta_max}}}\n'
     scenario = realtime_scenario(tmp_path, 'limits', [

@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 import yaml
 
-from formation_control import closed_loop
-from formation_control.scenario import load_scenario
+from formation_control.core import closed_loop
+from formation_control.core.scenario import load_scenario
 
 pytest.importorskip('rclpy', reason='the DDS tests need rclpy')
 

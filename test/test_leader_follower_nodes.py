@@ -1,8 +1,8 @@
 """Tests of the leader_trajectory and follower_controller nodes.
 
-Each node runs as a child process (``python -m formation_control.follower_node --ros-args -r
-__ns:=/robot2 --params-file FILE``, in its own session, stopped with SIGINT, killed if it
-hangs) and the test plays the simulator: a test-side rclpy node publishes the robots'
+Each node runs as a child process (``python -m formation_control.nodes.follower_controller
+--ros-args -r __ns:=/robot2 --params-file FILE``, in its own session, stopped with SIGINT,
+killed if it hangs) and the test plays the simulator: a test-side rclpy node publishes the robots'
 odometry, built with ``odom_fields`` from known states and stamped t, and checks the commands
 and formation topics against what the pure core (Follower, LeaderController) computes offline
 for the same measurements — with exact float equality. Every test has its own ROS_DOMAIN_ID
@@ -34,12 +34,12 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile  # noqa: E402
 from rclpy.qos import ReliabilityPolicy  # noqa: E402
 from rclpy.serialization import serialize_message  # noqa: E402
 
-from formation_control import conversions  # noqa: E402
-from formation_control.closed_loop import build_trajectory  # noqa: E402
+from formation_control.ros import conversions  # noqa: E402
+from formation_control.core.closed_loop import build_trajectory  # noqa: E402
 from formation_control.controllers import make_controller  # noqa: E402
-from formation_control.follower import Follower  # noqa: E402
-from formation_control.geometry import place_follower, RobotMeasurement  # noqa: E402
-from formation_control.trajectories import LeaderController  # noqa: E402
+from formation_control.core.follower import Follower  # noqa: E402
+from formation_control.core.geometry import place_follower, RobotMeasurement  # noqa: E402
+from formation_control.core.trajectories import LeaderController  # noqa: E402
 from sim_nodes.unicycle import odom_fields, UnicycleRobot  # noqa: E402
 from test_orchestrator import UDP_ONLY  # noqa: E402
 
@@ -53,6 +53,8 @@ PATH_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
 FORMATION = ('measured', 'desired', 'error', 'sliding', 'disturbance_estimate')
 GAINS = {'K': [2.5, 2.0], 'c': [40.0, 40.0], 'eta': [0.2, 0.3]}
+FOLLOWER_MODULE = 'formation_control.nodes.follower_controller'
+LEADER_MODULE = 'formation_control.nodes.leader_trajectory'
 FOLLOWER = {
     'use_sim_time': True, 'mode': 'lockstep', 'leader': 'robot1', 'desired_l': 0.26,
     'desired_psi': math.pi / 2, 'controller': 'dit_smc_ndob', 'control_period': 0.01,
@@ -374,7 +376,7 @@ def test_writers_produce_what_rclpy_serializes():
 def test_follower_commands_equal_the_offline_follower(nodes, ros_factory):
     domain = 80
     ros = ros_factory(domain)
-    proc = nodes.start('formation_control.follower_node', '/robot2', FOLLOWER, domain, 'f')
+    proc = nodes.start(FOLLOWER_MODULE, '/robot2', FOLLOWER, domain, 'f')
     ros.watch.append(proc)
     lead, fol = Robot(ros, 'robot1'), Robot(ros, 'robot2', formation=True)
     wait_matched(ros, [lead, fol], {'robot1': 1, 'robot2': 1, 'controlled': ('robot2',)})
@@ -419,7 +421,7 @@ def test_follower_runtime_parameters(nodes, ros_factory):
     domain = 81
     ros = ros_factory(domain)
     params = dict(FOLLOWER, clock_from_odom=True)
-    proc = nodes.start('formation_control.follower_node', '/robot2', params, domain, 'f')
+    proc = nodes.start(FOLLOWER_MODULE, '/robot2', params, domain, 'f')
     ros.watch.append(proc)
     lead, fol = Robot(ros, 'robot1'), Robot(ros, 'robot2', formation=True)
     wait_matched(ros, [lead, fol], {'robot1': 1, 'robot2': 1, 'controlled': ('robot2',)})
@@ -488,7 +490,7 @@ def test_follower_runtime_parameters(nodes, ros_factory):
 def test_follower_brakes_on_bad_odometry(nodes, ros_factory):
     domain = 82
     ros = ros_factory(domain)
-    proc = nodes.start('formation_control.follower_node', '/robot2', FOLLOWER, domain, 'f')
+    proc = nodes.start(FOLLOWER_MODULE, '/robot2', FOLLOWER, domain, 'f')
     ros.watch.append(proc)
     lead, fol = Robot(ros, 'robot1'), Robot(ros, 'robot2', formation=True)
     wait_matched(ros, [lead, fol], {'robot1': 1, 'robot2': 1, 'controlled': ('robot2',)})
@@ -532,7 +534,7 @@ def test_follower_realtime_brakes_on_stale_and_invalid_odometry(nodes, ros_facto
     domain = 83
     ros = ros_factory(domain)
     params = dict(FOLLOWER, use_sim_time=False, mode='realtime', odom_timeout=0.3)
-    proc = nodes.start('formation_control.follower_node', '/robot2', params, domain, 'f')
+    proc = nodes.start(FOLLOWER_MODULE, '/robot2', params, domain, 'f')
     ros.watch.append(proc)
     lead, fol = Robot(ros, 'robot1'), Robot(ros, 'robot2', formation=True)
     wait_matched(ros, [lead, fol], {'robot1': 1, 'robot2': 1, 'controlled': ('robot2',)})
@@ -574,7 +576,7 @@ def test_follower_realtime_brakes_on_stale_and_invalid_odometry(nodes, ros_facto
 def test_follower_namespace_placement(nodes, ros_factory):
     domain = 84
     ros = ros_factory(domain)
-    proc = nodes.start('formation_control.follower_node', '/robot3', FOLLOWER, domain, 'f')
+    proc = nodes.start(FOLLOWER_MODULE, '/robot3', FOLLOWER, domain, 'f')
     ros.watch.append(proc)
     lead, fol = Robot(ros, 'robot1'), Robot(ros, 'robot3', formation=True)
     wait_matched(ros, [lead, fol], {'robot1': 1, 'robot3': 1, 'controlled': ('robot3',)})
@@ -610,7 +612,7 @@ def test_one_process_hosts_several_followers(nodes, ros_factory):
     ros = ros_factory(domain)
     params = {'/robot2/follower_controller': FOLLOWER,
               '/robot3/follower_controller': dict(FOLLOWER, desired_l=0.4, desired_psi=2.0)}
-    proc = nodes.start('formation_control.follower_node', None, params, domain, 'multi',
+    proc = nodes.start(FOLLOWER_MODULE, None, params, domain, 'multi',
                        extra=('--robots', 'robot2', 'robot3'))
     ros.watch.append(proc)
     lead = Robot(ros, 'robot1')
@@ -657,7 +659,7 @@ def test_bad_start_parameters_exit_2_naming_the_parameter(nodes):
     for i, (change, name) in enumerate(BAD_START):
         params = dict(FOLLOWER)
         params.update(change)
-        procs.append((nodes.start('formation_control.follower_node', '/robot2', params, domain,
+        procs.append((nodes.start(FOLLOWER_MODULE, '/robot2', params, domain,
                                   f'bad{i}'), name))
     leader_bad = [({'trajectory.type': 'spiral'}, 'trajectory.type'),
                   ({'trajectory.type': 'waypoints', 'trajectory.points': [0.0, 0.0, 1.0]},
@@ -666,7 +668,7 @@ def test_bad_start_parameters_exit_2_naming_the_parameter(nodes):
     for i, (change, name) in enumerate(leader_bad):
         params = dict(LEADER)
         params.update(change)
-        procs.append((nodes.start('formation_control.leader_node', '/robot1', params, domain,
+        procs.append((nodes.start(LEADER_MODULE, '/robot1', params, domain,
                                   f'badl{i}'), name))
     for proc, name in procs:
         code = proc.proc.wait(timeout=60)
@@ -719,7 +721,7 @@ def test_flush_names_the_publishers_a_stopped_reader_has_not_acknowledged(ros_fa
 HUNG_TEARDOWN = """
 import sys, time
 from rclpy.node import Node
-from formation_control import conversions
+from formation_control.ros import conversions
 
 class HungTeardown(Node):
     def __init__(self):
@@ -767,7 +769,7 @@ def test_a_hung_teardown_is_ended_by_sigalrm_after_the_exit_log(tmp_path):
 def test_leader_command_equals_the_leader_law(nodes, ros_factory):
     domain = 86
     ros = ros_factory(domain)
-    proc = nodes.start('formation_control.leader_node', '/robot1', LEADER, domain, 'l')
+    proc = nodes.start(LEADER_MODULE, '/robot1', LEADER, domain, 'l')
     ros.watch.append(proc)
     robot = Robot(ros, 'robot1')
     paths = []

@@ -10,7 +10,7 @@ import math
 import numpy as np
 import pytest
 
-from formation_control.geometry import FormationState, RobotMeasurement, wrap_angle
+from formation_control.core.geometry import FormationState, RobotMeasurement, wrap_angle
 from sim_nodes.unicycle import Disturbance, odom_fields, UnicycleRobot
 
 R = 0.05

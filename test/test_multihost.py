@@ -36,9 +36,9 @@ import numpy as np
 import pytest
 import yaml
 
-from formation_control import closed_loop
+from formation_control.core import closed_loop
 from formation_control.orchestration import host_plan, hosts
-from formation_control.scenario import load_scenario, parse_scenario, ScenarioError
+from formation_control.core.scenario import load_scenario, parse_scenario, ScenarioError
 
 from test_analyze import assert_metrics_equal
 from test_orchestrator import _env, Orchestrator
@@ -145,7 +145,7 @@ def test_formation_run_refuses_a_bad_hosts_file(tmp_path):
     bad = tmp_path / 'bad.yaml'
     bad.write_text(HOSTS.read_text().replace('pc3: {address: 10.201.0.3}',
                                              'pc3: {address: 10.9.0.3}'))
-    done = subprocess.run([sys.executable, '-m', 'formation_control.orchestrator', str(bad),
+    done = subprocess.run([sys.executable, '-m', 'formation_control.cli.run', str(bad),
                            '--out', str(tmp_path / 'runs'), '--domain-id', '169'],
                           cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=60)
     assert done.returncode == 2, done.stderr
@@ -529,7 +529,8 @@ def test_partition_brakes_rejoins_and_reconverges(launcher, tmp_path):
 
 _WRAPPER = """
 import sys
-from formation_control import node_params, orchestrator
+from formation_control.core import node_params
+from formation_control.orchestration import orchestrator
 _follower_params = node_params.follower_params
 def follower_params(scenario, name, mode):
     params = _follower_params(scenario, name, mode)
@@ -615,7 +616,7 @@ def test_static_peers_without_multicast(launcher, tmp_path):
 
 _NO_IP = """
 import sys
-from formation_control import orchestrator
+from formation_control.orchestration import orchestrator
 from formation_control.orchestration import host_plan, hosts
 hosts.ip_command = lambda: '/bin/false'          # every ip command fails
 sys.argv[0] = 'formation-run'

@@ -12,10 +12,10 @@ import random
 import pytest
 import yaml
 
-from formation_control import node_params
+from formation_control.core import node_params
 from formation_control.controllers import CONTROLLERS
-from formation_control.scenario import load_scenario, parse_scenario
-from formation_control.trajectories import LeaderController
+from formation_control.core.scenario import load_scenario, parse_scenario
+from formation_control.core.trajectories import LeaderController
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / 'config' / 'scenarios' / 'paper_circle.yaml'
@@ -55,7 +55,7 @@ def test_plan_lists_every_node(scenario):
     specs = {label: spec for label, (spec, _) in files.items()}
     assert specs['unicycle_sim'].namespace == '' and specs['recorder'].namespace == ''
     assert specs['robot2_follower_controller'].fqn == '/robot2/follower_controller'
-    assert specs['robot1_leader_trajectory'].module == 'formation_control.leader_node'
+    assert specs['robot1_leader_trajectory'].module == 'formation_control.nodes.leader_trajectory'
     assert specs['unicycle_sim'].module == 'sim_nodes.simulator_node'
 
 
@@ -186,7 +186,7 @@ def test_the_simulator_waits_for_every_reader_of_its_first_messages(scenario):
 
 def test_start_subscribers_match_the_expected_graph():
     """A chain (robot3 follows robot2) with a topic list: the counts the graph implies."""
-    from formation_control import orchestrator
+    from formation_control.orchestration import orchestrator
     data = yaml.safe_load(PAPER.read_text(encoding='utf-8'))
     data['robots']['robot3']['leader'] = 'robot2'
     data['record'] = {'topics': ['/robot2/odom', '/robot3/cmd_accel']}

@@ -19,10 +19,11 @@ import sys
 import pytest
 import yaml
 
-from formation_control import closed_loop, offline_run
+from formation_control.core import closed_loop
+from formation_control.orchestration import offline_run
 from formation_control.bag import open_bag
-from formation_control.orchestrator import recorder_topics
-from formation_control.scenario import load_scenario, parse_scenario
+from formation_control.orchestration.orchestrator import recorder_topics
+from formation_control.core.scenario import load_scenario, parse_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / 'config' / 'scenarios' / 'paper_circle.yaml'
@@ -32,7 +33,7 @@ def run_offline(tmp_path, *args, scenario=PAPER):
     """Run ``formation-run SCENARIO --offline`` (a subprocess); return (code, run dir, stderr)."""
     out = tmp_path / 'runs'
     result = subprocess.run(
-        [sys.executable, '-m', 'formation_control.orchestrator', str(scenario), '--offline',
+        [sys.executable, '-m', 'formation_control.cli.run', str(scenario), '--offline',
          '--quiet', '--out', str(out), *[str(a) for a in args]], cwd=ROOT, text=True,
         capture_output=True, timeout=300)
     dirs = [p for p in out.iterdir() if p.is_dir()] if out.exists() else []

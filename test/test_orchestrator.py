@@ -30,10 +30,11 @@ import numpy as np
 import pytest
 import yaml
 
-from formation_control import closed_loop, orchestrator
+from formation_control.core import closed_loop
+from formation_control.orchestration import orchestrator
 from formation_control.orchestration import host_plan
-from formation_control.metrics import METRIC_KEYS
-from formation_control.scenario import load_scenario
+from formation_control.core.metrics import METRIC_KEYS
+from formation_control.core.scenario import load_scenario
 
 rclpy = pytest.importorskip('rclpy', reason='the DDS tests need rclpy')
 
@@ -107,7 +108,7 @@ class Orchestrator:
     def __init__(self, args, out_dir, env=None, wrapper=None):
         self.out_dir = Path(out_dir)
         if wrapper is None:
-            cmd = [sys.executable, '-m', 'formation_control.orchestrator']
+            cmd = [sys.executable, '-m', 'formation_control.cli.run']
         else:
             cmd = [sys.executable, '-c', wrapper]
         cmd += [str(a) for a in args] + ['--out', str(out_dir)]
@@ -247,7 +248,7 @@ def test_overrides_are_validated_and_written(tmp_path):
 
 def test_params_files_read_back_exactly_through_rcl(tmp_path):
     """Check that rcl's parser (the nodes' one) reads the exact doubles of the files."""
-    from formation_control import node_params
+    from formation_control.core import node_params
     sc = load_scenario(PAPER)
     files = []
     for spec in node_params.node_plan(sc, 'lockstep', tmp_path / 'bag'):
@@ -546,7 +547,8 @@ def test_bad_override_exits_2(launcher):
 # formation-run with one thing broken on purpose, from a wrapper that patches the plan
 _WRAPPER = """
 import sys
-from formation_control import node_params, orchestrator
+from formation_control.core import node_params
+from formation_control.orchestration import orchestrator
 {patch}
 sys.argv[0] = 'formation-run'
 sys.exit(orchestrator.main(sys.argv[1:]))

@@ -1,4 +1,4 @@
-"""formation-paper (formation_control.paper) and its figures (formation_control.analysis.plotting).
+"""formation-paper (cli.paper) and its figures (analysis.plotting).
 
 The study runs once per module on a 6-second copy of paper_circle.yaml at 10 and 20 ms (every
 controller), which takes a few seconds; the checks then read what it wrote.
@@ -16,12 +16,12 @@ import numpy as np
 import pytest
 import yaml
 
-from formation_control import paper
+from formation_control.cli import paper
 from formation_control.analysis import plotting
-from formation_control.closed_loop import simulate
+from formation_control.core.closed_loop import simulate
 from formation_control.controllers import CONTROLLERS
-from formation_control.metrics import METRIC_KEYS
-from formation_control.scenario import load_scenario
+from formation_control.core.metrics import METRIC_KEYS
+from formation_control.core.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 SOURCE_SCENARIO = ROOT / 'config' / 'scenarios' / 'paper_circle.yaml'
@@ -206,7 +206,7 @@ def test_invalid_scenario_and_period_exit_2(tmp_path, short_scenario, capsys):
 
 
 def test_console_entry_exit_code_for_bad_path(tmp_path):
-    result = subprocess.run([sys.executable, '-m', 'formation_control.paper',
+    result = subprocess.run([sys.executable, '-m', 'formation_control.cli.paper',
                              str(tmp_path / 'missing.yaml'), '--out', str(tmp_path)],
                             capture_output=True, text=True, timeout=120, cwd=ROOT,
                             env={**os.environ, 'PYTHONPATH': str(ROOT)})

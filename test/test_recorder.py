@@ -112,7 +112,7 @@ def processes():
 
 
 def _recorder_args(output, *params):
-    args = [sys.executable, '-m', 'formation_control.recorder', '--ros-args',
+    args = [sys.executable, '-m', 'formation_control.nodes.recorder', '--ros-args',
             '-p', f'output:={output}', '-p', 'discovery_period:=0.2']
     for param in params:
         args += ['-p', param]
@@ -221,7 +221,7 @@ def test_refuses_to_overwrite_an_existing_bag(tmp_path, processes):
 
 
 def test_output_is_required(processes):
-    recorder = processes([sys.executable, '-m', 'formation_control.recorder'], _env(63))
+    recorder = processes([sys.executable, '-m', 'formation_control.nodes.recorder'], _env(63))
     out, _ = recorder.communicate(timeout=60)
     assert recorder.returncode == 1, out
     assert "parameter 'output' is required" in out, out
@@ -230,8 +230,8 @@ def test_output_is_required(processes):
 def test_subscription_qos_follows_the_offers():
     from rclpy.duration import Duration
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-    from formation_control.conversions import STATE_QOS
-    from formation_control.recorder import offered_qos, RECORD_DEPTH, subscription_qos
+    from formation_control.ros.conversions import STATE_QOS
+    from formation_control.nodes.recorder import offered_qos, RECORD_DEPTH, subscription_qos
     reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
     best_effort = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
     latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
@@ -258,7 +258,7 @@ def test_drain_records_what_the_executor_has_not_handed_over(tmp_path, monkeypat
     from rclpy.duration import Duration
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from rosgraph_msgs.msg import Clock
-    from formation_control.recorder import Recorder
+    from formation_control.nodes.recorder import Recorder
     monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     monkeypatch.setenv('FASTDDS_BUILTIN_TRANSPORTS', 'UDPv4')
     context = rclpy.Context()
@@ -295,7 +295,7 @@ def test_warns_about_a_later_publisher_it_cannot_match(tmp_path, monkeypatch, ca
     import rclpy
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from rosgraph_msgs.msg import Clock
-    from formation_control.recorder import Recorder
+    from formation_control.nodes.recorder import Recorder
     monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     monkeypatch.setenv('FASTDDS_BUILTIN_TRANSPORTS', 'UDPv4')
     context = rclpy.Context()

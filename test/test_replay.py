@@ -66,7 +66,7 @@ def _fifo():
 
 
 def replay_cmd(*args):
-    return [sys.executable, '-m', 'formation_control.replay', *[str(a) for a in args]]
+    return [sys.executable, '-m', 'formation_control.cli.replay', *[str(a) for a in args]]
 
 
 def messages(bag):
@@ -78,7 +78,7 @@ def record_replay(bag, out, domain, *replay_args):
     """Start the recorder, replay ``bag`` into it, stop it; return (replay result, messages)."""
     env = _env(domain)
     recorder = subprocess.Popen(
-        [sys.executable, '-m', 'formation_control.recorder', '--ros-args', '-p',
+        [sys.executable, '-m', 'formation_control.nodes.recorder', '--ros-args', '-p',
          f'output:={out}', '-p', 'discovery_period:=0.1', '-p', 'compression:=none', '-p',
          'flush_period:=60.0'], cwd=ROOT, env=env, text=True, stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=_fifo if RT else None)

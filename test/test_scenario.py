@@ -10,8 +10,8 @@ import os
 import pytest
 import yaml
 
-from formation_control.geometry import FormationState, RobotMeasurement
-from formation_control.scenario import load_scenario, parse_scenario, ScenarioError
+from formation_control.core.geometry import FormationState, RobotMeasurement
+from formation_control.core.scenario import load_scenario, parse_scenario, ScenarioError
 
 PAPER = os.path.join(os.path.dirname(__file__), '..', 'config', 'scenarios', 'paper_circle.yaml')
 

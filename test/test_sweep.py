@@ -25,9 +25,9 @@ import numpy as np
 import pytest
 import yaml
 
-from formation_control import sweep
-from formation_control.closed_loop import simulate
-from formation_control.scenario import parse_scenario
+from formation_control.cli import sweep
+from formation_control.core.closed_loop import simulate
+from formation_control.core.scenario import parse_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / 'config' / 'scenarios' / 'paper_circle.yaml'
@@ -117,7 +117,8 @@ def test_dask_cluster_gives_identical_files(local_sweep, tmp_path):
 
 def _start(out, *extra):
     return subprocess.Popen(
-        [sys.executable, '-m', 'formation_control.sweep', *sweep_args(out, *extra, quiet=False)],
+        [sys.executable, '-m', 'formation_control.cli.sweep',
+         *sweep_args(out, *extra, quiet=False)],
         cwd=ROOT, text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
         start_new_session=True)
 
@@ -161,7 +162,7 @@ def test_a_killed_sweep_reruns_only_the_missing_cases(tmp_path, sig, workers, lo
     finished = len(before)
     assert 3 <= finished < CASES, finished
     result = subprocess.run(
-        [sys.executable, '-m', 'formation_control.sweep',
+        [sys.executable, '-m', 'formation_control.cli.sweep',
          *sweep_args(out, '--workers', '2', '--no-figures', quiet=False)],
         cwd=ROOT, text=True, capture_output=True, timeout=300)
     assert result.returncode == 0, result.stderr
@@ -184,7 +185,7 @@ def test_a_killed_sweep_reruns_only_the_missing_cases(tmp_path, sig, workers, lo
 ])
 def test_bad_vary_is_one_line_and_exit_2(tmp_path, vary, words):
     result = subprocess.run(
-        [sys.executable, '-m', 'formation_control.sweep', str(PAPER), '--vary', vary,
+        [sys.executable, '-m', 'formation_control.cli.sweep', str(PAPER), '--vary', vary,
          '--out', str(tmp_path / 'x')], cwd=ROOT, text=True, capture_output=True, timeout=60)
     assert result.returncode == 2
     assert result.stderr.count('\n') == 1 and 'Traceback' not in result.stderr, result.stderr

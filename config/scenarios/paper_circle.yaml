@@ -16,7 +16,7 @@ robot_radius: 0.05
 slip: true
 world_frame: world
 # Gains per controller type. dit_smc_ndob: the paper's values. The baselines' K (k1, k2) were
-# picked by `python -m formation_control.tuning` (the rule is in its docstring); c_s = 1 fixes
+# picked by `python -m formation_control.bench.tuning` (the rule is in its docstring); c_s = 1 fixes
 # their convergence (2 % after ln 50 ≈ 3.9 s) beside the DIT-SMC's 3.5 s.
 controllers:
   dit_smc_ndob: {gamma: [4, 4], lam: [1, 1], p1: [9, 9], q1: [7, 7], p2: [5, 9], q2: [3, 7],

@@ -11,7 +11,7 @@ from formation_control.analysis.figures import compare_specs, figure_specs, rend
 from formation_control.analysis.loading import as_run
 from formation_control.analysis.run_metrics import compute_metrics, ms_text
 from formation_control.analysis.runs import COLUMNS, RunData
-from formation_control.metrics import format_metric
+from formation_control.core.metrics import format_metric
 
 __all__ = ['report']
 

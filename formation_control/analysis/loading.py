@@ -18,7 +18,7 @@ def load(bag, scenario=None) -> RunData:
 
     Raises UsageError when there is no readable bag there or the scenario is invalid.
     """
-    from formation_control.scenario import ScenarioError
+    from formation_control.core.scenario import ScenarioError
     try:
         return load_run(bag, scenario)
     except BagError as exc:

@@ -13,7 +13,7 @@ from formation_control.analysis.runs import (
     VECTOR_TYPE)
 from formation_control.bag.cdr import cdr_accel, cdr_clock, cdr_float64, cdr_odometry, \
     cdr_vector
-from formation_control.scenario import Scenario
+from formation_control.core.scenario import Scenario
 
 __all__ = ['offline_messages', 'offline_topics', 'write_offline_bag']
 
@@ -41,7 +41,7 @@ def offline_messages(scenario: Scenario, run=None) -> Iterator[Tuple[str, str, i
     the commands and the followers' formation topics, all logged at t_n; then the final
     /clock and odometry at t_N and the minimum distance.
     """
-    from formation_control.closed_loop import min_distance, simulate
+    from formation_control.core.closed_loop import min_distance, simulate
     from sim_nodes.unicycle import odom_fields
     if run is None:
         run = simulate(scenario)
@@ -90,7 +90,7 @@ def write_offline_bag(run_dir: Union[str, Path], scenario_path: Union[str, Path]
     Returns (Scenario, bag path, message count).
     """
     from formation_control.bag import BagWriter, qos_profile, qos_profiles_yaml
-    from formation_control.orchestrator import effective_scenario, scenario_file_text
+    from formation_control.orchestration.orchestrator import effective_scenario, scenario_file_text
     scenario, data, overrides = effective_scenario(scenario_path, duration=duration,
                                                    controller=controller)
     run_dir = Path(run_dir)

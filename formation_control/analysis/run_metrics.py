@@ -1,6 +1,6 @@
 """A recorded run's metrics (formation-analyze metrics) and the ``--require`` checks on them.
 
-Per follower the offline table (formation_control.metrics, through
+Per follower the offline table (formation_control.core.metrics, through
 formation_control.analysis.runs), the loop timing (control period from the command stamps,
 odometry-to-command latency from the recorder's log times, missed lockstep steps), the minimum
 inter-robot distance and the saturation counts. ``--require KEY<VALUE`` (also ``<=``, ``>``,
@@ -20,7 +20,7 @@ import yaml
 
 from formation_control.analysis.loading import as_run, UsageError
 from formation_control.analysis.runs import format_table, RunData
-from formation_control.metrics import format_metric, METRIC_KEYS
+from formation_control.core.metrics import format_metric, METRIC_KEYS
 
 __all__ = ['check_requirements', 'compute_metrics', 'format_metrics', 'json_ready', 'lookup',
            'metric_keys', 'metrics', 'ms_text', 'parse_requirement']

@@ -23,14 +23,14 @@ read (a cut or damaged file, undecodable messages, a topic of a type not install
 topic with an unexpected type, a bag directory without its metadata.yaml) is listed in
 ``problems`` (``bag_problems`` for what the bag itself lacks).
 
-The true lumped disturbance d_ℓ is computed exactly as formation_control.closed_loop does:
+The true lumped disturbance d_ℓ is computed exactly as formation_control.core.closed_loop does:
 ``lumped_disturbance`` with the FormationState of the recorded odometry (built through
 ``RobotMeasurement.from_odom_fields``), the recorded commands of the follower and its leader,
 and the robots' Δ and π rebuilt by ``closed_loop.build_robot`` from the scenario. In realtime
 the leader's odometry and command are the latest ones at or before the follower's stamp, so
 e_d there is an approximation.
 
-``metrics()`` applies formation_control.metrics.follower_metrics, the offline definitions.
+``metrics()`` applies formation_control.core.metrics.follower_metrics, the offline definitions.
 The scenario is the run's ``scenario.yaml`` next to the bag when not given.
 """
 
@@ -42,8 +42,8 @@ import sys
 import numpy as np
 
 from formation_control.bag import deserialize, message_definition, open_bag
-from formation_control.geometry import FormationState, RobotMeasurement
-from formation_control.metrics import follower_metrics, format_metric, METRIC_KEYS
+from formation_control.core.geometry import FormationState, RobotMeasurement
+from formation_control.core.metrics import follower_metrics, format_metric, METRIC_KEYS
 
 ODOM_TYPE = 'nav_msgs/msg/Odometry'
 ACCEL_TYPE = 'geometry_msgs/msg/AccelStamped'
@@ -367,7 +367,7 @@ def load_run(bag_path, scenario=None):
     Raises formation_control.bag.BagError when there is no readable bag at ``bag_path``; a
     damaged bag loads what can be read and says what could not in ``problems``.
     """
-    from formation_control.scenario import load_scenario
+    from formation_control.core.scenario import load_scenario
     if scenario is None:
         found = find_scenario(bag_path)
         scenario = load_scenario(found) if found is not None else None
@@ -526,7 +526,7 @@ def _disturbance_error(run, follower, leader, stamps, tables):
     sc = run.scenario
     if sc is None or leader is None:
         return None
-    from formation_control.closed_loop import build_robot, lumped_disturbance
+    from formation_control.core.closed_loop import build_robot, lumped_disturbance
     from formation_control.controllers import CONTROLLERS
     if not CONTROLLERS[sc.robots[follower].controller].uses_observer:
         return None

@@ -1,4 +1,4 @@
-"""``python -m formation_control.bench``: formation-bench."""
+"""``python -m formation_control.bench.benchmark``: formation-bench."""
 
 import sys
 

@@ -10,7 +10,7 @@ Rows:
 2. offline closed loop (control steps/s) of the paper scenario at 1 ms, against the bare cost
    of the calls it is made of (3 RK4 robot steps + 2 controller steps + 3 odometry round trips
    per control step) timed alone.
-3.-5. lockstep and realtime formations over DDS and the recorder (formation_control.bench_dds);
+3.-5. lockstep and realtime formations over DDS and the recorder (formation_control.bench.dds);
 6. ``formation-analyze metrics`` against rosbags' AnyReader
    (formation_control.bench.analysis).
 
@@ -27,13 +27,13 @@ import sys
 import time
 import timeit
 
-from formation_control.closed_loop import build_follower, build_leader, build_robot, measure
-from formation_control.closed_loop import simulate
+from formation_control.core.closed_loop import build_follower, build_leader, build_robot, measure
+from formation_control.core.closed_loop import simulate
 from formation_control.controllers import CONTROLLERS, make_controller
-from formation_control.controllers.numpy_reference import NumpyDitSmcNdob
-from formation_control.geometry import FormationState, RobotMeasurement
+from formation_control.bench.numpy_reference import NumpyDitSmcNdob
+from formation_control.core.geometry import FormationState, RobotMeasurement
 from formation_control.bench.rows import default_scenario, row
-from formation_control.scenario import load_scenario
+from formation_control.core.scenario import load_scenario
 
 
 def _median_time(fn, number, repeat):
@@ -101,13 +101,13 @@ def _offline_group(args, domains, work):
 
 
 def _lockstep_group(args, domains, work):
-    from formation_control.bench_dds import lockstep_rows
+    from formation_control.bench.dds import lockstep_rows
     return lockstep_rows(args.scenario, domains, work, followers=args.followers,
                          duration=args.lockstep_duration, one_process=args.one_process)
 
 
 def _realtime_group(args, domains, work):
-    from formation_control.bench_dds import realtime_rows
+    from formation_control.bench.dds import realtime_rows
     return realtime_rows(args.scenario, domains, work, followers=args.followers,
                          duration=args.realtime_duration, one_process=args.one_process)
 
@@ -199,7 +199,7 @@ def _check(parser, args):
     args.scenario = args.scenario or default_scenario()
     if not os.path.exists(args.scenario):
         parser.error(f'--scenario: no such file: {args.scenario}')
-    from formation_control.scenario import ScenarioError
+    from formation_control.core.scenario import ScenarioError
     try:
         load_scenario(args.scenario)
     except ScenarioError as exc:
@@ -231,7 +231,7 @@ def compare(args, argv):
         for k in range(args.runs):
             for name, tree in trees.items():
                 out = os.path.join(tmp, f'{name}{k}.json')
-                cmd = [sys.executable, '-m', 'formation_control.bench', '--json', out,
+                cmd = [sys.executable, '-m', 'formation_control.bench.benchmark', '--json', out,
                        '--scenario', os.path.abspath(args.scenario)] + rest
                 if not args.rows:
                     cmd += ['--rows'] + rows
@@ -260,7 +260,7 @@ def compare(args, argv):
 def main(argv=None):
     """Run the benchmarks, print the table and write the JSON."""
     import tempfile
-    from formation_control.bench_dds import Domains
+    from formation_control.bench.dds import Domains
     parser = build_parser()
     args = parser.parse_args(argv)
     _check(parser, args)

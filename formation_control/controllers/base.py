@@ -13,7 +13,7 @@ declare ROS parameters from it and scenarios can be checked before anything star
 import abc
 import math
 
-from formation_control.geometry import TWO_PI, wrap_angle
+from formation_control.core.geometry import TWO_PI, wrap_angle
 
 
 class ParameterError(ValueError):

@@ -12,14 +12,14 @@ D = diag(a1). e_I is integrated with forward Euler over the control period. On s
 error reaches zero in finite time: stage 1 (e1 → 0) lasts t1 = |e1(0)|^{1−a2} / (λ(1 − a2)),
 stage 2 |e0(t1)|^{1−1/a1} / (γ^{1/a1}(1 − 1/a1)) (corrected eq. (18)).
 
-``dit_smc_ndob`` takes d̂ from the sampled NDOB (formation_control.observer); ``dit_smc`` uses
+``dit_smc_ndob`` takes d̂ from the sampled NDOB (formation_control.core.observer); ``dit_smc`` uses
 d̂ = 0 and needs K above the disturbance bound.
 """
 
 import math
 
 from formation_control.controllers.base import FormationController, ParameterError
-from formation_control.observer import SampledNDOB
+from formation_control.core.observer import SampledNDOB
 
 
 def settling_estimate(e0, gamma, lam, a2, level=0.02):
@@ -49,7 +49,7 @@ class DitSmc(FormationController):
         'q2': ('odd_pair', (3, 7), None),
         'k_e': ('float', 20.0, 0.0),
         'epsilon': ('float', 4.0, 0.0),
-        'K': ('pair', (2.0, 10.0), 0.0),    # tuned (formation_control.tuning)
+        'K': ('pair', (2.0, 10.0), 0.0),    # tuned (formation_control.bench.tuning)
         'eta': ('pair', (0.2, 0.2), 0.0),
         'feedforward': ('bool', False, None),
     }

@@ -10,7 +10,7 @@ e0 decays as exp(−c_s t). ``smc`` uses d̂ = 0; ``smc_ndob`` the sampled NDOB.
 """
 
 from formation_control.controllers.base import FormationController, sign
-from formation_control.observer import SampledNDOB
+from formation_control.core.observer import SampledNDOB
 
 
 class Smc(FormationController):
@@ -20,7 +20,7 @@ class Smc(FormationController):
     uses_observer = False
     spec = {
         'c_s': ('pair', (1.0, 1.0), 0.0),
-        'K': ('pair', (2.0, 8.0), 0.0),      # tuned (formation_control.tuning)
+        'K': ('pair', (2.0, 8.0), 0.0),      # tuned (formation_control.bench.tuning)
         'eta': ('pair', (0.2, 0.2), 0.0),
         'feedforward': ('bool', False, None),
     }

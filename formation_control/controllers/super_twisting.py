@@ -22,7 +22,7 @@ class SuperTwisting(FormationController):
     uses_observer = False
     spec = {
         'c_s': ('pair', (1.0, 1.0), 0.0),
-        'k1': ('pair', (2.0, 10.0), 0.0),    # tuned (formation_control.tuning)
+        'k1': ('pair', (2.0, 10.0), 0.0),    # tuned (formation_control.bench.tuning)
         'k2': ('pair', (10.0, 50.0), 0.0),
         'feedforward': ('bool', False, None),
     }

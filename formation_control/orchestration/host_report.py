@@ -11,7 +11,7 @@ import re
 import struct
 from typing import Dict, List, Optional, Sequence, TextIO, Union
 
-from formation_control import exit_report
+from formation_control.ros import exit_report
 
 __all__ = ['GAP_PERIODS', 'loop_timing', 'partition_effects', 'report', 'timing_lines']
 

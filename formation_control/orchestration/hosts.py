@@ -2,7 +2,7 @@
 
 On real robots every robot is its own computer. For tests and demos, formation-run makes the
 hosts a scenario names (``hosts:``, ``network:``, ``host:`` per robot; see
-formation_control.scenario) out of Linux network namespaces it creates itself::
+formation_control.core.scenario) out of Linux network namespaces it creates itself::
 
     namespace fc<pid>-switch       bridge br0, one port p<i> per host (no address at all)
     namespace fc<pid>-<host>       lo, eth0 = <address>/<prefix>, the other end of p<i>
@@ -51,6 +51,7 @@ import sys
 import threading
 import time
 
+from formation_control import SOURCE_ROOT
 from formation_control.orchestration.host_plan import HostError, HostPlan, \
     PROFILE_VARIABLES, SERVER_LABEL
 
@@ -254,7 +255,7 @@ class Network:
         return self
 
     def _start_reaper(self):
-        package_root = str(Path(__file__).resolve().parents[1])
+        package_root = str(SOURCE_ROOT)
         env = dict(os.environ)
         env['PYTHONPATH'] = os.pathsep.join([package_root] + [
             p for p in env.get('PYTHONPATH', '').split(os.pathsep) if p])

@@ -43,7 +43,7 @@ from rclpy.validate_full_topic_name import validate_full_topic_name
 
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
 
-from formation_control import exit_report
+from formation_control.ros import exit_report
 from formation_control.bag import (
     BagWriter, COMPRESSIONS, get_message_class, qos_profile, qos_profiles_yaml)
 

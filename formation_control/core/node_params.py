@@ -4,7 +4,7 @@
 ``leader_trajectory`` per leader, one ``follower_controller`` per follower and the recorder —
 each with its module, namespace and ROS parameters (the node contract's names). The parameter
 values are the scenario's own floats, untouched, so a lockstep run computes exactly what the
-offline loop (formation_control.closed_loop) computes.
+offline loop (formation_control.core.closed_loop) computes.
 
 ``params_file_text(params)`` renders one ROS 2 parameters file keyed ``/**:`` (it applies to
 the node whatever its namespace). Floats are written with ``repr`` — the shortest text that
@@ -18,8 +18,8 @@ import json
 import math
 
 from formation_control.controllers import CONTROLLERS
-from formation_control.follower import Follower
-from formation_control.trajectories import LeaderController, TRAJECTORIES
+from formation_control.core.follower import Follower
+from formation_control.core.trajectories import LeaderController, TRAJECTORIES
 
 SIM_NODE = 'unicycle_sim'
 LEADER_NODE = 'leader_trajectory'
@@ -28,9 +28,9 @@ RECORDER_NODE = 'recorder'
 
 MODULES = {
     'sim': 'sim_nodes.simulator_node',
-    'leader': 'formation_control.leader_node',
-    'follower': 'formation_control.follower_node',
-    'recorder': 'formation_control.recorder',
+    'leader': 'formation_control.nodes.leader_trajectory',
+    'follower': 'formation_control.nodes.follower_controller',
+    'recorder': 'formation_control.nodes.recorder',
 }
 MODES = ('lockstep', 'realtime')
 

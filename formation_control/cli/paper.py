@@ -28,10 +28,11 @@ from pathlib import Path
 import sys
 import time
 
-from formation_control.closed_loop import simulate
+from formation_control import SOURCE_ROOT
+from formation_control.core.closed_loop import simulate
 from formation_control.controllers import CONTROLLERS
-from formation_control.metrics import format_metric, METRIC_KEYS
-from formation_control.scenario import load_scenario, ScenarioError
+from formation_control.core.metrics import format_metric, METRIC_KEYS
+from formation_control.core.scenario import load_scenario, ScenarioError
 
 PACKAGE = 'formation_control'
 SCENARIO_FILE = os.path.join('config', 'scenarios', 'paper_circle.yaml')
@@ -52,7 +53,7 @@ def default_scenario():
         candidates.append(Path(get_package_share_directory(PACKAGE)) / SCENARIO_FILE)
     except Exception:  # noqa: BLE001 - no ament index or the package is not in it
         pass
-    candidates.append(Path(__file__).resolve().parent.parent / SCENARIO_FILE)
+    candidates.append(SOURCE_ROOT / SCENARIO_FILE)
     for path in candidates:
         if path.is_file():
             return path

@@ -19,10 +19,10 @@ from math import atan2, cos, sin
 import numpy as np
 
 from formation_control.controllers import make_controller
-from formation_control.follower import Follower
-from formation_control.geometry import RobotMeasurement
-from formation_control.metrics import follower_metrics
-from formation_control.trajectories import LeaderController, TRAJECTORIES
+from formation_control.core.follower import Follower
+from formation_control.core.geometry import RobotMeasurement
+from formation_control.core.metrics import follower_metrics
+from formation_control.core.trajectories import LeaderController, TRAJECTORIES
 from sim_nodes.unicycle import Disturbance, draw_fluctuation, UnicycleRobot
 
 
@@ -133,7 +133,7 @@ class Run:
         self.followers = followers    # name -> dict of (N,) arrays
 
     def metrics(self):
-        """Return {follower: metric dict} (formation_control.metrics)."""
+        """Return {follower: metric dict} (formation_control.core.metrics)."""
         out = {}
         for name, f in self.followers.items():
             cmd = self.commands[name]
@@ -236,8 +236,8 @@ def main(argv=None):
     import argparse
     import sys
 
-    from formation_control.scenario import load_scenario, ScenarioError
-    parser = argparse.ArgumentParser(prog='python -m formation_control.closed_loop',
+    from formation_control.core.scenario import load_scenario, ScenarioError
+    parser = argparse.ArgumentParser(prog='python -m formation_control.core.closed_loop',
                                      description='Run a scenario in the offline closed loop.')
     parser.add_argument('scenario')
     args = parser.parse_args(argv)

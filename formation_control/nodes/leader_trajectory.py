@@ -25,11 +25,11 @@ from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from formation_control import conversions as conv
-from formation_control.closed_loop import build_trajectory
+from formation_control.ros import conversions as conv
+from formation_control.core.closed_loop import build_trajectory
 from formation_control.controllers import ParameterError
-from formation_control.geometry import RobotMeasurement
-from formation_control.trajectories import LeaderController, TRAJECTORIES
+from formation_control.core.geometry import RobotMeasurement
+from formation_control.core.trajectories import LeaderController, TRAJECTORIES
 
 NODE_NAME = 'leader_trajectory'
 MODES = ('lockstep', 'realtime')
@@ -188,7 +188,7 @@ class LeaderNode(Node):
         self.paths_sent += 1
 
     def exit_report(self):
-        """Return this node's exit figures (see formation_control.exit_report for the keys)."""
+        """Return this node's exit figures (see formation_control.ros.exit_report for the keys)."""
         report = {'node': self.get_fully_qualified_name(), 'role': 'leader',
                   'steps': self.steps, 'braking_commands': self.brakes}
         if self._cpu0 is not None and self.steps > 1:

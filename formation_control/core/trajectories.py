@@ -20,7 +20,7 @@ tracking law on the pose error expressed in the leader's body frame,
 import abc
 import math
 
-from formation_control.geometry import wrap_angle
+from formation_control.core.geometry import wrap_angle
 
 
 class Trajectory(abc.ABC):

@@ -1,6 +1,6 @@
 """Load test: N followers in realtime with recording, and does the recorder lose anything.
 
-    python -m formation_control.load_test [--followers 10] [--duration 60] [--period 0.01]
+    python -m formation_control.bench.load_test [--followers 10] [--duration 60] [--period 0.01]
                                           [--mode realtime|lockstep] [--out DIR]
                                           [--domain-id N] [--json FILE]
 
@@ -9,7 +9,7 @@ followers in a V behind it (pair k at l = 0.4 k m, ψ = ±3π/4, starting 5 cm o
 ``smooth_dit_smc_ndob``, the paper's disturbances), runs it with ``formation-run`` in realtime
 (or ``--mode lockstep``; every node a process, the recorder recording every topic) and then
 compares, per topic, the messages each publisher says it published (the ``published``
-counts of the nodes' exit reports, formation_control.exit_report: unicycle_sim,
+counts of the nodes' exit reports, formation_control.ros.exit_report: unicycle_sim,
 leader_trajectory, follower_controller) with the messages in the bag. It also reports each
 follower's control period (p50, p99, max: the node's own timer periods, from its exit
 report), the same percentiles of a bare Python loop at the control period run meanwhile in
@@ -33,7 +33,8 @@ import time
 
 import yaml
 
-from formation_control import exit_report
+from formation_control import SOURCE_ROOT
+from formation_control.ros import exit_report
 
 
 def scenario_data(followers=10, duration=60.0, period=0.01, controller='smooth_dit_smc_ndob',
@@ -116,14 +117,14 @@ def run(followers=10, duration=60.0, period=0.01, out=None, domain_id=None, quie
     scenario.write_text(yaml.safe_dump(scenario_data(followers, duration, period, controller,
                                                      limits, mode), sort_keys=False),
                         encoding='utf-8')
-    cmd = [sys.executable, '-m', 'formation_control.orchestrator', str(scenario),
+    cmd = [sys.executable, '-m', 'formation_control.cli.run', str(scenario),
            '--out', str(work / 'runs')]
     if quiet:
         cmd.append('--quiet')
     if domain_id is not None:
         cmd += ['--domain-id', str(domain_id)]
     env = dict(os.environ)
-    root = str(Path(__file__).resolve().parents[1])
+    root = str(SOURCE_ROOT)
     env['PYTHONPATH'] = os.pathsep.join([root] + [p for p in env.get('PYTHONPATH', '').split(
         os.pathsep) if p and p != root])
     stop, baseline = threading.Event(), []
@@ -217,7 +218,7 @@ def format_result(r):
 
 def main(argv=None):
     """Entry point: run the load test and print the report; exit 0 when nothing was lost."""
-    parser = argparse.ArgumentParser(prog='python -m formation_control.load_test',
+    parser = argparse.ArgumentParser(prog='python -m formation_control.bench.load_test',
                                      description=__doc__.split('\n\n')[0])
     parser.add_argument('--followers', type=int, default=10)
     parser.add_argument('--duration', type=float, default=60.0)

@@ -32,7 +32,7 @@ before anything starts. Angles may be written as numbers or as simple expression
         disturbance: {amplitude: [0.2, 0.2, 0.2], frequency: 0.5}
     record: {topics: []}        # empty: every topic
 
-Optional hosts (formation_control.hosts, doc/hosts.md): ``host: NAME`` per
+Optional hosts (formation_control.orchestration.hosts, doc/hosts.md): ``host: NAME`` per
 robot (default ``local``: this machine's own network) and, at the top level::
 
     hosts:                      # network namespaces the run creates, one per host
@@ -56,7 +56,7 @@ import operator
 import yaml
 
 from formation_control.controllers import CONTROLLERS, ParameterError
-from formation_control.trajectories import TRAJECTORIES
+from formation_control.core.trajectories import TRAJECTORIES
 
 
 class ScenarioError(ValueError):
@@ -151,7 +151,7 @@ class RobotSpec:
         self.respawn = False
         self.schedule = []            # [(t, l_d, psi_d)] formation changes
         self.transition_time = 3.0    # s, minimum-jerk transition to a new target
-        self.host = 'local'           # the host its controller runs on (formation_control.hosts)
+        self.host = 'local'           # the host its controller runs on (orchestration.hosts)
 
 
 class Scenario:
@@ -639,7 +639,7 @@ def _order_and_place(sc, specs):
                                 f'the leader graph has a cycle among {cycle}')
         for n in ready:
             ordered[n] = remaining.pop(n)
-    from formation_control.geometry import place_follower
+    from formation_control.core.geometry import place_follower
     for spec in ordered.values():
         if spec.initial_relative is not None:
             lx, ly, lth = ordered[spec.leader].pose

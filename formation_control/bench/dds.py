@@ -19,7 +19,7 @@ Rows (each figure beside a baseline measured in the same run):
 
 Every process is started in its own session with its own ROS_DOMAIN_ID (170-189), every wait
 is bounded and every process group started is killed in a ``finally``. The child roles are
-this module's command line: ``python -m formation_control.bench_dds {timer,echo,ping} ...``
+this module's command line: ``python -m formation_control.bench.dds {timer,echo,ping} ...``
 (each prints one JSON line on stdout at its end).
 """
 
@@ -36,7 +36,7 @@ import sys
 import tempfile
 import time
 
-from formation_control import exit_report
+from formation_control.ros import exit_report
 
 NS = 1_000_000_000
 PING_TOPIC = '/bench/odom'
@@ -129,7 +129,7 @@ def role_echo(args):
     """Answer every Odometry on /bench/odom with an AccelStamped of its stamp (a follower)."""
     from geometry_msgs.msg import AccelStamped
     from nav_msgs.msg import Odometry
-    from formation_control import conversions as conv
+    from formation_control.ros import conversions as conv
     child = _Child('bench_echo')
     reader = conv.OdometryReader('world')
     writer = conv.accel_writer('robot2/base_link')
@@ -152,7 +152,7 @@ def role_ping(args):
     """Send Odometry to the echo and time the AccelStamped answers (RTT, CPU per round)."""
     from geometry_msgs.msg import AccelStamped
     from nav_msgs.msg import Odometry
-    from formation_control import conversions as conv
+    from formation_control.ros import conversions as conv
     child = _Child('bench_ping')
     node = child.node
     buf, packers = _odometry_template()
@@ -270,7 +270,7 @@ def _json_line(text):
 
 def _child(role, args, domain_id, timeout):
     """Run one child role alone; return its JSON result."""
-    cmd = [sys.executable, '-m', 'formation_control.bench_dds', role] + [str(a) for a in args]
+    cmd = [sys.executable, '-m', 'formation_control.bench.dds', role] + [str(a) for a in args]
     proc = _start(cmd, _environment(domain_id))
     try:
         out, _ = proc.communicate(timeout=timeout)
@@ -291,7 +291,7 @@ def timer_floor(domains, period=0.01, duration=5.0):
 def ping_pong(domains, rate=100.0, duration=5.0):
     """Return the ping-pong RTT statistics at ``rate`` Hz (and, at rate 0, rounds/s)."""
     domain = domains.take()
-    echo = _start([sys.executable, '-m', 'formation_control.bench_dds', 'echo', '--duration',
+    echo = _start([sys.executable, '-m', 'formation_control.bench.dds', 'echo', '--duration',
                    str(duration + 40.0)], _environment(domain))
     try:
         return _child('ping', ['--rate', rate, '--duration', duration, '--rounds', 2000,
@@ -309,7 +309,7 @@ def formation_scenario(base, followers, mode, duration, work):
     to diverge with 10 followers on a saturated machine, where commands arrive late).
     """
     import yaml
-    from formation_control.load_test import scenario_data
+    from formation_control.bench.load_test import scenario_data
     if followers == 2:
         return base
     if mode == 'lockstep':
@@ -326,7 +326,7 @@ def run_formation(scenario, mode, duration, domain_id, work, one_process=False,
                   timeout=None):
     """Run formation-run; return (metrics.json data, run directory)."""
     out = Path(tempfile.mkdtemp(prefix=f'{mode}-', dir=work))
-    cmd = [sys.executable, '-m', 'formation_control.orchestrator', str(scenario), '--mode', mode,
+    cmd = [sys.executable, '-m', 'formation_control.cli.run', str(scenario), '--mode', mode,
            '--duration', str(duration), '--out', str(out), '--domain-id', str(domain_id),
            '--quiet']
     if one_process:
@@ -351,8 +351,8 @@ def run_formation(scenario, mode, duration, domain_id, work, one_process=False,
 
 def offline_rtf(scenario, duration):
     """Return the offline closed loop's real-time factor for ``scenario`` over ``duration``."""
-    from formation_control.closed_loop import simulate
-    from formation_control.scenario import load_scenario
+    from formation_control.core.closed_loop import simulate
+    from formation_control.core.scenario import load_scenario
     sc = load_scenario(scenario)
     steps = int(round(duration / (sc.period_ns / 1e9)))
     start = time.perf_counter()
@@ -466,7 +466,7 @@ def follower_timing(log_dir):
 
 def recorder_loss(run_dir):
     """Return (messages recorded, messages published, {topic: lost}) of a run."""
-    from formation_control.load_test import bag_counts, published_counts
+    from formation_control.bench.load_test import bag_counts, published_counts
     published = published_counts(Path(run_dir) / 'logs')
     recorded, _ = bag_counts(Path(run_dir) / 'bag')
     lost = {t: n - recorded.get(t, 0) for t, n in published.items() if n > recorded.get(t, 0)}
@@ -565,7 +565,7 @@ def realtime_rows(scenario, domains, work, followers=(2, 5, 10, 20), duration=6.
 
 def child_main(argv=None):
     """Command line of the child roles."""
-    parser = argparse.ArgumentParser(prog='python -m formation_control.bench_dds')
+    parser = argparse.ArgumentParser(prog='python -m formation_control.bench.dds')
     sub = parser.add_subparsers(dest='role', required=True)
     p = sub.add_parser('timer')
     p.add_argument('--period', type=float, default=0.01)

@@ -1,6 +1,6 @@
 """Write a ``formation-bench --json`` result into the performance page's table.
 
-    python -m formation_control.bench_page BENCH_JSON [PAGE]
+    python -m formation_control.bench.page BENCH_JSON [PAGE]
 
 replaces everything between ``<!-- bench-table:begin -->`` and ``<!-- bench-table:end -->`` in
 PAGE (default ``doc/performance.md``) with one line saying which run it is (duration, load
@@ -99,7 +99,7 @@ def main(argv=None) -> int:
     """Run the command line; return the exit code."""
     args = sys.argv[1:] if argv is None else argv
     if len(args) not in (1, 2) or args[0].startswith('-'):
-        print('usage: python -m formation_control.bench_page BENCH_JSON [PAGE]', file=sys.stderr)
+        print('usage: python -m formation_control.bench.page BENCH_JSON [PAGE]', file=sys.stderr)
         return 2
     try:
         update_page(*args)

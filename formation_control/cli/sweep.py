@@ -13,7 +13,7 @@ cases are the Cartesian product of the --vary values, each run for ``--seeds N``
 (the scenario's seed + 0..N−1: the parameter fluctuations Δ are drawn from it). Every case is
 validated before any runs: a bad key or value is one line naming it, exit code 2.
 
-Each case is the offline closed loop (formation_control.closed_loop, the numbers of
+Each case is the offline closed loop (formation_control.core.closed_loop, the numbers of
 ``formation-run --offline`` and of a lockstep run). Cases run on a local process pool
 (``--workers``, default: every core) or on an existing Dask distributed cluster
 (``--scheduler``); either way the sweep process writes each result as
@@ -22,7 +22,7 @@ tolerances. A re-run skips every case whose file exists (resumable after Ctrl-C 
 ``results.csv``/``summary.json`` are assembled from the files in case order, so they are the
 same byte for byte whichever way and in whatever order the cases ran.
 
-Per follower a case records every metric (formation_control.metrics), whether it braked, and
+Per follower a case records every metric (formation_control.core.metrics), whether it braked, and
 
     settling (s): the last time |e_l| > tol_l or |e_ψ| > tol_ψ (None if outside at the end),
     converged: settling is not None and the follower never braked
@@ -62,8 +62,8 @@ import time
 import numpy as np
 import yaml
 
-from formation_control.metrics import METRIC_KEYS
-from formation_control.scenario import number, parse_scenario, ScenarioError
+from formation_control.core.metrics import METRIC_KEYS
+from formation_control.core.scenario import number, parse_scenario, ScenarioError
 
 PROG = 'formation-sweep'
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
@@ -240,7 +240,7 @@ def last_outside(t, e_l, e_psi, tol_l, tol_psi):
 
 def run_case(data, tolerances):
     """Run one case's scenario offline; return its result dict (plain JSON types)."""
-    from formation_control.closed_loop import min_distance, simulate
+    from formation_control.core.closed_loop import min_distance, simulate
     scenario = parse_scenario(copy.deepcopy(data))
     start = time.perf_counter()
     run = simulate(scenario)
@@ -623,7 +623,7 @@ def _positive_float(text):
 
 def prepare(args):
     """Return (base data, varied (key, values), cases, group keys); UsageError if bad."""
-    from formation_control.scenario import load_scenario
+    from formation_control.core.scenario import load_scenario
     try:
         load_scenario(args.scenario)
     except ScenarioError as exc:

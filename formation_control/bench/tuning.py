@@ -1,6 +1,6 @@
 """How the baselines' gains were chosen: a small, reproducible grid search.
 
-Run ``python -m formation_control.tuning [SCENARIO]``. The rule, the same for every baseline:
+Run ``python -m formation_control.bench.tuning [SCENARIO]``. The rule, the same for every baseline:
 
 1. the convergence speed is fixed beforehand, not tuned: baselines on the linear surface
    s = ė0 + c_s e0 use c_s = 1 s⁻¹, so the error decays as exp(−t) and reaches 2 % after
@@ -19,8 +19,8 @@ import itertools
 import multiprocessing
 import os
 
-from formation_control.closed_loop import simulate
-from formation_control.scenario import load_scenario
+from formation_control.core.closed_loop import simulate
+from formation_control.core.scenario import load_scenario
 
 GRID = {
     'dit_smc': [{'K': list(k)} for k in itertools.product((1.0, 2.0, 4.0),

@@ -19,7 +19,7 @@ sees a step.
 
 import math
 
-from formation_control.geometry import FormationState, wrap_angle
+from formation_control.core.geometry import FormationState, wrap_angle
 
 
 class Follower:

@@ -4,7 +4,7 @@
                   [--domain-id N] [--controller NAME] [--quiet] [--offline]
 
 (``--offline``: the closed loop in this process, no nodes nor DDS, the same run directory;
-formation_control.offline_run.)
+formation_control.orchestration.offline_run.)
 
 1. Validates the scenario (and the overrides) before anything starts: a bad file is one line
    on stderr naming the file, the key and the reason, exit code 2.
@@ -27,8 +27,8 @@ formation_control.offline_run.)
    duration (lockstep) or after the wall-clock duration (realtime), and stops the nodes
    gracefully (SIGINT, then SIGTERM, then SIGKILL to each process group): the controllers,
    then the simulator, the recorder last.
-6. Prints the metrics table (formation_control.metrics, computed from the bag by
-   formation_control.run_analysis), the minimum inter-robot distance, the real-time factor,
+6. Prints the metrics table (formation_control.core.metrics, computed from the bag by
+   formation_control.analysis.runs), the minimum inter-robot distance, the real-time factor,
    missed lockstep steps and the bag's path, and writes metrics.json.
 
 A node that dies is restarted when its robot has ``respawn: true``; otherwise the run ends with
@@ -56,10 +56,12 @@ import time
 
 import yaml
 
-from formation_control import exit_report, node_params
+from formation_control import SOURCE_ROOT
+from formation_control.ros import exit_report
+from formation_control.core import node_params
 from formation_control.orchestration import host_report, hosts
 from formation_control.controllers import CONTROLLERS
-from formation_control.scenario import load_scenario, parse_scenario, ScenarioError
+from formation_control.core.scenario import load_scenario, parse_scenario, ScenarioError
 
 PROG = 'formation-run'
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
@@ -179,11 +181,11 @@ def build_parser():
     parser.add_argument('--discovery-server', action='store_true',
                         help="discover through Fast DDS's fast-discovery-server (on the "
                              "scenario's network.discovery_server host, or 127.0.0.1) instead "
-                             'of multicast; see formation_control.hosts')
+                             'of multicast; see formation_control.orchestration.hosts')
     parser.add_argument('--offline', action='store_true',
                         help='run the closed loop in this process without DDS (no nodes): '
                              'the same run directory, bag topics and metrics as a lockstep '
-                             'run (formation_control.offline_run); DDS options are ignored')
+                             'run (orchestration.offline_run); DDS options are ignored')
     parser.add_argument('--followers-in-one-process', action='store_true',
                         help='host every follower_controller in one process (follower_node '
                              '--robots: one executor, one DDS participant)')
@@ -767,7 +769,7 @@ def fastdds_profile(run_dir, environ=None):
 def child_environment(domain_id, discovery_range, run_dir):
     """Return the environment of the run's processes (and set the orchestrator's own)."""
     env = dict(os.environ)
-    package_root = str(Path(__file__).resolve().parents[1])
+    package_root = str(SOURCE_ROOT)
     path = [package_root] + [p for p in env.get('PYTHONPATH', '').split(os.pathsep)
                              if p and p != package_root]
     env.update({
@@ -830,7 +832,7 @@ def group_followers(procs, run_dir, env):
 def sim_report(log_dir):
     """Return the simulator's exit report from the run's ``log_dir`` ({} when it has none).
 
-    Keys as formation_control.exit_report lists them: 'steps', 'missed_steps', 'resends', ...
+    Keys as formation_control.ros.exit_report lists them: 'steps', 'missed_steps', 'resends', ...
     """
     sims = exit_report.of_role(exit_report.read(log_dir), 'simulator')
     return sims[-1] if sims else {}
@@ -855,7 +857,7 @@ class Orchestrator:
         self.stepping = None       # (wall start, wall end) of the stepping phase
         self.sim_end_ns = None
         self.domain_id = None
-        self.network = None        # formation_control.hosts.Placement of a multi-host run
+        self.network = None        # orchestration.hosts.Placement of a multi-host run
         self.failed_node = None    # {'node', 'fqn', 'role', 'exit', 'phase', 't', ...}
 
     # -- set-up ----------------------------------------------------------------------------
@@ -1287,7 +1289,7 @@ def main(argv=None):
             print(f'{PROG}: error: --offline runs in lockstep, not with --mode realtime',
                   file=sys.stderr)
             return EXIT_USAGE
-        from formation_control.offline_run import run_offline
+        from formation_control.orchestration.offline_run import run_offline
         try:
             if scenario.time_mode != 'lockstep':   # the offline loop is lockstep's time
                 scenario, data, overrides = effective_scenario(

@@ -1,6 +1,6 @@
 """follower_controller: one follower's formation controller as a ROS 2 node.
 
-A thin wrapper around ``formation_control.follower.Follower``: it reads its own odometry
+A thin wrapper around ``formation_control.core.follower.Follower``: it reads its own odometry
 (``odom``) and its leader's (``/<leader>/odom``), calls ``Follower.command`` and publishes the
 acceleration command on ``cmd_accel`` and the controller's internals on ``formation/measured``,
 ``formation/desired``, ``formation/error``, ``formation/sliding`` and
@@ -31,10 +31,10 @@ from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.validate_topic_name import validate_topic_name
 
-from formation_control import conversions as conv
+from formation_control.ros import conversions as conv
 from formation_control.controllers import CONTROLLERS, make_controller, ParameterError
-from formation_control.follower import Follower
-from formation_control.geometry import RobotMeasurement
+from formation_control.core.follower import Follower
+from formation_control.core.geometry import RobotMeasurement
 
 NODE_NAME = 'follower_controller'
 MODES = ('lockstep', 'realtime')
@@ -263,7 +263,7 @@ class FollowerNode(Node):
         return list(zip(columns['t'], columns['l'], columns['psi']))
 
     def exit_report(self):
-        """Return this node's exit figures (see formation_control.exit_report for the keys).
+        """Return this node's exit figures (see formation_control.ros.exit_report for the keys).
 
         ``published`` holds every topic with the number of messages this node published on
         it: what a recorder of the run must hold.

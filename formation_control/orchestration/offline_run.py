@@ -1,6 +1,6 @@
 """``formation-run SCENARIO --offline``: the closed loop of any scenario, without DDS.
 
-The scenario runs in the offline loop (formation_control.closed_loop, the same numbers as a
+The scenario runs in the offline loop (formation_control.core.closed_loop, the same numbers as a
 lockstep run bit for bit) and the run directory is written as formation-run writes it:
 
     DIR/<name>-offline-<YYYYmmdd-HHMMSS>/
@@ -25,11 +25,11 @@ import math
 import sys
 import time
 
-from formation_control import run_analysis
+from formation_control.analysis import runs as run_analysis
 from formation_control.analysis import offline_bag
 from formation_control.bag import BagWriter, cdr, qos_profile, qos_profiles_yaml
-from formation_control.closed_loop import build_leader, min_distance, simulate
-from formation_control.run_analysis import MIN_DISTANCE_TOPIC
+from formation_control.core.closed_loop import build_leader, min_distance, simulate
+from formation_control.analysis.runs import MIN_DISTANCE_TOPIC
 
 MODE = 'offline'
 PATH_TYPE = 'nav_msgs/msg/Path'
@@ -146,7 +146,7 @@ def run_offline(args, scenario, data, overrides, out=sys.stdout, err=sys.stderr)
     ``args`` is formation-run's parsed command line (``scenario``, ``out``, ``compression``,
     ``quiet``); ``data``/``overrides`` as returned by orchestrator.effective_scenario.
     """
-    from formation_control import orchestrator as orc
+    from formation_control.orchestration import orchestrator as orc
     run_dir = orc.make_run_dir(args.out, scenario.name, MODE, datetime.datetime.now())
     bag_dir = run_dir / 'bag'
     (run_dir / 'scenario.yaml').write_text(

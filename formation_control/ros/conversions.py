@@ -32,7 +32,7 @@ from rclpy.parameter import Parameter
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message, serialize_message
 
-from formation_control import exit_report
+from formation_control.ros import exit_report
 from formation_control.controllers import ParameterError
 from formation_control.controllers.base import check_value
 
@@ -529,7 +529,7 @@ def run(factories, args=None, name='node', shutdown_timeout=7.0, teardown_timeou
     0 after Ctrl-C / SIGTERM, 2 when a node refused its parameters (it logged the one error
     line) or the ROS arguments are invalid. SIGINT and SIGTERM end the loop through our own
     handlers, so the context is still up for each node's exit log (``node.summary()``) and
-    its structured report (``node.exit_report()``, formation_control.exit_report).
+    its structured report (``node.exit_report()``, formation_control.ros.exit_report).
 
     Two watchdogs dump the Python stacks and end a hung exit: while the nodes log and flush
     their last messages (``shutdown_timeout`` s), with exit code 1, a failure (messages may

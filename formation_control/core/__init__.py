@@ -1,0 +1,1 @@
+"""The pure core (no rclpy): geometry, observer, follower step, trajectories, scenarios."""
