@@ -53,7 +53,7 @@ import time
 
 import yaml
 
-from formation_control import hosts, node_params
+from formation_control import capacity, hosts, node_params
 from formation_control.controllers import CONTROLLERS
 from formation_control.scenario import load_scenario, parse_scenario, ScenarioError
 
@@ -240,6 +240,8 @@ def make_run_dir(out, name, mode, now=None):
     """Create and return ``out/<name>-<mode>-<YYYYmmdd-HHMMSS>`` (suffix -2, -3... if taken)."""
     now = now or datetime.datetime.now()
     base = Path(out) / f'{name}-{mode}-{now.strftime("%Y%m%d-%H%M%S")}'
+    if base.parent != Path(out) or os.sep in name or name in ('.', '..'):
+        raise RunError(f'the run name {name!r} is not one path component')
     Path(out).mkdir(parents=True, exist_ok=True)
     for i in range(1, 1000):
         candidate = base if i == 1 else Path(f'{base}-{i}')
@@ -1283,6 +1285,9 @@ def main(argv=None):
         args.discovery_range = discovery_range(args.discovery_range, os.environ)
         scenario, data, overrides = effective_scenario(args.scenario, args.mode, args.duration,
                                                        args.controller)
+        too_large = capacity.check(scenario, scenario.time_mode)
+        if too_large:
+            raise UsageError(f'{args.scenario}: {too_large}')
     except UsageError as exc:
         print(f'{PROG}: error: {exc}', file=sys.stderr)
         return EXIT_USAGE

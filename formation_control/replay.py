@@ -222,11 +222,12 @@ class Player:
     def play(self, loop=False):
         """Play once, or until stopped with ``loop``; return True if it ran to its end."""
         while not self.stop.is_set():
+            before = sum(self.counts.values())
             if not self.play_once():
                 return False
             self.loops += 1
-            if not loop:
-                return True
+            if not loop or sum(self.counts.values()) == before:
+                return True     # a pass that published nothing would loop at 100 % CPU
         return False
 
     def wait_for_acks(self, timeout):
@@ -288,6 +289,11 @@ def _check_args(args, reader):
         topics = names
     if args.clock is not None and CLOCK_TOPIC in topics:
         topics.remove(CLOCK_TOPIC)    # --clock publishes its own /clock
+    if args.loop:
+        counts = {t.name: t.count for t in reader.topics()}
+        if not sum(counts.get(t, 0) for t in topics):
+            raise UsageError(f'--loop: nothing to replay (the selected topics of '
+                             f'{args.bag} hold no readable message)')
     return topics
 
 
@@ -344,6 +350,11 @@ def _replay(args, reader, topics):
         player = Player(node, reader, topics, args.rate, args.clock, stop)
         for line in player.skipped:
             print(f'{PROG}: not replayed: {line}', file=sys.stderr)
+        if args.loop and not sum(t.count for t in reader.topics()
+                                 if t.name in player.publishers):
+            print(f'{PROG}: error: --loop: nothing to replay (no topic of {args.bag} with '
+                  'messages has a known type)', file=sys.stderr)
+            return 2
         if args.clock is not None and args.topics and CLOCK_TOPIC in args.topics:
             print(f'{PROG}: note: the recorded /clock is not replayed: --clock publishes the '
                   "bag's time", file=sys.stderr)

@@ -56,6 +56,8 @@ import operator
 import yaml
 
 from formation_control.controllers import CONTROLLERS, ParameterError
+from formation_control.input_limits import (
+    AliasLimitMixin, check_robot_name, check_run_name, InputLimitError, read_limited_text)
 from formation_control.trajectories import TRAJECTORIES
 
 
@@ -224,8 +226,11 @@ class Scenario:
         return other
 
 
-class _UniqueKeyLoader(yaml.SafeLoader):
-    """A SafeLoader that refuses duplicate keys (PyYAML silently keeps the last one)."""
+class _UniqueKeyLoader(AliasLimitMixin, yaml.SafeLoader):
+    """A SafeLoader that refuses duplicate keys (PyYAML silently keeps the last one).
+
+    It also refuses more than input_limits.MAX_YAML_ALIASES aliases.
+    """
 
     def construct_mapping(self, node, deep=False):
         seen = set()
@@ -249,8 +254,9 @@ _ROBOT = {'leader', 'trajectory', 'tracking_gains', 'pose', 'initial', 'velocity
 def load_scenario(path):
     """Read and validate a scenario file; raise ScenarioError with the key and reason."""
     try:
-        with open(path, encoding='utf-8') as f:
-            text = f.read()
+        text = read_limited_text(path)
+    except InputLimitError as exc:
+        raise ScenarioError('', str(exc), path) from None
     except OSError as exc:
         raise ScenarioError('', f'cannot read scenario file: {exc.strerror}', path) from None
     except UnicodeDecodeError as exc:
@@ -260,6 +266,8 @@ def load_scenario(path):
         data = yaml.load(text, Loader=_UniqueKeyLoader)
     except ScenarioError as exc:
         raise ScenarioError(exc.key, exc.reason, path) from None
+    except InputLimitError as exc:
+        raise ScenarioError('', str(exc), path) from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, 'problem_mark', None)
         where = f' at line {mark.line + 1}' if mark else ''
@@ -281,6 +289,10 @@ def parse_scenario(data):
     _only(data, _TOP, '')
     sc = Scenario()
     sc.name = str(data.get('name', 'scenario'))
+    try:
+        check_run_name(sc.name)
+    except InputLimitError as exc:
+        raise ScenarioError('name', str(exc)) from None
     sc.duration = number(data.get('duration', sc.duration), 'duration', 0.0)
     sc.control_period = number(data.get('control_period', sc.control_period),
                                'control_period', 0.0)
@@ -323,9 +335,10 @@ def parse_scenario(data):
         raise ScenarioError('robots', 'must name at least one robot')
     specs = {}
     for name, rdata in robots.items():
-        if not isinstance(name, str) or not name.isidentifier():
-            raise ScenarioError(f'robots.{name}', 'robot names must be identifiers like robot1 '
-                                                  '(they become ROS namespaces)')
+        try:
+            check_robot_name(name)
+        except InputLimitError as exc:
+            raise ScenarioError('robots', str(exc)) from None
         specs[name] = _parse_robot(sc, name, _mapping(rdata, f'robots.{name}'))
     sc.robots = _order_and_place(sc, specs)
     if not sc.leaders:
