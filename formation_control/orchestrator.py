@@ -15,8 +15,9 @@
 3. Starts every node as its own process, in its own session, with ``python -m <module>
    --ros-args [-r __ns:=/<robot>] --params-file params/<node>.yaml``: the simulator
    (autostart off), one leader_trajectory per leader, one follower_controller per follower and
-   the recorder. The run is isolated: its own ROS_DOMAIN_ID (given, or the first free one from
-   a pid-derived start) and ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST by default.
+   the recorder. The run is isolated: its own ROS_DOMAIN_ID (given, else $ROS_DOMAIN_ID, else
+   the first free one from a pid-derived start; formation_control.domains: one run per domain)
+   and ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST by default.
 4. Waits, from its own rclpy node, until the graph is connected (every expected publisher and
    subscription on every topic, the recorder on all of them, the start service), then calls
    ``/unicycle_sim/start`` until the simulator's writers have matched every subscription.
@@ -45,7 +46,6 @@ import math
 import os
 from pathlib import Path
 import signal
-import socket
 import struct
 import subprocess
 import sys
@@ -53,7 +53,7 @@ import time
 
 import yaml
 
-from formation_control import capacity, hosts, node_params
+from formation_control import capacity, domains, graph_watch, hosts, node_params
 from formation_control.controllers import CONTROLLERS
 from formation_control.scenario import load_scenario, parse_scenario, ScenarioError
 
@@ -61,8 +61,8 @@ PROG = 'formation-run'
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 DEFAULT_OUT = os.path.join('out', 'runs')
 DISCOVERY_RANGES = ('LOCALHOST', 'SUBNET', 'SYSTEM_DEFAULT', 'OFF')
-MAX_DOMAIN_ID = 232          # highest id whose Fast DDS ports stay below 65535
-AUTO_DOMAIN_IDS = range(110, 230)  # derived ids (the test suite uses ids below 110)
+MAX_DOMAIN_ID = domains.MAX_DOMAIN_ID
+AUTO_DOMAIN_IDS = domains.AUTO_DOMAIN_IDS
 FORMATION_TOPICS = ('measured', 'desired', 'error', 'sliding', 'disturbance_estimate')
 START_SERVICE = '/unicycle_sim/start'
 MIN_DISTANCE_TOPIC = '/unicycle_sim/min_distance'
@@ -159,8 +159,8 @@ def build_parser():
     parser.add_argument('--out', default=DEFAULT_OUT, metavar='DIR',
                         help=f'parent of the run directory (default: {DEFAULT_OUT})')
     parser.add_argument('--domain-id', type=_domain_id, metavar='N',
-                        help='ROS_DOMAIN_ID of the run (default: a free one derived from the '
-                             'pid)')
+                        help='ROS_DOMAIN_ID of the run, refused if in use (default: '
+                             '$ROS_DOMAIN_ID, else a free one derived from the pid)')
     parser.add_argument('--controller', metavar='NAME',
                         help='put every follower on this controller (one of: '
                              + ', '.join(CONTROLLERS) + ')')
@@ -253,32 +253,7 @@ def make_run_dir(out, name, mode, now=None):
     raise RunError(f'cannot create a run directory next to {base}')
 
 
-def domain_in_use(domain_id):
-    """Tell whether a DDS participant of ``domain_id`` seems to run on this host.
-
-    Fast DDS participant p binds its unicast discovery port 7410 + 250 d + 2 p; if one of the
-    first few cannot be bound, the domain is taken.
-    """
-    for participant in range(4):
-        port = 7410 + 250 * domain_id + 2 * participant
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-            try:
-                sock.bind(('0.0.0.0', port))
-            except OSError:
-                return True
-    return False
-
-
-def pick_domain_id(pid=None):
-    """Return a free ROS_DOMAIN_ID, starting from one derived from the pid."""
-    pid = os.getpid() if pid is None else pid
-    ids = list(AUTO_DOMAIN_IDS)
-    start = pid % len(ids)
-    for k in range(len(ids)):
-        candidate = ids[(start + k) % len(ids)]
-        if not domain_in_use(candidate):
-            return candidate
-    return ids[start]
+domain_in_use = domains.ports_in_use     # (kept for callers of the old name)
 
 
 # --- processes --------------------------------------------------------------------------------
@@ -860,6 +835,8 @@ class Orchestrator:
         self.stepping = None       # (wall start, wall end) of the stepping phase
         self.sim_end_ns = None
         self.domain_id = None
+        self.domain_lease = None   # domains.DomainLease, held until the process ends
+        self.graph_watch = None    # graph_watch.GraphWatch, from the monitor's start
         self.network = None        # formation_control.hosts.Placement of a multi-host run
         self.failed_node = None    # {'node', 'fqn', 'role', 'exit', 'phase', 't', ...}
 
@@ -874,8 +851,9 @@ class Orchestrator:
         (self.run_dir / 'scenario.yaml').write_text(
             scenario_file_text(self.args.scenario, self.data, self.overrides), encoding='utf-8')
         self.plan = node_params.node_plan(sc, self.mode, self.bag_dir, self.args.compression)
-        self.domain_id = (self.args.domain_id if self.args.domain_id is not None
-                          else pick_domain_id())
+        if self.domain_lease is None:       # main() takes it before anything is created
+            self.domain_lease = domains.acquire(self.args.domain_id)
+        self.domain_id = self.domain_lease.domain_id
         env = child_environment(self.domain_id, self.args.discovery_range, self.run_dir)
         os.environ['ROS_DOMAIN_ID'] = env['ROS_DOMAIN_ID']
         os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = env['ROS_AUTOMATIC_DISCOVERY_RANGE']
@@ -930,6 +908,20 @@ class Orchestrator:
             raise RunError(f'node {proc.label} ({proc.spec.fqn}) {describe_exit(code)} '
                            f'{phase}{more} {when}; last lines of {proc.log_path}:\n'
                            + _indent(proc.tail()))
+        if self.graph_watch is not None:
+            problem = self.graph_watch.check(self.respawned_names())
+            if problem:
+                raise RunError(f'{problem} ({phase}, {self.when()[0]})')
+
+    def respawned_names(self):
+        """Return the node names of processes that were restarted (graph_watch tolerance)."""
+        names = set()
+        for proc in self.procs:
+            if proc.starts > 1:
+                names |= ({s.fqn for s in self.plan if s.role == 'follower'}
+                          if proc.spec.role == 'follower' and proc.spec.robot is None
+                          else {proc.spec.fqn})
+        return names
 
     def when(self):
         """Return ('at t = ... s of the run (hh:mm:ss.sss)', t or None) for a message."""
@@ -1074,6 +1066,9 @@ class Orchestrator:
             for proc in self.procs:
                 proc.start()
             self.monitor = Monitor(self.scenario, self.plan, self.mode, self.domain_id)
+            self.graph_watch = graph_watch.GraphWatch(
+                self.monitor.node, self.plan, self.scenario,
+                say=None if self.args.quiet else self.progress.say)
             self.wait_for_graph()
             self.stepping = (time.monotonic(), None)
             self.monitor.call_start()
@@ -1288,11 +1283,18 @@ def main(argv=None):
         too_large = capacity.check(scenario, scenario.time_mode)
         if too_large:
             raise UsageError(f'{args.scenario}: {too_large}')
+        # the look at a busy domain's graph must discover as the run will
+        os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = args.discovery_range
+        try:
+            lease = domains.acquire(args.domain_id)
+        except (domains.DomainInUse, ValueError) as exc:
+            raise UsageError(str(exc)) from None
     except UsageError as exc:
         print(f'{PROG}: error: {exc}', file=sys.stderr)
         return EXIT_USAGE
     progress = Progress(args.quiet)
     orch = Orchestrator(args, scenario, data, overrides, progress)
+    orch.domain_lease = lease
     old_term = signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
         try:
