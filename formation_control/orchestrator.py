@@ -54,6 +54,7 @@ import time
 import yaml
 
 from formation_control import capacity, domains, graph_watch, hosts, node_params
+from formation_control import staged_stop, stop_signals
 from formation_control.controllers import CONTROLLERS
 from formation_control.scenario import load_scenario, parse_scenario, ScenarioError
 
@@ -694,6 +695,15 @@ FASTDDS_PROFILE = """\
         <type>UDPv4</type>
       </transport_descriptor>
     </transport_descriptors>
+    <!-- A reliable writer learns that a reader holds its last sample from the reader's
+         acknowledgement, which follows the writer's next heartbeat: every 3 s by default, so
+         a node's exit flush waited up to 2-3 s for it (measured: 2.005 s for a follower's
+         cmd_accel). Every 100 ms the flush takes at most that. -->
+    <data_writer profile_name="formation_run_writer" is_default_profile="true">
+      <times>
+        <heartbeatPeriod><sec>0</sec><nanosec>100000000</nanosec></heartbeatPeriod>
+      </times>
+    </data_writer>
     <participant profile_name="formation_run" is_default_profile="true">
       <rtps>
         <userTransports>
@@ -1086,14 +1096,17 @@ class Orchestrator:
             self.interrupted = True
         finally:
             self.progress.done()
-            try:
-                self.shutdown()
-            except KeyboardInterrupt:
-                self.interrupted = True
-            finally:
-                kill_all(self.procs)
-                if self.monitor is not None:
-                    self.monitor.close()
+            # a further Ctrl-C is only noted until the bag is finished; the next one kills
+            with stop_signals.ShutdownSignals(self.progress.say):
+                try:
+                    self.shutdown()
+                except KeyboardInterrupt:
+                    self.interrupted = True
+                    self.progress.say('killing every node of the run now')
+                finally:
+                    kill_all(self.procs)
+                    if self.monitor is not None:
+                        self.monitor.close()
 
     def shutdown(self):
         """Stop the controllers, then the simulator (and a discovery server), then the recorder.
@@ -1108,8 +1121,10 @@ class Orchestrator:
         rest = [p for p in self.procs if p not in controllers and p not in recorder]
         for proc in self.procs:
             proc.respawn_at = None
-        stop_processes(controllers)
-        stop_processes(rest)
+        signalled = {}
+        flushed = self.flush_probe()
+        staged_stop.stop_stage(controllers, flushed, STOP_TIMEOUTS[0], signalled, self._idle)
+        staged_stop.stop_stage(rest, flushed, STOP_TIMEOUTS[0], signalled, self._idle)
         if recorder and recorder[0].group_alive():
             deadline = time.monotonic() + RECORDER_GRACE
             while time.monotonic() < deadline and recorder[0].poll() is None:
@@ -1118,6 +1133,52 @@ class Orchestrator:
                 else:
                     time.sleep(0.05)
         stop_processes(recorder, RECORDER_STOP_TIMEOUTS)
+        staged_stop.reap(signalled, STOP_TIMEOUTS, self._idle)
+
+    def _idle(self):
+        if self.monitor is not None:
+            self.monitor.spin(0.02)
+        else:
+            time.sleep(0.02)
+
+    def flush_probe(self):
+        """Return flushed(proc): True once any publisher proc had at the stop is gone.
+
+        A node destroys its publishers right after its exit flush (and a process of several
+        nodes flushes them all first), so the first of them missing from the monitor's graph
+        means the flush is done (formation_control.staged_stop). A process whose publishers
+        the monitor does not see (a discovery server, no monitor) counts only when it ended.
+        """
+        watched = {}
+        if self.monitor is not None:
+            robots = self.scenario.robots
+            for proc in self.procs:
+                spec = proc.spec
+                if spec.role == 'sim':
+                    watched[proc] = ({spec.fqn}, [f'/{r}/odom' for r in robots]
+                                     + ['/clock', MIN_DISTANCE_TOPIC])
+                elif spec.role in ('leader', 'follower'):
+                    specs = ([s for s in self.plan if s.role == 'follower']
+                             if spec.robot is None else [spec])
+                    topics = []
+                    for s in specs:
+                        topics.append(f'/{s.robot}/cmd_accel')
+                        if s.role == 'follower':
+                            topics += [f'/{s.robot}/formation/{t}' for t in FORMATION_TOPICS]
+                        else:
+                            topics.append(f'/{s.robot}/path')
+                    watched[proc] = ({s.fqn for s in specs}, topics)
+            watched = {p: (names, [t for t in topics if self._publishing(names, t)])
+                       for p, (names, topics) in watched.items()}
+
+        def flushed(proc):
+            names, topics = watched.get(proc, (None, ()))
+            return bool(topics) and not all(self._publishing(names, t) for t in topics)
+        return flushed
+
+    def _publishing(self, names, topic):
+        return any(f'{i.node_namespace.rstrip("/")}/{i.node_name}' in names
+                   for i in self.monitor.node.get_publishers_info_by_topic(topic))
 
     def teardown_hangs(self):
         """Return lines about nodes whose teardown watchdog ended them (killed by SIGALRM).
