@@ -362,6 +362,16 @@ class _Topic(NamedTuple):
     type_hash: str
 
 
+class BagWriteError(OSError):
+    """Writing a bag failed (a full disk): what was written before stays readable."""
+
+    def __init__(self, path, cause, dropped=0, what=None):
+        self.cause = cause
+        self.dropped = dropped
+        reason = cause.strerror or str(cause)
+        super().__init__(cause.errno, f"cannot write {what or 'the bag'} in '{path}': {reason}")
+
+
 class BagWriter:
     """Write a rosbag2 (MCAP storage) bag: ``<path>/metadata.yaml`` + ``<path>/<name>_0.mcap``.
 
@@ -404,9 +414,12 @@ class BagWriter:
         self.path.mkdir(parents=True, exist_ok=True)
         self.mcap_name = f'{self.path.name}_0.mcap'
         self.mcap_path = self.path / self.mcap_name
-        self._file = open(self.mcap_path, 'wb')
+        # unbuffered: a failed write (a full disk) is known at once and cut off (_emit)
+        self._file = open(self.mcap_path, 'wb', buffering=0)
         self._pos = 0
         self._closed = False
+        self.error = None       # the OSError that stopped the writing (a full disk)
+        self.dropped = 0        # messages not written because of it
         self._topics: Dict[str, _Topic] = {}
         self._topic_order: List[_Topic] = []
         self._channel_of: Dict[str, int] = {}
@@ -484,7 +497,13 @@ class BagWriter:
             channel_id = self._channel_of[topic]
         except KeyError:
             self._check_open()
+            if self.error is not None:
+                self.dropped += 1
+                return
             raise ValueError(f"unknown topic '{topic}': call add_topic() first") from None
+        if self.error is not None:
+            self.dropped += 1
+            return
         if publish_time_ns is None:
             publish_time_ns = log_time_ns
         chunk = self._chunk
@@ -516,7 +535,6 @@ class BagWriter:
         """
         self._check_open()
         self._finish_chunk()
-        self._file.flush()
 
     @property
     def closed(self) -> bool:
@@ -543,8 +561,14 @@ class BagWriter:
             return
         self._closed = True
         self._channel_of = {}  # write() now raises 'closed'
+        data_end = self._pos
         try:
+            # also after a failed write: cutting the failed chunk off may have made room
             self._finish_file()
+        except OSError as exc:
+            self._cut(data_end)     # no half summary: the file ends after its last chunk
+            self.error = self.error or exc
+            raise BagWriteError(self.path, exc, self.dropped) from None
         finally:
             try:
                 self._file.close()
@@ -563,8 +587,33 @@ class BagWriter:
             raise ValueError(f"bag '{self.path}' is closed")
 
     def _emit(self, data: bytes) -> None:
-        self._file.write(data)
+        view = memoryview(data)
+        try:
+            while view:
+                view = view[self._file.write(view):]
+        except OSError:
+            self._cut(self._pos)
+            raise
         self._pos += len(data)
+
+    def _cut(self, position: int) -> None:
+        """Drop what was written after ``position`` (a record cut off by a full disk)."""
+        try:
+            self._file.truncate(position)
+            self._file.seek(position)
+        except OSError:
+            pass
+        self._pos = position
+
+    def _fail(self, exc: OSError) -> None:
+        """Stop writing after ``exc``: the chunk being built is dropped; raise BagWriteError."""
+        self.error = exc
+        self.dropped += sum(self._chunk_counts.values())
+        self._chunk = bytearray()
+        self._chunk_counts = {}
+        self._chunk_index = {}
+        self._chunk_start = self._chunk_end = None
+        raise BagWriteError(self.path, exc, self.dropped)
 
     def _finish_chunk(self) -> None:
         if not self._chunk_counts:
@@ -589,10 +638,14 @@ class BagWriter:
             offsets[channel_id] = position
             position += len(record)
             indexes.append(record)
-        self._emit(header + body)
-        self._emit(packed)
-        for record in indexes:
-            self._emit(record)
+        try:
+            self._emit(header + body)
+            self._emit(packed)
+            for record in indexes:
+                self._emit(record)
+        except OSError as exc:
+            self._cut(chunk_offset)
+            self._fail(exc)
         index_map = b''.join(_U16.pack(c) + _U64.pack(o) for c, o in offsets.items())
         self._chunk_index_records.append(_record(
             OP_CHUNK_INDEX,
@@ -649,7 +702,6 @@ class BagWriter:
         self._emit(bytes(summary))
         self._emit(_FOOTER.pack(OP_FOOTER, 20, summary_start, offsets_start, crc))
         self._emit(MCAP_MAGIC)
-        self._file.flush()
 
     def _metadata(self) -> Dict[str, object]:
         """Return the rosbag2_bagfile_information mapping for what reached the file."""
@@ -687,8 +739,13 @@ class BagWriter:
     def _write_metadata_yaml(self) -> None:
         text = '\n'.join(_yaml_value('rosbag2_bagfile_information', self._metadata(), 0)) + '\n'
         tmp = self.path / (METADATA_FILE + '.tmp')
-        tmp.write_text(text, encoding='utf-8')
-        os.replace(tmp, self.path / METADATA_FILE)
+        try:
+            tmp.write_text(text, encoding='utf-8')
+            os.replace(tmp, self.path / METADATA_FILE)
+        except OSError as exc:
+            tmp.unlink(missing_ok=True)     # no stray .tmp on a full disk
+            self.error = self.error or exc
+            raise BagWriteError(self.path, exc, self.dropped, METADATA_FILE) from None
 
 
 # --------------------------------------------------------------------------------------------

@@ -911,6 +911,13 @@ class Orchestrator:
                 proc.respawn_at = now + RESPAWN_DELAY
                 continue
             more = ' (after {} respawns)'.format(proc.starts - 1) if proc.starts > 1 else ''
+            disk = bag_write_failure(proc, self.run_dir) if proc.spec.role == 'recorder' \
+                else None
+            if disk:
+                self.failed_node = {'node': proc.label, 'fqn': proc.spec.fqn,
+                                    'role': proc.spec.role, 'exit': describe_exit(code),
+                                    'phase': phase, 't': t_run}
+                raise RunError(f'{disk} ({phase}, {when})')
             self.failed_node = {'node': proc.label, 'fqn': proc.spec.fqn, 'role': proc.spec.role,
                                 'exit': describe_exit(code), 'phase': phase, 't': t_run,
                                 'wall_clock': datetime.datetime.now().isoformat(
@@ -1206,6 +1213,26 @@ class Orchestrator:
         return lines
 
 
+def bag_write_failure(proc, run_dir):
+    """Return one line when the recorder stopped because it could not write (None otherwise).
+
+    Its log says so (``cannot write the bag ...``) when the line fitted on the disk; else a
+    disk with (almost) no free space says it.
+    """
+    for line in reversed(log_tail(proc.log_path, lines=400).splitlines()):
+        if 'cannot write the bag' in line:
+            return 'the recorder stopped: ' + line.split(']: ', 1)[-1].strip()
+    try:
+        info = os.statvfs(run_dir)
+    except OSError:
+        return None
+    free = info.f_bavail * info.f_frsize
+    if free < 64 * 1024:
+        return (f'the recorder stopped: the disk of {run_dir} is full ({free // 1024} KiB '
+                'free); the bag keeps what was written before')
+    return None
+
+
 def _indent(text, prefix='    '):
     return '\n'.join(prefix + line for line in text.splitlines()) if text else prefix + '(empty)'
 
@@ -1256,7 +1283,8 @@ def report(orch, summary_out=sys.stdout):
                     + (f', odometry up to t = {max(ends):.2f} s' if ends else ''))
             problems.append(f'the bag {orch.bag_dir} is not finalised: {run.truncated}{held}')
         gap_notes = []
-        if orch.mode == 'lockstep':
+        recorder_failed = (orch.failed_node or {}).get('role') == 'recorder'
+        if orch.mode == 'lockstep' and not recorder_failed:   # else the failure says it
             restarted = {p.spec.robot for p in orch.procs
                          if p.spec.role == 'follower' and p.starts > 1}
             if None in restarted:       # the followers' shared process was restarted
@@ -1287,7 +1315,10 @@ def report(orch, summary_out=sys.stdout):
     hosts.report(orch, run, result, summary_out)
     print(f'bag: {orch.bag_dir}', file=summary_out)
     result['problems'] = problems
-    write_metrics_json(orch, result)
+    try:
+        write_metrics_json(orch, result)
+    except OSError as exc:          # a full disk
+        problems.append(exc.strerror)
     summary_out.flush()
     return problems
 
@@ -1330,8 +1361,14 @@ def write_metrics_json(orch, result):
     base = {'scenario': orch.scenario.name, 'mode': orch.mode, 'run_dir': str(orch.run_dir),
             'bag': str(orch.bag_dir)}
     base.update(result)
-    (orch.run_dir / 'metrics.json').write_text(
-        json.dumps(_json_value(base), indent=2) + '\n', encoding='utf-8')
+    path = orch.run_dir / 'metrics.json'
+    tmp = path.with_name(path.name + '.tmp')
+    try:
+        tmp.write_text(json.dumps(_json_value(base), indent=2) + '\n', encoding='utf-8')
+        os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)     # no stray .tmp, no half file on a full disk
+        raise OSError(exc.errno, f'cannot write {path}: {exc.strerror or exc}') from None
 
 
 def main(argv=None):
@@ -1392,6 +1429,9 @@ def main(argv=None):
                                           'interrupted': orch.interrupted})
         except KeyboardInterrupt:
             return EXIT_INTERRUPTED
+        except OSError as exc:        # a full disk: metrics.json cannot be written
+            progress.say(f'error: {exc.strerror}')
+            return EXIT_FAILED if code == EXIT_OK else code
         for line in problems:
             progress.say(line)
             if code == EXIT_OK:

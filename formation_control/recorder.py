@@ -157,6 +157,7 @@ class Recorder(Node):
         self._ignored = set()
         self._warned = set()
         self._closed = False
+        self.write_error = None     # the bag could not be written (a full disk): stop
         self._cpu_start = time.process_time()    # after the imports: the recording's own cost
         self._use_sim_time = bool(self.get_parameter('use_sim_time').value)
         self._sim_ns = 0
@@ -168,7 +169,7 @@ class Recorder(Node):
         # Wall-clock timers: with use_sim_time, ROS time stands still until /clock comes.
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(period, self.discover, clock=steady)
-        self.create_timer(flush_period, self.bag.flush, clock=steady)
+        self.create_timer(flush_period, self._flush, clock=steady)
         self.get_logger().info(
             f"recording {'all topics' if not self._wanted else ', '.join(sorted(self._wanted))} "
             f"to '{self.bag.path}' ({compression}; log time: "
@@ -224,14 +225,42 @@ class Recorder(Node):
             return
         offers = [p.qos_profile for p in publishers if p.topic_type == type_name]
         type_hash = str(publishers[0].topic_type_hash)
-        self.bag.add_topic(topic, type_name, qos_profiles_yaml([offered_qos(p) for p in offers]),
-                           type_hash=None if type_hash == 'INVALID' else type_hash)
+        try:
+            self.bag.add_topic(topic, type_name,
+                               qos_profiles_yaml([offered_qos(p) for p in offers]),
+                               type_hash=None if type_hash == 'INVALID' else type_hash)
+        except OSError as exc:
+            self._write_failed(exc)
+            return
         self._recording[topic] = self.create_subscription(
             msg_class, topic, self._callback(topic), subscription_qos(offers), raw=True)
         self.get_logger().info(f"subscribed to '{topic}' ({type_name})")
 
+    def _flush(self) -> None:
+        try:
+            self.bag.flush()
+        except OSError as exc:
+            self._write_failed(exc)
+
+    def _write_failed(self, exc: OSError) -> None:
+        """Note the first failed write (a full disk): main() stops the recorder at once."""
+        if self.write_error is None:
+            self.write_error = exc
+
+    def write_error_line(self, error=None) -> str:
+        """Return the one line that says why the recording stopped."""
+        error = getattr(error or self.write_error, 'cause', error or self.write_error)
+        return (f"cannot write the bag '{self.bag.path}': {error.strerror or error}; "
+                f'recording stopped with {self.bag.message_count} messages in the bag')
+
     def _callback(self, topic: str):
-        write = self.bag.write
+        bag_write = self.bag.write
+
+        def write(topic, data, log_time, publish_time):
+            try:
+                bag_write(topic, data, log_time, publish_time)
+            except OSError as exc:
+                self._write_failed(exc)
         if self._use_sim_time:
             if topic == CLOCK_TOPIC:
                 def record_clock(data):
@@ -287,15 +316,30 @@ class Recorder(Node):
         if self._closed:
             return []
         self._closed = True
+        close_error = None
         try:
-            drained = self.drain()
+            drained = self.drain() if self.write_error is None else 0
         finally:
-            self.bag.close()
+            try:
+                self.bag.close()
+            except OSError as exc:
+                close_error = exc
         counts = self.bag.topic_counts
         total = sum(counts.values())
         cpu = (f', {(time.process_time() - self._cpu_start) / total * 1e6:.1f} µs process CPU '
                'per message' if total else '')
         lines = [f'{topic}: {count} messages' for topic, count in counts.items()]
+        error = self.write_error or close_error
+        error = getattr(error, 'cause', error)      # BagWriteError: the OSError itself
+        if error is not None:
+            finished = ('finished (summary and metadata.yaml)' if close_error is None
+                        else 'not finished (readable: its complete chunks)')
+            if self.write_error is None:      # only the summary did not fit: say it now
+                lines.append('ERROR: ' + self.write_error_line(close_error))
+            lines.append(f"bag '{self.bag.path}' closed after a write error: {total} messages "
+                         f'on {len(counts)} topics, {finished}; {self.bag.dropped} messages '
+                         'not recorded')
+            return lines
         lines.append(f"bag '{self.bag.path}' closed: {total} messages on "
                      f'{len(counts)} topics ({drained} taken at shutdown){cpu}')
         return lines
@@ -334,13 +378,17 @@ def main(args=None):
         executor.add_node(node)
         # EventsExecutor: spin() and spin_once() without a timeout never run callbacks and
         # block signal handlers in rclpy 7.1.6; spin_once with a timeout works.
-        while node.context.ok():
+        while node.context.ok() and node.write_error is None:
             try:
                 executor.spin_once(timeout_sec=0.1)
             except Exception as exc:  # RCLError: the context went away in the middle
                 if isinstance(exc, ExternalShutdownException) or not node.context.ok():
                     break
                 raise
+        if node.write_error is not None:
+            # first, while the failed chunk's room is free: the log is on the same disk
+            rclpy.logging.get_logger('recorder').error(node.write_error_line())
+            code = 1
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except RecorderError as exc:
@@ -359,7 +407,11 @@ def main(args=None):
                 node.destroy_node()
             logger = rclpy.logging.get_logger('recorder')
             for line in lines:
-                logger.info(line)
+                if line.startswith('ERROR: '):
+                    logger.error(line[len('ERROR: '):])
+                    code = 1
+                else:
+                    logger.info(line)
         rclpy.try_shutdown()
         if previous is not None:
             signal.signal(signal.SIGINT, previous)
