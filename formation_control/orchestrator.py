@@ -10,8 +10,9 @@
    node, keyed ``/**:``), ``logs/<node>.log`` (each process's stdout and stderr), ``bag/``
    (the recorder's rosbag2/MCAP output), ``metrics.json`` and ``fastdds.xml`` (the run's
    Fast DDS transport profile: deeper shared-memory queues, so that the recorder cannot lose
-   messages when it lags the lockstep loop; not written when the environment configures
-   Fast DDS itself).
+   messages when it lags the lockstep loop, and a 100 ms writer heartbeat; only the
+   heartbeat when FASTDDS_BUILTIN_TRANSPORTS selects the transports; not written when the
+   environment names a profiles file).
 3. Starts every node as its own process, in its own session, with ``python -m <module>
    --ros-args [-r __ns:=/<robot>] --params-file params/<node>.yaml``: the simulator
    (autostart off), one leader_trajectory per leader, one follower_controller per follower and
@@ -716,6 +717,22 @@ FASTDDS_PROFILE = """\
   </profiles>
 </dds>
 """
+WRITER_PROFILE = """\
+<?xml version="1.0" encoding="UTF-8"?>
+<!-- Written by formation-run for the processes of one run whose transports the environment
+     selects (FASTDDS_BUILTIN_TRANSPORTS): reliable writers send a heartbeat every 100 ms
+     instead of every 3 s, so a node's exit flush does not wait seconds for the last
+     acknowledgement (see fastdds.xml of a run with the default transports). -->
+<dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <profiles>
+    <data_writer profile_name="formation_run_writer" is_default_profile="true">
+      <times>
+        <heartbeatPeriod><sec>0</sec><nanosec>100000000</nanosec></heartbeatPeriod>
+      </times>
+    </data_writer>
+  </profiles>
+</dds>
+"""
 # The recorder must keep up with the lockstep loop (its subscriptions and the publishers hold
 # 20000 messages per topic, recorder.RECORD_DEPTH): when the CPU is short it goes first, if
 # permitted.
@@ -728,15 +745,18 @@ PROFILE_VARIABLES = ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES
 def fastdds_profile(run_dir, environ=None):
     """Write the run's Fast DDS profile; return its path, or None if the user configures DDS.
 
-    Nothing is written when the environment already names a profiles file or selects the
-    builtin transports (FASTDDS_BUILTIN_TRANSPORTS), or uses another middleware.
+    Nothing is written when the environment already names a profiles file or uses another
+    middleware. When it selects the builtin transports (FASTDDS_BUILTIN_TRANSPORTS) only the
+    writers' 100 ms heartbeat is written (WRITER_PROFILE), the transports stay the user's.
     """
     environ = os.environ if environ is None else environ
     rmw = environ.get('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
-    if any(environ.get(v) for v in PROFILE_VARIABLES + ('FASTDDS_BUILTIN_TRANSPORTS',)) \
-            or not rmw.startswith('rmw_fastrtps'):
+    if any(environ.get(v) for v in PROFILE_VARIABLES) or not rmw.startswith('rmw_fastrtps'):
         return None
     path = Path(run_dir) / 'fastdds.xml'
+    if environ.get('FASTDDS_BUILTIN_TRANSPORTS'):
+        path.write_text(WRITER_PROFILE, encoding='utf-8')
+        return path
     path.write_text(FASTDDS_PROFILE.format(segment_size=SHM_SEGMENT_SIZE,
                                            port_queue_capacity=SHM_PORT_QUEUE_CAPACITY),
                     encoding='utf-8')
