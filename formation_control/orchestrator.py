@@ -1149,7 +1149,9 @@ class Orchestrator:
         for proc in self.procs:
             proc.respawn_at = None
         signalled = {}
-        flushed = self.flush_probe()
+        flushed = (staged_stop.flush_probe(self.monitor.node, self.procs, self.plan,
+                                           self.scenario.robots)
+                   if self.monitor is not None else (lambda proc: False))
         staged_stop.stop_stage(controllers, flushed, STOP_TIMEOUTS[0], signalled, self._idle)
         staged_stop.stop_stage(rest, flushed, STOP_TIMEOUTS[0], signalled, self._idle)
         if recorder and recorder[0].group_alive():
@@ -1167,45 +1169,6 @@ class Orchestrator:
             self.monitor.spin(0.02)
         else:
             time.sleep(0.02)
-
-    def flush_probe(self):
-        """Return flushed(proc): True once any publisher proc had at the stop is gone.
-
-        A node destroys its publishers right after its exit flush (and a process of several
-        nodes flushes them all first), so the first of them missing from the monitor's graph
-        means the flush is done (formation_control.staged_stop). A process whose publishers
-        the monitor does not see (a discovery server, no monitor) counts only when it ended.
-        """
-        watched = {}
-        if self.monitor is not None:
-            robots = self.scenario.robots
-            for proc in self.procs:
-                spec = proc.spec
-                if spec.role == 'sim':
-                    watched[proc] = ({spec.fqn}, [f'/{r}/odom' for r in robots]
-                                     + ['/clock', MIN_DISTANCE_TOPIC])
-                elif spec.role in ('leader', 'follower'):
-                    specs = ([s for s in self.plan if s.role == 'follower']
-                             if spec.robot is None else [spec])
-                    topics = []
-                    for s in specs:
-                        topics.append(f'/{s.robot}/cmd_accel')
-                        if s.role == 'follower':
-                            topics += [f'/{s.robot}/formation/{t}' for t in FORMATION_TOPICS]
-                        else:
-                            topics.append(f'/{s.robot}/path')
-                    watched[proc] = ({s.fqn for s in specs}, topics)
-            watched = {p: (names, [t for t in topics if self._publishing(names, t)])
-                       for p, (names, topics) in watched.items()}
-
-        def flushed(proc):
-            names, topics = watched.get(proc, (None, ()))
-            return bool(topics) and not all(self._publishing(names, t) for t in topics)
-        return flushed
-
-    def _publishing(self, names, topic):
-        return any(f'{i.node_namespace.rstrip("/")}/{i.node_name}' in names
-                   for i in self.monitor.node.get_publishers_info_by_topic(topic))
 
     def teardown_hangs(self):
         """Return lines about nodes whose teardown watchdog ended them (killed by SIGALRM).

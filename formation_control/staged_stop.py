@@ -62,3 +62,50 @@ def reap(signalled, timeouts, idle=lambda: time.sleep(0.02)):
         except Exception:  # noqa: BLE001 - subprocess.TimeoutExpired: reported by the caller
             pass
         proc.stop_code = proc.popen.returncode
+
+
+FORMATION_TOPICS = ('measured', 'desired', 'error', 'sliding', 'disturbance_estimate')
+
+
+def flush_probe(node, procs, plan, robots):
+    """Return flushed(proc): True once any publisher proc had at the stop is gone.
+
+    A node destroys its publishers right after its exit flush (and a process of several nodes
+    flushes them all first), so the first of them missing from ``node``'s graph (the
+    orchestrator's monitor) means the flush is done. A process whose publishers the graph
+    does not show (a discovery server) counts only when it has ended.
+
+    Args:
+        node: an rclpy node on the run's domain.
+        procs: the run's NodeProcess objects.
+        plan: the run's NodeSpecs (the followers of a shared follower process).
+        robots: the scenario's robot names.
+    """
+    def publishing(names, topic):
+        return any(f'{i.node_namespace.rstrip("/")}/{i.node_name}' in names
+                   for i in node.get_publishers_info_by_topic(topic))
+
+    watched = {}
+    for proc in procs:
+        spec = proc.spec
+        if spec.role == 'sim':
+            watched[proc] = ({spec.fqn}, [f'/{r}/odom' for r in robots]
+                             + ['/clock', '/unicycle_sim/min_distance'])
+        elif spec.role in ('leader', 'follower'):
+            specs = ([s for s in plan if s.role == 'follower'] if spec.robot is None
+                     else [spec])
+            topics = []
+            for s in specs:
+                topics.append(f'/{s.robot}/cmd_accel')
+                if s.role == 'follower':
+                    topics += [f'/{s.robot}/formation/{t}' for t in FORMATION_TOPICS]
+                else:
+                    topics.append(f'/{s.robot}/path')
+            watched[proc] = ({s.fqn for s in specs}, topics)
+    watched = {p: (names, [t for t in topics if publishing(names, t)])
+               for p, (names, topics) in watched.items()}
+
+    def flushed(proc):
+        names, topics = watched.get(proc, (None, ()))
+        return bool(topics) and not all(publishing(names, t) for t in topics)
+    return flushed
