@@ -160,3 +160,22 @@ def test_the_bag_writer_on_a_full_disk(small_disk):
     if (small_disk / 'bag' / 'metadata.yaml').exists():
         text = (small_disk / 'bag' / 'metadata.yaml').read_text()
         assert f'message_count: {kept}' in text
+
+
+@pytest.mark.parametrize('environ, shm', [({}, True),
+                                          ({'FASTDDS_BUILTIN_TRANSPORTS': 'UDPv4'}, False)])
+def test_the_run_profile_sets_a_100_ms_writer_heartbeat(tmp_path, environ, shm):
+    """Fast DDS's default 3 s heartbeat made each exit flush wait ~2 s (the 9 s stop)."""
+    from formation_control import orchestrator
+    import xml.etree.ElementTree as ET
+    path = orchestrator.fastdds_profile(tmp_path, environ)
+    ns = {'f': 'http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles'}
+    root = ET.parse(path).getroot()
+    writer = root.find('f:profiles/f:data_writer', ns)
+    assert writer.get('is_default_profile') == 'true'
+    period = writer.find('f:times/f:heartbeatPeriod', ns)
+    assert (int(period.find('f:sec', ns).text), int(period.find('f:nanosec', ns).text)) == \
+        (0, 100_000_000)
+    assert (root.find('f:profiles/f:transport_descriptors', ns) is not None) == shm
+    assert orchestrator.fastdds_profile(
+        tmp_path / 'x', dict(environ, FASTRTPS_DEFAULT_PROFILES_FILE='/own.xml')) is None
