@@ -39,7 +39,11 @@ def lock_dir():
     base = Path('/dev/shm') if os.path.isdir('/dev/shm') and os.access('/dev/shm', os.W_OK) \
         else Path(tempfile.gettempdir())
     path = base / LOCK_DIR_NAME
-    path.mkdir(mode=0o1777, exist_ok=True)
+    try:
+        path.mkdir(exist_ok=True)
+        os.chmod(path, 0o1777)      # every user's runs lock here (sticky: only their files)
+    except OSError:
+        pass                        # another user's directory: its mode is theirs
     return path
 
 
@@ -104,7 +108,18 @@ class DomainLease:
     def try_take(cls, domain_id, source):
         """Return a lease of ``domain_id``, or None when another process holds its lock."""
         path = lock_dir() / f'domain-{domain_id}.lock'
-        fd = os.open(path, os.O_RDWR | os.O_CREAT | getattr(os, 'O_CLOEXEC', 0), 0o666)
+        cloexec = getattr(os, 'O_CLOEXEC', 0)
+        writable = True
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT | cloexec, 0o666)
+        except PermissionError:
+            try:    # another user's lock file: flock works on a read-only descriptor too
+                fd, writable = os.open(path, os.O_RDONLY | cloexec), False
+            except OSError:
+                # no lock can be made here: the ports check and the graph watch still apply
+                return cls(domain_id, None, source)
+        except OSError:
+            return cls(domain_id, None, source)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as exc:
@@ -112,8 +127,9 @@ class DomainLease:
             if exc.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
                 return None
             raise
-        os.ftruncate(fd, 0)
-        os.write(fd, f'{os.getpid()}\n'.encode())
+        if writable:
+            os.ftruncate(fd, 0)
+            os.write(fd, f'{os.getpid()}\n'.encode())
         return cls(domain_id, fd, source)
 
     def release(self):
