@@ -76,8 +76,12 @@ def write_metadata(directory: Path, info: Dict[str, object]) -> None:
     """Write ``<directory>/metadata.yaml`` atomically (a temporary file, then a rename)."""
     text = '\n'.join(yaml_value('rosbag2_bagfile_information', info, 0)) + '\n'
     tmp = directory / (METADATA_FILE + '.tmp')
-    tmp.write_text(text, encoding='utf-8')
-    os.replace(tmp, directory / METADATA_FILE)
+    try:
+        tmp.write_text(text, encoding='utf-8')
+        os.replace(tmp, directory / METADATA_FILE)
+    except OSError:
+        tmp.unlink(missing_ok=True)     # no stray .tmp on a full disk
+        raise
 
 
 def read_metadata(directory: Path) -> Tuple[dict, List[Path]]:

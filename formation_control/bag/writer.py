@@ -24,10 +24,11 @@ from formation_control.bag.mcap_format import (
     OP_FOOTER, OP_HEADER, OP_MESSAGE, OP_MESSAGE_INDEX, OP_METADATA, OP_METADATA_INDEX,
     OP_SCHEMA, OP_STATISTICS, OP_SUMMARY_OFFSET, pack_map, pack_record, pack_str, REC, STATS,
     U16, U32, U64)
-from formation_control.bag.metadata import bagfile_information, serialized_metadata, \
-    write_metadata
+from formation_control.bag.errors import BagWriteError
+from formation_control.bag.metadata import bagfile_information, METADATA_FILE, \
+    serialized_metadata, write_metadata
 
-__all__ = ['BagWriter', 'COMPRESSIONS', 'DEFAULT_CHUNK_SIZE']
+__all__ = ['BagWriteError', 'BagWriter', 'COMPRESSIONS', 'DEFAULT_CHUNK_SIZE']
 
 DEFAULT_CHUNK_SIZE = 768 * 1024  # the C++ MCAP writer's default, which rosbag2 uses
 COMPRESSIONS = ('zstd', 'lz4', 'none')
@@ -83,9 +84,12 @@ class BagWriter:
         self.path.mkdir(parents=True, exist_ok=True)
         self.mcap_name = f'{self.path.name}_0.mcap'
         self.mcap_path = self.path / self.mcap_name
-        self._file = open(self.mcap_path, 'wb')
+        # unbuffered: a failed write (a full disk) is known at once and cut off (_emit)
+        self._file = open(self.mcap_path, 'wb', buffering=0)
         self._pos = 0
         self._closed = False
+        self.error = None       # the OSError that stopped the writing (a full disk)
+        self.dropped = 0        # messages not written because of it
         self._topics: Dict[str, _Topic] = {}
         self._topic_order: List[_Topic] = []
         self._channel_of: Dict[str, int] = {}
@@ -165,7 +169,13 @@ class BagWriter:
             channel_id = self._channel_of[topic]
         except KeyError:
             self._check_open()
+            if self.error is not None:
+                self.dropped += 1
+                return
             raise ValueError(f"unknown topic '{topic}': call add_topic() first") from None
+        if self.error is not None:
+            self.dropped += 1
+            return
         if publish_time_ns is None:
             publish_time_ns = log_time_ns
         chunk = self._chunk
@@ -197,7 +207,6 @@ class BagWriter:
         """
         self._check_open()
         self._finish_chunk()
-        self._file.flush()
 
     @property
     def closed(self) -> bool:
@@ -224,8 +233,14 @@ class BagWriter:
             return
         self._closed = True
         self._channel_of = {}  # write() now raises 'closed'
+        data_end = self._pos
         try:
+            # also after a failed write: cutting the failed chunk off may have made room
             self._finish_file()
+        except OSError as exc:
+            self._cut(data_end)     # no half summary: the file ends after its last chunk
+            self.error = self.error or exc
+            raise BagWriteError(self.path, exc, self.dropped) from None
         finally:
             try:
                 self._file.close()
@@ -244,8 +259,33 @@ class BagWriter:
             raise ValueError(f"bag '{self.path}' is closed")
 
     def _emit(self, data: bytes) -> None:
-        self._file.write(data)
+        view = memoryview(data)
+        try:
+            while view:
+                view = view[self._file.write(view):]
+        except OSError:
+            self._cut(self._pos)
+            raise
         self._pos += len(data)
+
+    def _cut(self, position: int) -> None:
+        """Drop what was written after ``position`` (a record cut off by a full disk)."""
+        try:
+            self._file.truncate(position)
+            self._file.seek(position)
+        except OSError:
+            pass
+        self._pos = position
+
+    def _fail(self, exc: OSError) -> None:
+        """Stop writing after ``exc``: the chunk being built is dropped; raise BagWriteError."""
+        self.error = exc
+        self.dropped += sum(self._chunk_counts.values())
+        self._chunk = bytearray()
+        self._chunk_counts = {}
+        self._chunk_index = {}
+        self._chunk_start = self._chunk_end = None
+        raise BagWriteError(self.path, exc, self.dropped)
 
     def _finish_chunk(self) -> None:
         if not self._chunk_counts:
@@ -270,10 +310,14 @@ class BagWriter:
             offsets[channel_id] = position
             position += len(record)
             indexes.append(record)
-        self._emit(header + body)
-        self._emit(packed)
-        for record in indexes:
-            self._emit(record)
+        try:
+            self._emit(header + body)
+            self._emit(packed)
+            for record in indexes:
+                self._emit(record)
+        except OSError as exc:
+            self._cut(chunk_offset)
+            self._fail(exc)
         index_map = b''.join(U16.pack(c) + U64.pack(o) for c, o in offsets.items())
         self._chunk_index_records.append(pack_record(
             OP_CHUNK_INDEX,
@@ -331,7 +375,6 @@ class BagWriter:
         self._emit(bytes(summary))
         self._emit(FOOTER.pack(OP_FOOTER, 20, summary_start, offsets_start, crc))
         self._emit(MCAP_MAGIC)
-        self._file.flush()
 
     def _metadata(self) -> Dict[str, object]:
         """Return the rosbag2_bagfile_information mapping for what reached the file."""
@@ -339,4 +382,8 @@ class BagWriter:
                                    self._start, self._end)
 
     def _write_metadata_yaml(self) -> None:
-        write_metadata(self.path, self._metadata())
+        try:
+            write_metadata(self.path, self._metadata())
+        except OSError as exc:
+            self.error = self.error or exc
+            raise BagWriteError(self.path, exc, self.dropped, METADATA_FILE) from None

@@ -13,13 +13,15 @@ formation_control.orchestration.offline_run.)
    node, keyed ``/**:``), ``logs/<node>.log`` (each process's stdout and stderr), ``bag/``
    (the recorder's rosbag2/MCAP output), ``metrics.json`` and ``fastdds.xml`` (the run's
    Fast DDS transport profile: deeper shared-memory queues, so that the recorder cannot lose
-   messages when it lags the lockstep loop; not written when the environment configures
-   Fast DDS itself).
+   messages when it lags the lockstep loop, and a 100 ms writer heartbeat; only the
+   heartbeat when FASTDDS_BUILTIN_TRANSPORTS selects the transports; not written when the
+   environment names a profiles file).
 3. Starts every node as its own process, in its own session, with ``python -m <module>
    --ros-args [-r __ns:=/<robot>] --params-file params/<node>.yaml``: the simulator
    (autostart off), one leader_trajectory per leader, one follower_controller per follower and
-   the recorder. The run is isolated: its own ROS_DOMAIN_ID (given, or the first free one from
-   a pid-derived start) and ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST by default.
+   the recorder. The run is isolated: its own ROS_DOMAIN_ID (given, else $ROS_DOMAIN_ID, else
+   the first free one from a pid-derived start; orchestration.domains: one run per domain)
+   and ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST by default.
 4. Waits, from its own rclpy node, until the graph is connected (every expected publisher and
    subscription on every topic, the recorder on all of them, the start service), then calls
    ``/unicycle_sim/start`` until the simulator's writers have matched every subscription.
@@ -48,7 +50,6 @@ import math
 import os
 from pathlib import Path
 import signal
-import socket
 import struct
 import subprocess
 import sys
@@ -60,6 +61,11 @@ from formation_control import SOURCE_ROOT
 from formation_control.ros import exit_report
 from formation_control.core import node_params
 from formation_control.orchestration import host_report, hosts
+from formation_control.orchestration import capacity
+from formation_control.orchestration import domains
+from formation_control.orchestration import graph_watch
+from formation_control.orchestration import staged_stop
+from formation_control.orchestration import stop_signals
 from formation_control.controllers import CONTROLLERS
 from formation_control.core.scenario import load_scenario, parse_scenario, ScenarioError
 
@@ -67,8 +73,8 @@ PROG = 'formation-run'
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 DEFAULT_OUT = os.path.join('out', 'runs')
 DISCOVERY_RANGES = ('LOCALHOST', 'SUBNET', 'SYSTEM_DEFAULT', 'OFF')
-MAX_DOMAIN_ID = 232          # highest id whose Fast DDS ports stay below 65535
-AUTO_DOMAIN_IDS = range(110, 230)  # derived ids (the test suite uses ids below 110)
+MAX_DOMAIN_ID = domains.MAX_DOMAIN_ID
+AUTO_DOMAIN_IDS = domains.AUTO_DOMAIN_IDS
 FORMATION_TOPICS = ('measured', 'desired', 'error', 'sliding', 'disturbance_estimate')
 START_SERVICE = '/unicycle_sim/start'
 MIN_DISTANCE_TOPIC = '/unicycle_sim/min_distance'
@@ -165,8 +171,8 @@ def build_parser():
     parser.add_argument('--out', default=DEFAULT_OUT, metavar='DIR',
                         help=f'parent of the run directory (default: {DEFAULT_OUT})')
     parser.add_argument('--domain-id', type=_domain_id, metavar='N',
-                        help='ROS_DOMAIN_ID of the run (default: a free one derived from the '
-                             'pid)')
+                        help='ROS_DOMAIN_ID of the run, refused if in use (default: '
+                             '$ROS_DOMAIN_ID, else a free one derived from the pid)')
     parser.add_argument('--controller', metavar='NAME',
                         help='put every follower on this controller (one of: '
                              + ', '.join(CONTROLLERS) + ')')
@@ -250,6 +256,8 @@ def make_run_dir(out, name, mode, now=None):
     """Create and return ``out/<name>-<mode>-<YYYYmmdd-HHMMSS>`` (suffix -2, -3... if taken)."""
     now = now or datetime.datetime.now()
     base = Path(out) / f'{name}-{mode}-{now.strftime("%Y%m%d-%H%M%S")}'
+    if base.parent != Path(out) or os.sep in name or name in ('.', '..'):
+        raise RunError(f'the run name {name!r} is not one path component')
     Path(out).mkdir(parents=True, exist_ok=True)
     for i in range(1, 1000):
         candidate = base if i == 1 else Path(f'{base}-{i}')
@@ -261,32 +269,7 @@ def make_run_dir(out, name, mode, now=None):
     raise RunError(f'cannot create a run directory next to {base}')
 
 
-def domain_in_use(domain_id):
-    """Tell whether a DDS participant of ``domain_id`` seems to run on this host.
-
-    Fast DDS participant p binds its unicast discovery port 7410 + 250 d + 2 p; if one of the
-    first few cannot be bound, the domain is taken.
-    """
-    for participant in range(4):
-        port = 7410 + 250 * domain_id + 2 * participant
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-            try:
-                sock.bind(('0.0.0.0', port))
-            except OSError:
-                return True
-    return False
-
-
-def pick_domain_id(pid=None):
-    """Return a free ROS_DOMAIN_ID, starting from one derived from the pid."""
-    pid = os.getpid() if pid is None else pid
-    ids = list(AUTO_DOMAIN_IDS)
-    start = pid % len(ids)
-    for k in range(len(ids)):
-        candidate = ids[(start + k) % len(ids)]
-        if not domain_in_use(candidate):
-            return candidate
-    return ids[start]
+domain_in_use = domains.ports_in_use     # (kept for callers of the old name)
 
 
 # --- processes --------------------------------------------------------------------------------
@@ -727,6 +710,15 @@ FASTDDS_PROFILE = """\
         <type>UDPv4</type>
       </transport_descriptor>
     </transport_descriptors>
+    <!-- A reliable writer learns that a reader holds its last sample from the reader's
+         acknowledgement, which follows the writer's next heartbeat: every 3 s by default, so
+         a node's exit flush waited up to 2-3 s for it (measured: 2.005 s for a follower's
+         cmd_accel). Every 100 ms the flush takes at most that. -->
+    <data_writer profile_name="formation_run_writer" is_default_profile="true">
+      <times>
+        <heartbeatPeriod><sec>0</sec><nanosec>100000000</nanosec></heartbeatPeriod>
+      </times>
+    </data_writer>
     <participant profile_name="formation_run" is_default_profile="true">
       <rtps>
         <userTransports>
@@ -736,6 +728,22 @@ FASTDDS_PROFILE = """\
         <useBuiltinTransports>false</useBuiltinTransports>
       </rtps>
     </participant>
+  </profiles>
+</dds>
+"""
+WRITER_PROFILE = """\
+<?xml version="1.0" encoding="UTF-8"?>
+<!-- Written by formation-run for the processes of one run whose transports the environment
+     selects (FASTDDS_BUILTIN_TRANSPORTS): reliable writers send a heartbeat every 100 ms
+     instead of every 3 s, so a node's exit flush does not wait seconds for the last
+     acknowledgement (see fastdds.xml of a run with the default transports). -->
+<dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <profiles>
+    <data_writer profile_name="formation_run_writer" is_default_profile="true">
+      <times>
+        <heartbeatPeriod><sec>0</sec><nanosec>100000000</nanosec></heartbeatPeriod>
+      </times>
+    </data_writer>
   </profiles>
 </dds>
 """
@@ -751,15 +759,18 @@ PROFILE_VARIABLES = ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES
 def fastdds_profile(run_dir, environ=None):
     """Write the run's Fast DDS profile; return its path, or None if the user configures DDS.
 
-    Nothing is written when the environment already names a profiles file or selects the
-    builtin transports (FASTDDS_BUILTIN_TRANSPORTS), or uses another middleware.
+    Nothing is written when the environment already names a profiles file or uses another
+    middleware. When it selects the builtin transports (FASTDDS_BUILTIN_TRANSPORTS) only the
+    writers' 100 ms heartbeat is written (WRITER_PROFILE), the transports stay the user's.
     """
     environ = os.environ if environ is None else environ
     rmw = environ.get('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
-    if any(environ.get(v) for v in PROFILE_VARIABLES + ('FASTDDS_BUILTIN_TRANSPORTS',)) \
-            or not rmw.startswith('rmw_fastrtps'):
+    if any(environ.get(v) for v in PROFILE_VARIABLES) or not rmw.startswith('rmw_fastrtps'):
         return None
     path = Path(run_dir) / 'fastdds.xml'
+    if environ.get('FASTDDS_BUILTIN_TRANSPORTS'):
+        path.write_text(WRITER_PROFILE, encoding='utf-8')
+        return path
     path.write_text(FASTDDS_PROFILE.format(segment_size=SHM_SEGMENT_SIZE,
                                            port_queue_capacity=SHM_PORT_QUEUE_CAPACITY),
                     encoding='utf-8')
@@ -857,6 +868,8 @@ class Orchestrator:
         self.stepping = None       # (wall start, wall end) of the stepping phase
         self.sim_end_ns = None
         self.domain_id = None
+        self.domain_lease = None   # domains.DomainLease, held until the process ends
+        self.graph_watch = None    # graph_watch.GraphWatch, from the monitor's start
         self.network = None        # orchestration.hosts.Placement of a multi-host run
         self.failed_node = None    # {'node', 'fqn', 'role', 'exit', 'phase', 't', ...}
 
@@ -871,8 +884,9 @@ class Orchestrator:
         (self.run_dir / 'scenario.yaml').write_text(
             scenario_file_text(self.args.scenario, self.data, self.overrides), encoding='utf-8')
         self.plan = node_params.node_plan(sc, self.mode, self.bag_dir, self.args.compression)
-        self.domain_id = (self.args.domain_id if self.args.domain_id is not None
-                          else pick_domain_id())
+        if self.domain_lease is None:       # main() takes it before anything is created
+            self.domain_lease = domains.acquire(self.args.domain_id)
+        self.domain_id = self.domain_lease.domain_id
         env = child_environment(self.domain_id, self.args.discovery_range, self.run_dir)
         os.environ['ROS_DOMAIN_ID'] = env['ROS_DOMAIN_ID']
         os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = env['ROS_AUTOMATIC_DISCOVERY_RANGE']
@@ -920,6 +934,13 @@ class Orchestrator:
                 proc.respawn_at = now + RESPAWN_DELAY
                 continue
             more = ' (after {} respawns)'.format(proc.starts - 1) if proc.starts > 1 else ''
+            disk = bag_write_failure(proc, self.run_dir) if proc.spec.role == 'recorder' \
+                else None
+            if disk:
+                self.failed_node = {'node': proc.label, 'fqn': proc.spec.fqn,
+                                    'role': proc.spec.role, 'exit': describe_exit(code),
+                                    'phase': phase, 't': t_run}
+                raise RunError(f'{disk} ({phase}, {when})')
             self.failed_node = {'node': proc.label, 'fqn': proc.spec.fqn, 'role': proc.spec.role,
                                 'exit': describe_exit(code), 'phase': phase, 't': t_run,
                                 'wall_clock': datetime.datetime.now().isoformat(
@@ -927,6 +948,20 @@ class Orchestrator:
             raise RunError(f'node {proc.label} ({proc.spec.fqn}) {describe_exit(code)} '
                            f'{phase}{more} {when}; last lines of {proc.log_path}:\n'
                            + _indent(proc.tail()))
+        if self.graph_watch is not None:
+            problem = self.graph_watch.check(self.respawned_names())
+            if problem:
+                raise RunError(f'{problem} ({phase}, {self.when()[0]})')
+
+    def respawned_names(self):
+        """Return the node names of processes that were restarted (graph_watch tolerance)."""
+        names = set()
+        for proc in self.procs:
+            if proc.starts > 1:
+                names |= ({s.fqn for s in self.plan if s.role == 'follower'}
+                          if proc.spec.role == 'follower' and proc.spec.robot is None
+                          else {proc.spec.fqn})
+        return names
 
     def when(self):
         """Return ('at t = ... s of the run (hh:mm:ss.sss)', t or None) for a message."""
@@ -1071,6 +1106,9 @@ class Orchestrator:
             for proc in self.procs:
                 proc.start()
             self.monitor = Monitor(self.scenario, self.plan, self.mode, self.domain_id)
+            self.graph_watch = graph_watch.GraphWatch(
+                self.monitor.node, self.plan, self.scenario,
+                say=None if self.args.quiet else self.progress.say)
             self.wait_for_graph()
             self.stepping = (time.monotonic(), None)
             self.monitor.call_start()
@@ -1088,14 +1126,17 @@ class Orchestrator:
             self.interrupted = True
         finally:
             self.progress.done()
-            try:
-                self.shutdown()
-            except KeyboardInterrupt:
-                self.interrupted = True
-            finally:
-                kill_all(self.procs)
-                if self.monitor is not None:
-                    self.monitor.close()
+            # a further Ctrl-C is only noted until the bag is finished; the next one kills
+            with stop_signals.ShutdownSignals(self.progress.say):
+                try:
+                    self.shutdown()
+                except KeyboardInterrupt:
+                    self.interrupted = True
+                    self.progress.say('killing every node of the run now')
+                finally:
+                    kill_all(self.procs)
+                    if self.monitor is not None:
+                        self.monitor.close()
 
     def shutdown(self):
         """Stop the controllers, then the simulator (and a discovery server), then the recorder.
@@ -1110,8 +1151,12 @@ class Orchestrator:
         rest = [p for p in self.procs if p not in controllers and p not in recorder]
         for proc in self.procs:
             proc.respawn_at = None
-        stop_processes(controllers)
-        stop_processes(rest)
+        signalled = {}
+        flushed = (staged_stop.flush_probe(self.monitor.node, self.procs, self.plan,
+                                           self.scenario.robots)
+                   if self.monitor is not None else (lambda proc: False))
+        staged_stop.stop_stage(controllers, flushed, STOP_TIMEOUTS[0], signalled, self._idle)
+        staged_stop.stop_stage(rest, flushed, STOP_TIMEOUTS[0], signalled, self._idle)
         if recorder and recorder[0].group_alive():
             deadline = time.monotonic() + RECORDER_GRACE
             while time.monotonic() < deadline and recorder[0].poll() is None:
@@ -1120,6 +1165,13 @@ class Orchestrator:
                 else:
                     time.sleep(0.05)
         stop_processes(recorder, RECORDER_STOP_TIMEOUTS)
+        staged_stop.reap(signalled, STOP_TIMEOUTS, self._idle)
+
+    def _idle(self):
+        if self.monitor is not None:
+            self.monitor.spin(0.02)
+        else:
+            time.sleep(0.02)
 
     def teardown_hangs(self):
         """Return lines about nodes whose teardown watchdog ended them (killed by SIGALRM).
@@ -1145,6 +1197,26 @@ class Orchestrator:
                 lines.append(f'node {proc.label} did not stop cleanly ({how} after {needed}); '
                              f'last lines of {proc.log_path}:\n' + _indent(proc.tail()))
         return lines
+
+
+def bag_write_failure(proc, run_dir):
+    """Return one line when the recorder stopped because it could not write (None otherwise).
+
+    Its log says so (``cannot write the bag ...``) when the line fitted on the disk; else a
+    disk with (almost) no free space says it.
+    """
+    for line in reversed(log_tail(proc.log_path, lines=400).splitlines()):
+        if 'cannot write the bag' in line:
+            return 'the recorder stopped: ' + line.split(']: ', 1)[-1].strip()
+    try:
+        info = os.statvfs(run_dir)
+    except OSError:
+        return None
+    free = info.f_bavail * info.f_frsize
+    if free < 64 * 1024:
+        return (f'the recorder stopped: the disk of {run_dir} is full ({free // 1024} KiB '
+                'free); the bag keeps what was written before')
+    return None
 
 
 def _indent(text, prefix='    '):
@@ -1196,7 +1268,8 @@ def report(orch, summary_out=sys.stdout):
                     + (f', odometry up to t = {max(ends):.2f} s' if ends else ''))
             problems.append(f'the bag {orch.bag_dir} is not finalised: {run.truncated}{held}')
         gap_notes = []
-        if orch.mode == 'lockstep':
+        recorder_failed = (orch.failed_node or {}).get('role') == 'recorder'
+        if orch.mode == 'lockstep' and not recorder_failed:   # else the failure says it
             restarted = {p.spec.robot for p in orch.procs
                          if p.spec.role == 'follower' and p.starts > 1}
             if None in restarted:       # the followers' shared process was restarted
@@ -1227,7 +1300,10 @@ def report(orch, summary_out=sys.stdout):
     host_report.report(orch, run, result, summary_out)
     print(f'bag: {orch.bag_dir}', file=summary_out)
     result['problems'] = problems
-    write_metrics_json(orch, result)
+    try:
+        write_metrics_json(orch, result)
+    except OSError as exc:          # a full disk
+        problems.append(exc.strerror)
     summary_out.flush()
     return problems
 
@@ -1270,8 +1346,14 @@ def write_metrics_json(orch, result):
     base = {'scenario': orch.scenario.name, 'mode': orch.mode, 'run_dir': str(orch.run_dir),
             'bag': str(orch.bag_dir)}
     base.update(result)
-    (orch.run_dir / 'metrics.json').write_text(
-        json.dumps(_json_value(base), indent=2) + '\n', encoding='utf-8')
+    path = orch.run_dir / 'metrics.json'
+    tmp = path.with_name(path.name + '.tmp')
+    try:
+        tmp.write_text(json.dumps(_json_value(base), indent=2) + '\n', encoding='utf-8')
+        os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)     # no stray .tmp, no half file on a full disk
+        raise OSError(exc.errno, f'cannot write {path}: {exc.strerror or exc}') from None
 
 
 def main(argv=None):
@@ -1281,6 +1363,15 @@ def main(argv=None):
         args.discovery_range = discovery_range(args.discovery_range, os.environ)
         scenario, data, overrides = effective_scenario(args.scenario, args.mode, args.duration,
                                                        args.controller)
+        too_large = capacity.check(scenario, scenario.time_mode)
+        if too_large:
+            raise UsageError(f'{args.scenario}: {too_large}')
+        # the look at a busy domain's graph must discover as the run will
+        os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = args.discovery_range
+        try:
+            lease = domains.acquire(args.domain_id)
+        except (domains.DomainInUse, ValueError) as exc:
+            raise UsageError(str(exc)) from None
     except UsageError as exc:
         print(f'{PROG}: error: {exc}', file=sys.stderr)
         return EXIT_USAGE
@@ -1300,6 +1391,7 @@ def main(argv=None):
             return EXIT_FAILED
     progress = Progress(args.quiet)
     orch = Orchestrator(args, scenario, data, overrides, progress)
+    orch.domain_lease = lease
     old_term = signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
         try:
@@ -1336,6 +1428,9 @@ def main(argv=None):
                                           'interrupted': orch.interrupted})
         except KeyboardInterrupt:
             return EXIT_INTERRUPTED
+        except OSError as exc:        # a full disk: metrics.json cannot be written
+            progress.say(f'error: {exc.strerror}')
+            return EXIT_FAILED if code == EXIT_OK else code
         for line in problems:
             progress.say(line)
             if code == EXIT_OK:
