@@ -10,6 +10,12 @@ Each control step n (t_n = n T, T the control period) does what the nodes do ove
    their own measurement;
 3. every robot is integrated over [t_n, t_n + T] with RK4, its command held.
 
+A robot with a velocity ``command_interface`` (twist_stamped, twist) is a kinematic base
+(``UnicycleRobot(model='kinematic')`` with the scenario's ``velocity_lag``): its (a, β) go
+through a ``VelocityIntegrator`` fed with its measurement, as its node does, and the base
+gets the integrated (v, ω). ``commands`` then logs the integrated acceleration (what the node
+publishes on cmd_accel).
+
 Times are computed from integer nanoseconds, t_n = n·T_ns / 1e9, as the nodes do from stamps.
 """
 
@@ -23,6 +29,7 @@ from formation_control.follower import Follower
 from formation_control.geometry import RobotMeasurement
 from formation_control.metrics import follower_metrics
 from formation_control.trajectories import LeaderController, TRAJECTORIES
+from formation_control.velocity_command import VELOCITY_INTERFACES, VelocityIntegrator
 from sim_nodes.unicycle import Disturbance, draw_fluctuation, UnicycleRobot
 
 
@@ -34,11 +41,23 @@ def build_robot(scenario, name):
         fluct = draw_fluctuation(scenario.seed, name, scenario.fluctuation_range)
     d = spec.disturbance
     x, y, th = spec.pose
+    kinematic = getattr(spec, 'command_interface', 'accel') in VELOCITY_INTERFACES
     return UnicycleRobot(x, y, th, v=spec.velocity[0], omega=spec.velocity[1],
                          fluctuation=fluct,
                          disturbance=Disturbance(d['amplitude'], d['frequency'], d['phase'],
                                                  d['offset']),
-                         slip=scenario.slip)
+                         slip=scenario.slip, model='kinematic' if kinematic else 'dynamic',
+                         velocity_lag=getattr(scenario, 'velocity_lag', 0.0))
+
+
+def build_integrator(scenario, name):
+    """Return the VelocityIntegrator of a velocity-commanded robot, or None (accel)."""
+    spec = scenario.robots[name]
+    if getattr(spec, 'command_interface', 'accel') not in VELOCITY_INTERFACES:
+        return None
+    v_max, omega_max = getattr(spec, 'velocity_limits', (math.inf, math.inf))
+    return VelocityIntegrator(scenario.period_ns / 1e9, v_max, omega_max, spec.limits[0],
+                              spec.limits[1])
 
 
 def build_trajectory(kind, params, pose):
@@ -175,6 +194,9 @@ def simulate(scenario, steps=None):
                               observed))
     steppers = [(robot, states[name].append, commands[name].append)
                 for robot, name in zip(robot_list, names)]
+    integrators = [(k, vi) for k, vi in enumerate(build_integrator(scenario, name)
+                                                  for name in names) if vi is not None]
+    braking = [False] * len(robot_list)
     nan = math.nan
     for n in range(steps):
         t = n * period_ns / 1e9
@@ -185,6 +207,7 @@ def simulate(scenario, steps=None):
         for k, lead, fol, ctrl, appends, _ in follower_list:
             a, b, problem = fol.command(meas[lead], meas[k], t)
             u[k] = (a, b)
+            braking[k] = problem is not None
             fs = fol.state
             appends[0](problem is not None)
             appends[1](fs.l if fs is not None else nan)
@@ -196,6 +219,12 @@ def simulate(scenario, steps=None):
             appends[6](sv[1])
             appends[7](dhat[0])
             appends[8](dhat[1])
+        plant = list(u)
+        for k, vi in integrators:      # velocity bases: integrate (a, β) as the node does
+            m = meas[k]
+            plant[k] = vi.brake(m.v, m.omega, t) if braking[k] else \
+                vi.step(u[k][0], u[k][1], m.v, m.omega, t)
+            u[k] = vi.accel
         for k, lead, fol, ctrl, _, observed in follower_list:
             if observed is None:
                 continue
@@ -203,8 +232,8 @@ def simulate(scenario, steps=None):
                                         robot_list[lead], t)
             observed[0](d1 - ctrl.dhat[0])
             observed[1](d2 - ctrl.dhat[1])
-        for (robot, add_state, add_command), command in zip(steppers, u):
-            robot.step(command, t, period, substeps)
+        for (robot, add_state, add_command), command, drive in zip(steppers, u, plant):
+            robot.step(drive, t, period, substeps)
             add_state(robot.state)
             add_command(command)
         t_log.append(t)

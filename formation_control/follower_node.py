@@ -5,7 +5,9 @@ A thin wrapper around ``formation_control.follower.Follower``: it reads its own 
 acceleration command on ``cmd_accel`` and the controller's internals on ``formation/measured``,
 ``formation/desired``, ``formation/error``, ``formation/sliding`` and
 ``formation/disturbance_estimate`` (geometry_msgs/Vector3Stamped, x = l channel, y = ψ
-channel), every message stamped with the odometry stamp it was computed from.
+channel), every message stamped with the odometry stamp it was computed from. With
+``command_interface`` twist_stamped / twist it also drives a velocity-commanded base on
+``cmd_vel`` (formation_control.command_output).
 
 Time modes (parameter ``mode``):
 
@@ -32,6 +34,7 @@ from rclpy.node import Node
 from rclpy.validate_topic_name import validate_topic_name
 
 from formation_control import conversions as conv
+from formation_control.command_output import CommandOutput, declare_command_parameters
 from formation_control.controllers import CONTROLLERS, make_controller, ParameterError
 from formation_control.follower import Follower
 from formation_control.geometry import RobotMeasurement
@@ -139,6 +142,7 @@ class FollowerNode(Node):
         beta_max = d(self, 'beta_max', conv.INF, 'angular acceleration limit (rad/s^2, > 0, '
                      'inf allowed)', lo=0.0, hi=conv.INF,
                      check=lambda v: conv.limit('beta_max', v))
+        interface, v_max, omega_max = declare_command_parameters(self)
         odom_timeout = d(self, 'odom_timeout', 0.5, 'odometry older than this (s) is stale '
                          '(realtime: brake)', lo=0.0, hi=conv.INF,
                          check=lambda v: conv.finite('odom_timeout', v, 0.0))
@@ -187,7 +191,6 @@ class FollowerNode(Node):
         self._lead_meas = None
         self._lead_problem = None
         self._done_ns = None      # stamp of the last command (computed or braking)
-        self._cached = (0, 0.0, 0.0)
         self._cpu0 = None         # process CPU time at the first step
         self.steps = 0            # controller steps taken
         self.brakes = 0           # braking commands sent
@@ -204,10 +207,10 @@ class FollowerNode(Node):
 
         # --- interfaces
         base = f'{robot}/base_link' if robot else 'base_link'
-        self._accel = conv.accel_writer(base)
+        self._out = CommandOutput(self, interface, base, self.period_ns / 1e9, v_max,
+                                  omega_max, controller.a_max, controller.beta_max)
         self._vectors = [conv.vector_writer('') for _ in FORMATION_TOPICS]
         from geometry_msgs.msg import AccelStamped, Vector3Stamped
-        self._cmd_pub = self.create_publisher(AccelStamped, 'cmd_accel', conv.STATE_QOS)
         self._formation_pubs = [
             self.create_publisher(Vector3Stamped, f'formation/{name}', conv.STATE_QOS)
             for name in FORMATION_TOPICS]
@@ -237,7 +240,8 @@ class FollowerNode(Node):
         self.add_on_set_parameters_callback(self._validate_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
         self.get_logger().info(
-            f'{kind} follower of {leader_topic} ({mode}, T = {self.period_ns / 1e9:g} s, '
+            f'{kind} follower of {leader_topic} ({mode}, {interface}, '
+            f'T = {self.period_ns / 1e9:g} s, '
             f'desired l = {l_d:g} m, psi = {psi_d:g} rad)')
 
     def _declare_schedule(self):
@@ -288,10 +292,10 @@ class FollowerNode(Node):
             text += (f', odometry-to-command latency p50 {l50 * 1e3:.2f} ms, p99 '
                      f'{l99 * 1e3:.2f} ms ({measured} steps)')
         ns = self.get_namespace().rstrip('/')
-        counts = [('cmd_accel', self.commands_sent)]
-        counts += [(f'formation/{name}', self.steps) for name in FORMATION_TOPICS]
-        counts.append((SATURATION_TOPIC, self.saturated))
-        return text + '; published: ' + ', '.join(f'{ns}/{topic} {n}' for topic, n in counts)
+        counts = self._out.counts(ns)
+        counts += [(f'{ns}/formation/{name}', self.steps) for name in FORMATION_TOPICS]
+        counts.append((f'{ns}/{SATURATION_TOPIC}', self.saturated))
+        return text + '; published: ' + ', '.join(f'{topic} {n}' for topic, n in counts)
 
     # --- helpers ---------------------------------------------------------------------------
     def _warn(self, key, text):
@@ -312,16 +316,14 @@ class FollowerNode(Node):
                                        f'expected {self.world_frame!r}: braking')
         return sample
 
-    def _publish_command(self, stamp, a, b, cache=True):
-        if cache:
-            self._cached = (stamp, a, b)
+    def _publish_command(self, stamp, a, b, meas, braking=False, cache=True):
         self.commands_sent += 1
-        self._cmd_pub.publish(self._accel.data(stamp, a, 0.0, 0.0, 0.0, 0.0, b))
+        v, w = (None, None) if meas is None else (meas.v, meas.omega)
+        self._out.send(stamp, a, b, v, w, braking, cache)
 
     def _republish(self):
-        stamp, a, b = self._cached
         self.commands_sent += 1
-        self._cmd_pub.publish(self._accel.data(stamp, a, 0.0, 0.0, 0.0, 0.0, b))
+        self._out.resend()
 
     def _brake(self, stamp, meas, reason, cache=True):
         if meas is None:
@@ -329,14 +331,14 @@ class FollowerNode(Node):
         else:
             a, b = self.follower.brake(meas)
         self.brakes += 1
-        self._publish_command(stamp, a, b, cache)
+        self._publish_command(stamp, a, b, meas, True, cache)
         self._warn(conv.warning_key(reason), f'braking: {reason}')
 
     def _step(self, stamp):
         """Step the controller with the held pair (both usable) and publish everything."""
         fol = self.follower
         a, b, problem = fol.command(self._lead_meas, self._own_meas, stamp / 1e9)
-        self._publish_command(stamp, a, b)
+        self._publish_command(stamp, a, b, self._own_meas, problem is not None)
         if problem is not None:
             self.brakes += 1
             self._warn('cmd-' + problem.split()[0], f'braking: {problem}')
@@ -520,7 +522,7 @@ class FollowerNode(Node):
                 out[name] = conv.finite(name, value, 0.0)
             elif name == 'desired_psi':
                 out[name] = conv.finite(name, value)
-            elif name in ('a_max', 'beta_max'):
+            elif name in ('a_max', 'beta_max', 'v_max', 'omega_max'):
                 out[name] = conv.limit(name, value)
             elif name == 'odom_timeout':
                 out[name] = conv.finite(name, value, 0.0)
@@ -562,6 +564,8 @@ class FollowerNode(Node):
             ctrl.a_max = changes['a_max']
         if 'beta_max' in changes:
             ctrl.beta_max = changes['beta_max']
+        self._out.set_limits(**{k: v for k, v in changes.items()
+                                if k in ('a_max', 'beta_max', 'v_max', 'omega_max')})
         if 'odom_timeout' in changes:
             self._odom_timeout_ns = int(changes['odom_timeout'] * 1e9)
         if 'l_min' in changes:

@@ -5,6 +5,8 @@ A thin wrapper around ``closed_loop.build_trajectory`` and
 acceleration command on ``cmd_accel`` (geometry_msgs/AccelStamped, linear.x = a,
 angular.z = β), stamped with the odometry stamp it was computed from, and the reference path
 once on ``path`` (nav_msgs/Path, transient local, so late subscribers such as viewers get it).
+With ``command_interface`` twist_stamped / twist it also drives a velocity-commanded base on
+``cmd_vel`` (formation_control.command_output).
 
 Time modes (parameter ``mode``):
 
@@ -26,6 +28,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from formation_control import conversions as conv
+from formation_control.command_output import CommandOutput, declare_command_parameters
 from formation_control.closed_loop import build_trajectory
 from formation_control.controllers import ParameterError
 from formation_control.geometry import RobotMeasurement
@@ -91,6 +94,12 @@ class LeaderNode(Node):
         timeout = d(self, 'odom_timeout', 0.5, 'odometry older than this (s) is stale '
                     '(realtime: brake)', lo=0.0, hi=conv.INF)
         self._odom_timeout_ns = int(conv.finite('odom_timeout', timeout, 0.0) * 1e9)
+        interface, v_max, omega_max = declare_command_parameters(self)
+        a_max = d(self, 'a_max', conv.INF, 'velocity modes: acceleration limit (m/s^2, > 0, '
+                  'inf allowed)', lo=0.0, hi=conv.INF, check=lambda v: conv.limit('a_max', v))
+        beta_max = d(self, 'beta_max', conv.INF, 'velocity modes: angular acceleration limit '
+                     '(rad/s^2, > 0, inf allowed)', lo=0.0, hi=conv.INF,
+                     check=lambda v: conv.limit('beta_max', v))
         kind = d(self, 'trajectory.type', 'circle',
                  f'reference trajectory, one of: {", ".join(TRAJECTORIES)}', read_only=True)
         if kind not in TRAJECTORIES:
@@ -142,7 +151,6 @@ class LeaderNode(Node):
         self._problem = None
         self._t0_ns = None         # realtime: stamp of the first odometry (t = 0)
         self._done_ns = None
-        self._cached = (0, 0.0, 0.0)
         self._cpu0 = None         # process CPU time at the first step
         self.steps = 0
         self.brakes = 0
@@ -150,10 +158,10 @@ class LeaderNode(Node):
         self.paths_sent = 0
         self._silent = False       # realtime: stopped commanding (no odometry for long)
 
-        from geometry_msgs.msg import AccelStamped
         from nav_msgs.msg import Odometry, Path
-        self._accel = conv.accel_writer(f'{robot}/base_link' if robot else 'base_link')
-        self._cmd_pub = self.create_publisher(AccelStamped, 'cmd_accel', conv.STATE_QOS)
+        self._out = CommandOutput(self, interface, f'{robot}/base_link' if robot else
+                                  'base_link', self.period_ns / 1e9, v_max, omega_max,
+                                  conv.limit('a_max', a_max), conv.limit('beta_max', beta_max))
         self._path_pub = self.create_publisher(Path, 'path', PATH_QOS)
         cb = self._on_odom_lockstep if mode == 'lockstep' else self._on_odom_realtime
         self._sub = self.create_subscription(Odometry, 'odom', cb, conv.INPUT_QOS, raw=True)
@@ -167,7 +175,8 @@ class LeaderNode(Node):
         self.add_post_set_parameters_callback(self._apply_parameters)
         if path_duration > 0.0:
             self._publish_path(path_duration)
-        self.get_logger().info(f'{kind} leader ({mode}, T = {self.period_ns / 1e9:g} s)')
+        self.get_logger().info(f'{kind} leader ({mode}, {interface}, '
+                               f'T = {self.period_ns / 1e9:g} s)')
 
     def _publish_path(self, duration):
         from geometry_msgs.msg import PoseStamped
@@ -194,29 +203,27 @@ class LeaderNode(Node):
             cpu = (time.process_time() - self._cpu0) / (self.steps - 1)
             text += f', {cpu * 1e6:.0f} µs process CPU per step'
         ns = self.get_namespace().rstrip('/')
-        return (text + f'; published: {ns}/cmd_accel {self.commands_sent}, '
-                f'{ns}/path {self.paths_sent}')
+        counts = self._out.counts(ns) + [(f'{ns}/path', self.paths_sent)]
+        return text + '; published: ' + ', '.join(f'{topic} {n}' for topic, n in counts)
 
     # --- helpers ---------------------------------------------------------------------------
     def _warn(self, key, text):
         if self._throttle(key):
             self.get_logger().warning(text)
 
-    def _publish_command(self, stamp, a, b, cache=True):
-        if cache:
-            self._cached = (stamp, a, b)
+    def _publish_command(self, stamp, a, b, fields, braking=False, cache=True):
         self.commands_sent += 1
-        self._cmd_pub.publish(self._accel.data(stamp, a, 0.0, 0.0, 0.0, 0.0, b))
+        v, w = (None, None) if fields is None else (fields[4], fields[6])
+        self._out.send(stamp, a, b, v, w, braking, cache)
 
     def _resend(self):
-        stamp, a, b = self._cached
         self.commands_sent += 1
-        self._cmd_pub.publish(self._accel.data(stamp, a, 0.0, 0.0, 0.0, 0.0, b))
+        self._out.resend()
 
     def _brake(self, stamp, fields, reason, cache=True):
         a, b = (0.0, 0.0) if fields is None else conv.brake(fields[4], fields[6])
         self.brakes += 1
-        self._publish_command(stamp, a, b, cache)
+        self._publish_command(stamp, a, b, fields, True, cache)
         self._warn(conv.warning_key(reason), f'braking: {reason}')
 
     def _read(self, data):
@@ -240,7 +247,7 @@ class LeaderNode(Node):
         if self._cpu0 is None:
             self._cpu0 = time.process_time()
         self.steps += 1
-        self._publish_command(stamp, a, b)
+        self._publish_command(stamp, a, b, sample.fields)
 
     # --- lockstep ----------------------------------------------------------------------------
     def _on_odom_lockstep(self, data):
@@ -318,6 +325,8 @@ class LeaderNode(Node):
                 out[key] = conv.finite(p.name, p.value, 0.0, strict=False)
             elif p.name == 'odom_timeout':
                 out['odom_timeout'] = conv.finite(p.name, p.value, 0.0)
+            elif p.name in ('a_max', 'beta_max', 'v_max', 'omega_max'):
+                out[p.name] = conv.limit(p.name, p.value)
         return out
 
     def _validate_parameters(self, params):
@@ -335,6 +344,8 @@ class LeaderNode(Node):
         for key, value in changes.items():
             if key == 'odom_timeout':
                 self._odom_timeout_ns = int(value * 1e9)
+            elif key in ('a_max', 'beta_max', 'v_max', 'omega_max'):
+                self._out.set_limits(**{key: value})
             else:
                 setattr(self.law, key, value)
 

@@ -134,6 +134,7 @@ def sim_params(scenario, mode):
         'slip': bool(scenario.slip),
         'world_frame': scenario.world_frame,
         'autostart': False,
+        'velocity_lag': float(scenario.velocity_lag),
     })
     if '/clock' in subscribers:
         params['clock_subscribers'] = subscribers['/clock']
@@ -148,6 +149,7 @@ def sim_params(scenario, mode):
         if spec.fluctuation is not None:   # else: drawn by the sim from (seed, name)
             params[f'{name}.fluctuation'] = _floats(spec.fluctuation)
         params[f'{name}.controlled'] = True
+        params[f'{name}.command_interface'] = spec.command_interface
         params[f'{name}.odom_subscribers'] = subscribers[f'/{name}/odom']
     return params
 
@@ -172,6 +174,9 @@ def leader_params(scenario, name, mode):
         'trajectory.type': kind,
         'trajectory.start_pose': _floats(spec.pose),
     })
+    params.update(command_params(spec))
+    params['a_max'] = float(spec.limits[0])
+    params['beta_max'] = float(spec.limits[1])
     defaults = {k: v for k, v in _defaults(TRAJECTORIES[kind].__init__).items()
                 if k not in ('x0', 'y0', 'theta0')}
     for key, default in defaults.items():
@@ -183,6 +188,13 @@ def leader_params(scenario, name, mode):
     for key, default in _defaults(LeaderController.__init__).items():
         params[f'tracking_gains.{key}'] = float(spec.tracking_gains.get(key, default))
     return params
+
+
+def command_params(spec):
+    """Return a controller's command_interface, v_max and omega_max parameters."""
+    return {'command_interface': spec.command_interface,
+            'v_max': float(spec.velocity_limits[0]),
+            'omega_max': float(spec.velocity_limits[1])}
 
 
 def gain_params(kind, gains):
@@ -227,6 +239,7 @@ def follower_params(scenario, name, mode):
         'mode': mode,
         'world_frame': scenario.world_frame,
     })
+    params.update(command_params(spec))
     params['transition_time'] = float(getattr(spec, 'transition_time', 3.0))
     schedule = list(getattr(spec, 'schedule', []) or [])
     if schedule:      # formation changes: parallel arrays, one entry per change

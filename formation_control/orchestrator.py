@@ -474,7 +474,12 @@ def expected_graph(scenario, plan, mode):
         edges.append((f'/{name}/odom', 'pub', sim))
         edges.append((f'/{name}/odom', 'sub', controller[name]))
         edges.append((f'/{name}/cmd_accel', 'pub', controller[name]))
-        edges.append((f'/{name}/cmd_accel', 'sub', sim))
+        # a velocity-commanded base takes cmd_vel (cmd_accel then only feeds the recorder)
+        drive = 'cmd_accel' if getattr(robot, 'command_interface', 'accel') == 'accel' \
+            else 'cmd_vel'
+        if drive != 'cmd_accel':
+            edges.append((f'/{name}/{drive}', 'pub', controller[name]))
+        edges.append((f'/{name}/{drive}', 'sub', sim))
         if robot.leader is not None:
             edges.append((f'/{robot.leader}/odom', 'sub', controller[name]))
             for topic in FORMATION_TOPICS:
@@ -497,6 +502,8 @@ def recorder_topics(scenario, mode):
     topics = []
     for name, robot in scenario.robots.items():
         topics += [f'/{name}/odom', f'/{name}/cmd_accel']
+        if getattr(robot, 'command_interface', 'accel') != 'accel':
+            topics.append(f'/{name}/cmd_vel')
         if robot.leader is not None:
             topics += [f'/{name}/formation/{t}' for t in FORMATION_TOPICS + ('saturation',)]
         else:

@@ -15,6 +15,7 @@ before anything starts. Angles may be written as numbers or as simple expression
     robot_radius: 0.05          # r, reference-point offset (m)
     slip: true                  # eq. (2) literally (lateral slip) or the no-slip model
     world_frame: world
+    velocity_lag: 0.0           # s, first-order lag of velocity-commanded bases (0: ideal)
     controllers:                # gains per controller type (defaults: the paper's values)
       dit_smc_ndob: {K: [2.0, 2.0]}
     robots:
@@ -27,6 +28,8 @@ before anything starts. Angles may be written as numbers or as simple expression
         initial: {l: 0.5, psi: 3.2*pi/4, theta: 0.0}   # or pose: {x, y, theta}
         desired: {l: 0.13, psi: pi/2}
         schedule: [{t: 15.0, l: 0.2, psi: 2*pi/3}]     # optional formation changes
+        command_interface: accel   # accel | twist_stamped | twist (cmd_vel, velocity mode)
+        limits: {a_max: .inf, beta_max: .inf, v_max: .inf, omega_max: .inf}
         transition_time: 3.0                           # s, minimum-jerk to each new target
         controller: dit_smc_ndob
         disturbance: {amplitude: [0.2, 0.2, 0.2], frequency: 0.5}
@@ -57,6 +60,7 @@ import yaml
 
 from formation_control.controllers import CONTROLLERS, ParameterError
 from formation_control.trajectories import TRAJECTORIES
+from formation_control.velocity_command import COMMAND_INTERFACES
 
 
 class ScenarioError(ValueError):
@@ -152,6 +156,8 @@ class RobotSpec:
         self.schedule = []            # [(t, l_d, psi_d)] formation changes
         self.transition_time = 3.0    # s, minimum-jerk transition to a new target
         self.host = 'local'           # the host its controller runs on (formation_control.hosts)
+        self.command_interface = 'accel'   # accel | twist_stamped | twist (command_output)
+        self.velocity_limits = (math.inf, math.inf)   # v_max (m/s), omega_max (rad/s)
 
 
 class Scenario:
@@ -168,6 +174,7 @@ class Scenario:
         self.robot_radius = 0.05
         self.slip = True
         self.world_frame = 'world'
+        self.velocity_lag = 0.0       # s, first-order lag of velocity-commanded bases
         self.controllers = {}
         self.robots = {}
         self.record_topics = []
@@ -240,10 +247,10 @@ class _UniqueKeyLoader(yaml.SafeLoader):
 
 _TOP = {'name', 'description', 'duration', 'control_period', 'integration_step', 'time_mode',
         'seed', 'fluctuation_range', 'robot_radius', 'slip', 'world_frame', 'controllers',
-        'robots', 'record', 'hosts', 'network'}
+        'robots', 'record', 'hosts', 'network', 'velocity_lag'}
 _ROBOT = {'leader', 'trajectory', 'tracking_gains', 'pose', 'initial', 'velocity', 'desired',
           'controller', 'gains', 'limits', 'disturbance', 'fluctuation', 'odom_timeout',
-          'respawn', 'schedule', 'transition_time', 'host'}
+          'respawn', 'schedule', 'transition_time', 'host', 'command_interface'}
 
 
 def load_scenario(path):
@@ -311,6 +318,8 @@ def parse_scenario(data):
     if not isinstance(slip, bool):
         raise ScenarioError('slip', f'must be true or false, got {slip!r}')
     sc.slip = slip
+    sc.velocity_lag = number(data.get('velocity_lag', 0.0), 'velocity_lag', 0.0,
+                             allow_equal=True)
     sc.world_frame = data.get('world_frame', 'world')
     if not isinstance(sc.world_frame, str) or not sc.world_frame:
         raise ScenarioError('world_frame', 'must be a non-empty string')
@@ -510,6 +519,19 @@ def _parse_robot(sc, name, d):
         _only(pose, {'x', 'y', 'theta'}, f'{key}.pose')
         spec.pose = tuple(number(pose.get(k, 0.0), f'{key}.pose.{k}', expression=(k == 'theta'))
                           for k in ('x', 'y', 'theta'))
+    if 'command_interface' in d:
+        spec.command_interface = d['command_interface']
+        if spec.command_interface not in COMMAND_INTERFACES:
+            raise ScenarioError(f'{key}.command_interface',
+                                f'must be one of {", ".join(COMMAND_INTERFACES)}, got '
+                                f'{spec.command_interface!r}')
+    if 'limits' in d:
+        lim = _mapping(d['limits'], f'{key}.limits')
+        _only(lim, {'a_max', 'beta_max', 'v_max', 'omega_max'}, f'{key}.limits')
+        spec.limits = tuple(_limit(lim.get(k, math.inf), f'{key}.limits.{k}')
+                            for k in ('a_max', 'beta_max'))
+        spec.velocity_limits = tuple(_limit(lim.get(k, math.inf), f'{key}.limits.{k}')
+                                     for k in ('v_max', 'omega_max'))
     if 'respawn' in d:
         if not isinstance(d['respawn'], bool):
             raise ScenarioError(f'{key}.respawn', 'must be true or false')
@@ -599,11 +621,6 @@ def _parse_follower(sc, spec, d, key):
                                                    **spec.gains))
     except ParameterError as exc:
         raise ScenarioError(f'{key}.gains.{exc.name}', exc.reason) from None
-    if 'limits' in d:
-        lim = _mapping(d['limits'], f'{key}.limits')
-        _only(lim, {'a_max', 'beta_max'}, f'{key}.limits')
-        spec.limits = tuple(_limit(lim.get(k, math.inf), f'{key}.limits.{k}')
-                            for k in ('a_max', 'beta_max'))
     if 'odom_timeout' in d:
         spec.odom_timeout = number(d['odom_timeout'], f'{key}.odom_timeout', 0.0)
     if 'transition_time' in d:

@@ -10,7 +10,11 @@ Topics (robot names come from the ``robots`` parameter):
 
 * sub ``/<robot>/cmd_accel`` (geometry_msgs/AccelStamped, dynamic model): a = accel.linear.x,
   β = accel.angular.z, header.stamp = the stamp of the odometry it answers;
-* sub ``/<robot>/cmd_vel`` (geometry_msgs/Twist, kinematic model): v = linear.x, ω = angular.z;
+* sub ``/<robot>/cmd_vel`` (kinematic model; geometry_msgs/TwistStamped, or plain Twist):
+  v = linear.x, ω = angular.z; a TwistStamped's header.stamp names the step it answers, as
+  for cmd_accel. Each robot's ``command_interface`` (accel | twist_stamped | twist) picks its
+  model and topic; empty: accel for the dynamic ``model``, twist for the kinematic one.
+  ``velocity_lag`` (s) gives the kinematic robots a first-order velocity lag (0: ideal);
 * pub ``/<robot>/odom`` (nav_msgs/Odometry): the fields of ``unicycle.odom_fields``;
 * pub ``/clock`` (rosgraph_msgs/Clock, lockstep mode) and ``/unicycle_sim/min_distance``
   (std_msgs/Float64, running minimum distance between robot centres, 1 Hz and at exit);
@@ -36,7 +40,7 @@ import struct
 import sys
 import time
 
-from geometry_msgs.msg import AccelStamped, Twist
+from geometry_msgs.msg import AccelStamped, Twist, TwistStamped
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rcl_interfaces.msg import ParameterType
@@ -76,7 +80,10 @@ ROBOT_FIELDS = {
     'controlled': (True, 'a controller answers this robot: lockstep waits for its commands'),
     'odom_subscribers': (0, 'subscriptions the odometry writer must have matched before the '
                             'run starts (0: one, if the robot is controlled)'),
+    'command_interface': ('', "accel (cmd_accel, dynamic model), twist_stamped or twist "
+                              "(cmd_vel, kinematic model); empty: from 'model'"),
 }
+COMMAND_INTERFACES = ('accel', 'twist_stamped', 'twist')
 ARRAY_LENGTHS = {'pose': 3, 'velocity': 2, 'disturbance_amplitude': 3, 'disturbance_offset': 3}
 
 _TYPE_NAMES = {ParameterType.PARAMETER_BOOL: 'a bool', ParameterType.PARAMETER_INTEGER:
@@ -145,12 +152,13 @@ _LE_STAMP = struct.Struct('<iII').unpack_from
 _LE_DOUBLE = struct.Struct('<d').unpack_from
 
 
-def parse_accel(data):
+def parse_accel(data, msg_type=AccelStamped):
     """Return (stamp_ns, a, beta) of a serialized geometry_msgs/AccelStamped.
 
     Reads only the stamp, accel.linear.x and accel.angular.z of little-endian classic CDR (what
     Fast DDS sends here, ~1 µs against ~12 µs for a full conversion); anything else goes
-    through rclpy's deserializer.
+    through rclpy's deserializer. A geometry_msgs/TwistStamped has the same layout
+    (``parse_twist``: stamp, linear.x = v, angular.z = ω).
     """
     if data[0] == 0 and data[1] == 1 and len(data) >= 16:
         sec, nanosec, length = _LE_STAMP(data, 4)
@@ -159,19 +167,28 @@ def parse_accel(data):
         if offset + 48 <= len(data):
             return (sec * NS_PER_S + nanosec, _LE_DOUBLE(data, offset)[0],
                     _LE_DOUBLE(data, offset + 40)[0])
-    msg = deserialize_message(data, AccelStamped)
+    msg = deserialize_message(data, msg_type)
     stamp = msg.header.stamp
-    return stamp.sec * NS_PER_S + stamp.nanosec, msg.accel.linear.x, msg.accel.angular.z
+    body = msg.accel if msg_type is AccelStamped else msg.twist
+    return stamp.sec * NS_PER_S + stamp.nanosec, body.linear.x, body.angular.z
+
+
+def parse_twist(data):
+    """Return (stamp_ns, v, omega) of a serialized geometry_msgs/TwistStamped."""
+    return parse_accel(data, TwistStamped)
 
 
 class SimRobot:
     """One simulated robot: dynamics, held command, its odometry buffer and publisher."""
 
     __slots__ = ('name', 'robot', 'controlled', 'odom_subscribers', 'initial_cmd', 'cmd',
-                 'answered_ns', 'last_cmd_wall', 'odom', 'packers', 'pub', 'sub', 'published')
+                 'answered_ns', 'last_cmd_wall', 'odom', 'packers', 'pub', 'sub', 'published',
+                 'interface')
 
-    def __init__(self, name, robot, controlled, odom_subscribers, initial_cmd, world_frame):
+    def __init__(self, name, robot, controlled, odom_subscribers, initial_cmd, world_frame,
+                 interface='accel'):
         self.name = name
+        self.interface = interface
         self.robot = robot
         self.controlled = controlled
         self.odom_subscribers = odom_subscribers
@@ -325,6 +342,9 @@ class SimulatorNode(Node):
                                    fp_range=(0.0, 0.99))
         self.slip = d('slip', True, 'model lateral slip (eq. (2) literally); false: rolling '
                       'constraint, planar disturbance projected on the heading')
+        self.velocity_lag = d('velocity_lag', 0.0, 'kinematic robots: time constant of the '
+                              'first-order lag from the commanded to the actual (v, omega) '
+                              '(s, 0: ideal)', fp_range=(0.0, 1e6))
         self.world_frame = d('world_frame', 'world', 'frame_id of the odometry (world frame)')
         if not self.world_frame:
             raise ConfigError('world_frame', 'must be a non-empty string')
@@ -368,6 +388,9 @@ class SimulatorNode(Node):
                 if len(value) != ARRAY_LENGTHS[field]:
                     raise ConfigError(pname, f'must have {ARRAY_LENGTHS[field]} entries, got '
                                              f'{value!r}')
+            if field == 'command_interface' and value not in ('',) + COMMAND_INTERFACES:
+                raise ConfigError(pname, f'must be empty or one of '
+                                         f'{", ".join(COMMAND_INTERFACES)}, got {value!r}')
             if field == 'fluctuation' and value:
                 if len(value) != 2 or any(not abs(v) < 1.0 for v in value):
                     raise ConfigError(pname, f'must be empty or [eps_a, eps_beta] with entries '
@@ -405,18 +428,23 @@ class SimulatorNode(Node):
             if not fluct:
                 fluct = draw_fluctuation(self.seed, name, self.fluctuation_range)
             x, y, th = p['pose']
+            interface = p['command_interface'] or \
+                ('accel' if self.model == 'dynamic' else 'twist')
+            model = 'dynamic' if interface == 'accel' else 'kinematic'
             robot = UnicycleRobot(x, y, th, v=p['velocity'][0], omega=p['velocity'][1],
                                   fluctuation=fluct,
                                   disturbance=Disturbance(p['disturbance_amplitude'],
                                                           p['disturbance_frequency'],
                                                           p['disturbance_phase'],
                                                           p['disturbance_offset']),
-                                  slip=self.slip, model=self.model)
+                                  slip=self.slip, model=model,
+                                  velocity_lag=self.velocity_lag)
             # Kinematic robots keep their initial velocity until commanded; dynamic ones coast.
             initial_cmd = (float(p['velocity'][0]), float(p['velocity'][1])) \
-                if self.model == 'kinematic' else (0.0, 0.0)
+                if model == 'kinematic' else (0.0, 0.0)
             self.robots.append(SimRobot(name, robot, bool(p['controlled']),
-                                        p['odom_subscribers'], initial_cmd, self.world_frame))
+                                        p['odom_subscribers'], initial_cmd, self.world_frame,
+                                        interface))
         self.controlled = [r for r in self.robots if r.controlled]
 
     def _setup_interfaces(self):
@@ -424,9 +452,13 @@ class SimulatorNode(Node):
         lockstep = self.mode == 'lockstep'
         for r in self.robots:
             r.pub = self.create_publisher(Odometry, f'/{r.name}/odom', qos)
-            if self.model == 'dynamic':
+            if r.interface == 'accel':
                 cb = self._accel_callback_lockstep if lockstep else self._accel_callback_realtime
                 r.sub = self.create_subscription(AccelStamped, f'/{r.name}/cmd_accel',
+                                                 self._bind(cb, r), qos, raw=True)
+            elif r.interface == 'twist_stamped':
+                cb = self._stamped_twist_lockstep if lockstep else self._stamped_twist_realtime
+                r.sub = self.create_subscription(TwistStamped, f'/{r.name}/cmd_vel',
                                                  self._bind(cb, r), qos, raw=True)
             else:
                 cb = self._twist_callback_lockstep if lockstep else self._twist_callback_realtime
@@ -644,6 +676,20 @@ class SimulatorNode(Node):
         elif self.running:
             self.ignored_commands += 1
 
+    def _stamped_twist_lockstep(self, r, data):
+        stamp_ns, v, w = parse_twist(data)
+        self._command_lockstep(r, stamp_ns, v, w)
+
+    def _command_lockstep(self, r, stamp_ns, u0, u1):
+        """Lockstep: take a stamped command; the stamp must name the awaited step."""
+        if not r.controlled:
+            self._accept_zoh(r, u0, u1)
+        elif stamp_ns == self.t_ns and self.running:
+            if r.answered_ns != stamp_ns:     # else a re-sent answer to re-sent odometry
+                self._answer(r, u0, u1)
+        elif self.running:
+            self.ignored_commands += 1
+
     def _twist_callback_lockstep(self, r, msg):
         if not r.controlled:
             self._accept_zoh(r, msg.linear.x, msg.angular.z)
@@ -707,6 +753,10 @@ class SimulatorNode(Node):
         _, a, b = parse_accel(data)
         self._accept_zoh(r, a, b)
 
+    def _stamped_twist_realtime(self, r, data):
+        _, v, w = parse_twist(data)
+        self._accept_zoh(r, v, w)
+
     def _twist_callback_realtime(self, r, msg):
         self._accept_zoh(r, msg.linear.x, msg.angular.z)
 
@@ -726,12 +776,11 @@ class SimulatorNode(Node):
         if self.total_steps is not None:
             dt = min(dt, self.duration - self.sim_time)
         substeps = max(1, int(round(dt / self.integration_step)))
-        kinematic = self.model == 'kinematic'
         timeout = self.cmd_timeout
         for r in self.robots:
             cmd = r.cmd
             if now - r.last_cmd_wall > timeout:
-                if kinematic:
+                if r.robot.model == 'kinematic':
                     cmd = (0.0, 0.0)
                 else:       # brake: a = -2 v, beta = -2 omega
                     x, y, th, vx, vy, w = r.robot.state

@@ -13,7 +13,13 @@ component makes the robot slip sideways (``slip=True``, eq. (2) literally, six s
 x, y, θ, ẋ, ẏ, ω). With ``slip=False`` the planar disturbance is projected on the heading and
 the robot keeps the rolling constraint (five states x, y, θ, v, ω with v̇ = ã + π_xy·e(θ)).
 
-The kinematic model (``model='kinematic'``) takes velocity commands (v, ω) directly.
+The kinematic model (``model='kinematic'``) takes velocity commands (v_c, ω_c): a base whose
+own wheel-speed loop tracks them, ideally (``velocity_lag`` τ = 0: v = v_c, ω = ω_c over the
+step, exact arcs) or with a first-order lag (τ > 0, s):
+
+    ẋ = v cos θ,  ẏ = v sin θ,  θ̇ = ω,  v̇ = (v_c − v)/τ,  ω̇ = (ω_c − ω)/τ   (RK4).
+
+It has no slip, fluctuation or disturbance: those belong to the dynamic model.
 """
 
 import math
@@ -69,10 +75,14 @@ class UnicycleRobot:
     """
 
     def __init__(self, x=0.0, y=0.0, theta=0.0, v=0.0, omega=0.0, v_lat=0.0,
-                 fluctuation=(0.0, 0.0), disturbance=None, slip=True, model='dynamic'):
+                 fluctuation=(0.0, 0.0), disturbance=None, slip=True, model='dynamic',
+                 velocity_lag=0.0):
         if model not in ('dynamic', 'kinematic'):
             raise ValueError(f"model must be 'dynamic' or 'kinematic', got {model!r}")
+        if not (math.isfinite(velocity_lag) and velocity_lag >= 0.0):
+            raise ValueError(f'velocity_lag must be finite and >= 0, got {velocity_lag!r}')
         self.model = model
+        self.velocity_lag = float(velocity_lag)
         self.slip = bool(slip)
         self.fluctuation = (float(fluctuation[0]), float(fluctuation[1]))
         self.disturbance = disturbance if disturbance is not None else Disturbance()
@@ -171,6 +181,9 @@ class UnicycleRobot:
         return x, y, th, vx, vy, w
 
     def _step_kinematic(self, command, h, substeps):
+        if self.velocity_lag > 0.0:
+            self._step_lagged(command, h, substeps)
+            return
         # Unicycle kinematics (eq. (1)) with the commanded (v, ω), exact arc integration.
         v, w = float(command[0]), float(command[1])
         x, y, th = self.state[0], self.state[1], self.state[2]
@@ -182,6 +195,31 @@ class UnicycleRobot:
                 x += v * h * math.cos(th)
                 y += v * h * math.sin(th)
             th += w * h
+        self.state = (x, y, th, v * math.cos(th), v * math.sin(th), w)
+
+    def _step_lagged(self, command, h, substeps):
+        # (x, y, θ, v, ω) with v, ω following the command through a first-order lag (RK4)
+        vc, wc = float(command[0]), float(command[1])
+        rate = 1.0 / self.velocity_lag
+        x, y, th, vx, vy, w = self.state
+        v = vx * math.cos(th) + vy * math.sin(th)
+        cos, sin = math.cos, math.sin
+        half, sixth = 0.5 * h, h / 6.0
+        for _ in range(substeps):
+            dv1, dw1 = (vc - v) * rate, (wc - w) * rate
+            th2, v2, w2 = th + half * w, v + half * dv1, w + half * dw1
+            dv2, dw2 = (vc - v2) * rate, (wc - w2) * rate
+            th3, v3, w3 = th + half * w2, v + half * dv2, w + half * dw2
+            dv3, dw3 = (vc - v3) * rate, (wc - w3) * rate
+            th4, v4, w4 = th + h * w3, v + h * dv3, w + h * dw3
+            dv4, dw4 = (vc - v4) * rate, (wc - w4) * rate
+            x += sixth * (v * cos(th) + 2.0 * v2 * cos(th2) + 2.0 * v3 * cos(th3)
+                          + v4 * cos(th4))
+            y += sixth * (v * sin(th) + 2.0 * v2 * sin(th2) + 2.0 * v3 * sin(th3)
+                          + v4 * sin(th4))
+            th += sixth * (w + 2.0 * w2 + 2.0 * w3 + w4)
+            v += sixth * (dv1 + 2.0 * dv2 + 2.0 * dv3 + dv4)
+            w += sixth * (dw1 + 2.0 * dw2 + 2.0 * dw3 + dw4)
         self.state = (x, y, th, v * math.cos(th), v * math.sin(th), w)
 
     def effective_input(self, command):

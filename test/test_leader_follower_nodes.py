@@ -648,6 +648,8 @@ BAD_START = [
     ({'leader': ''}, 'leader'),
     ({'gains.c_s': [1.0, 1.0]}, 'gains.c_s'),                 # a gain the law does not have
     ({'schedule.t': [1.0], 'schedule.l': [0.3]}, 'schedule.psi'),
+    ({'command_interface': 'velocity'}, 'command_interface'),
+    ({'v_max': -1.0}, 'v_max'),
 ]
 
 
@@ -662,7 +664,9 @@ def test_bad_start_parameters_exit_2_naming_the_parameter(nodes):
     leader_bad = [({'trajectory.type': 'spiral'}, 'trajectory.type'),
                   ({'trajectory.type': 'waypoints', 'trajectory.points': [0.0, 0.0, 1.0]},
                    'trajectory.points'),
-                  ({'tracking_gains.k_v': -1.0}, 'tracking_gains.k_v')]
+                  ({'tracking_gains.k_v': -1.0}, 'tracking_gains.k_v'),
+                  ({'command_interface': 'twist_stamp'}, 'command_interface'),
+                  ({'omega_max': 0.0}, 'omega_max')]
     for i, (change, name) in enumerate(leader_bad):
         params = dict(LEADER)
         params.update(change)

@@ -1,0 +1,45 @@
+"""Velocity commands through DDS in lockstep: the offline loop's run, within 1e-9.
+
+TwistStamped on cmd_vel to unicycle_sim's kinematic bases (test_analyze's comparison of every
+metric).
+"""
+
+import math
+from pathlib import Path
+
+import pytest
+import yaml
+
+from formation_control.scenario import load_scenario
+
+pytest.importorskip('rclpy', reason='the DDS tests need rclpy')
+
+from test_formation_dds import _run_and_offline  # noqa: E402
+
+PAPER = Path(__file__).resolve().parents[1] / 'config' / 'scenarios' / 'paper_circle.yaml'
+
+
+def velocity_scenario(tmp_path, interface='twist_stamped', lag=0.05, limits=None):
+    """Write the paper scenario with every robot on ``interface``; return its path."""
+    data = yaml.safe_load(PAPER.read_text())
+    data['velocity_lag'] = lag
+    for robot in data['robots'].values():
+        robot['command_interface'] = interface
+        if limits is not None:
+            robot['limits'] = dict(limits)
+    path = tmp_path / 'paper_velocity.yaml'
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def test_twist_stamped_lockstep_equals_offline(tmp_path):
+    # a lag and a v_max that binds (the followers start 0.5 m behind a 0.5 m/s leader) so
+    # that the lagged model and the clamp are both on the compared path
+    path = velocity_scenario(tmp_path, lag=0.05, limits={'v_max': 0.6, 'omega_max': 3.0})
+    scenario = load_scenario(path)
+    dds, offline = _run_and_offline([path, '--domain-id', 112], scenario, 4.0,
+                                    tmp_path / 'runs')
+    assert set(dds) == {'robot2', 'robot3'}
+    # the runs are the velocity runs: the commanded speed hit its limit
+    v = [math.hypot(s[3], s[4]) for s in offline.states['robot3']]
+    assert 0.59 < max(v) <= 0.6 + 1e-9
