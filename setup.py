@@ -31,6 +31,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 
 CONSOLE_SCRIPTS = {
     'unicycle_sim': 'sim_nodes.simulator_node:main',
+    'mujoco_sim': 'sim_nodes.mujoco_node:main',
     'leader_trajectory': 'formation_control.leader_node:main',
     'follower_controller': 'formation_control.follower_node:main',
     'recorder': 'formation_control.recorder:main',
@@ -122,6 +123,8 @@ setup(
         # the bag writer compresses chunks itself (formation_control/bag.py)
         'zstandard==0.26.0',
         'lz4==4.4.5',
+        # mujoco_sim: rigid differential-drive bases on MuJoCo's physics
+        'mujoco==4.0.0',
     ],
     extras_require={
         'test': [

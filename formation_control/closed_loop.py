@@ -34,13 +34,24 @@ from sim_nodes.unicycle import Disturbance, draw_fluctuation, UnicycleRobot
 
 
 def build_robot(scenario, name):
-    """Return the UnicycleRobot of ``name`` with its start state, Δ and π from the scenario."""
+    """Return the robot of ``name`` with its start state, Δ and π from the scenario.
+
+    A UnicycleRobot, or a ``mujoco_base.MujocoBase`` for ``plant: mujoco`` (as mujoco_sim
+    builds it, so the offline loop and a lockstep mujoco_sim run step the same physics).
+    """
     spec = scenario.robots[name]
     fluct = spec.fluctuation
     if fluct is None:
         fluct = draw_fluctuation(scenario.seed, name, scenario.fluctuation_range)
     d = spec.disturbance
     x, y, th = spec.pose
+    if getattr(scenario, 'plant', 'unicycle') == 'mujoco':
+        from sim_nodes.mujoco_base import MujocoBase
+        return MujocoBase(x, y, th, v=spec.velocity[0], omega=spec.velocity[1],
+                          geometry=scenario.base,
+                          disturbance=Disturbance(d['amplitude'], d['frequency'], d['phase'],
+                                                  d['offset']),
+                          timestep=scenario.physics_step)
     kinematic = getattr(spec, 'command_interface', 'accel') in VELOCITY_INTERFACES
     return UnicycleRobot(x, y, th, v=spec.velocity[0], omega=spec.velocity[1],
                          fluctuation=fluct,

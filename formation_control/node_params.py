@@ -26,8 +26,10 @@ LEADER_NODE = 'leader_trajectory'
 FOLLOWER_NODE = 'follower_controller'
 RECORDER_NODE = 'recorder'
 
+MUJOCO_SIM_NODE = 'mujoco_sim'
 MODULES = {
     'sim': 'sim_nodes.simulator_node',
+    'mujoco_sim': 'sim_nodes.mujoco_node',
     'leader': 'formation_control.leader_node',
     'follower': 'formation_control.follower_node',
     'recorder': 'formation_control.recorder',
@@ -45,8 +47,9 @@ class NodeSpec:
     """
 
     def __init__(self, label, role, node_name, params, robot=None, namespace='',
-                 respawn=False):
+                 respawn=False, module_key=None):
         self.label = label
+        self.module_key = module_key or role
         self.role = role
         self.node_name = node_name
         self.params = params
@@ -57,7 +60,7 @@ class NodeSpec:
     @property
     def module(self):
         """The Python module run with ``python -m``."""
-        return MODULES[self.role]
+        return MODULES[self.module_key]
 
     @property
     def fqn(self):
@@ -118,6 +121,11 @@ def start_subscribers(scenario, mode):
     return counts
 
 
+def sim_node_name(scenario):
+    """Return the simulator node of the scenario's plant: unicycle_sim or mujoco_sim."""
+    return MUJOCO_SIM_NODE if getattr(scenario, 'plant', 'unicycle') == 'mujoco' else SIM_NODE
+
+
 def sim_params(scenario, mode):
     """Return the unicycle_sim parameters (the orchestrator starts it with autostart false)."""
     subscribers = start_subscribers(scenario, mode)
@@ -151,6 +159,11 @@ def sim_params(scenario, mode):
         params[f'{name}.controlled'] = True
         params[f'{name}.command_interface'] = spec.command_interface
         params[f'{name}.odom_subscribers'] = subscribers[f'/{name}/odom']
+    if getattr(scenario, 'plant', 'unicycle') == 'mujoco':
+        params['physics_step'] = float(scenario.physics_step)
+        for key, value in scenario.base.items():
+            params[f'base.{key}'] = _floats(value) if isinstance(value, (list, tuple)) \
+                else float(value)
     return params
 
 
@@ -269,7 +282,9 @@ def recorder_params(scenario, mode, output, compression=None):
 
 def node_plan(scenario, mode, bag_dir, compression=None):
     """Return the NodeSpecs of a run: simulator, leaders, followers, recorder (start order)."""
-    plan = [NodeSpec(SIM_NODE, 'sim', SIM_NODE, sim_params(scenario, mode))]
+    sim = sim_node_name(scenario)
+    plan = [NodeSpec(sim, 'sim', sim, sim_params(scenario, mode),
+                     module_key='mujoco_sim' if sim == MUJOCO_SIM_NODE else 'sim')]
     for name in scenario.leaders:
         plan.append(NodeSpec(f'{name}_{LEADER_NODE}', 'leader', LEADER_NODE,
                              leader_params(scenario, name, mode), robot=name,

@@ -64,6 +64,7 @@ DISCOVERY_RANGES = ('LOCALHOST', 'SUBNET', 'SYSTEM_DEFAULT', 'OFF')
 MAX_DOMAIN_ID = 232          # highest id whose Fast DDS ports stay below 65535
 AUTO_DOMAIN_IDS = range(110, 230)  # derived ids (the test suite uses ids below 110)
 FORMATION_TOPICS = ('measured', 'desired', 'error', 'sliding', 'disturbance_estimate')
+# the simulator's (unicycle_sim's; mujoco_sim's for plant: mujoco) start service and distance
 START_SERVICE = '/unicycle_sim/start'
 MIN_DISTANCE_TOPIC = '/unicycle_sim/min_distance'
 IGNORED_TOPICS = ('/rosout', '/parameter_events')
@@ -467,7 +468,7 @@ def expected_graph(scenario, plan, mode):
     subscribes; lockstep: the simulator publishes /clock. The recorder's subscriptions are
     checked separately (recorder_topics).
     """
-    sim = f'/{node_params.SIM_NODE}'
+    sim = f'/{node_params.sim_node_name(scenario)}'
     controller = {spec.robot: spec.fqn for spec in plan if spec.robot is not None}
     edges = []
     for name, robot in scenario.robots.items():
@@ -508,7 +509,7 @@ def recorder_topics(scenario, mode):
             topics += [f'/{name}/formation/{t}' for t in FORMATION_TOPICS + ('saturation',)]
         else:
             topics.append(f'/{name}/path')
-    topics.append(MIN_DISTANCE_TOPIC)
+    topics.append(f'/{node_params.sim_node_name(scenario)}/min_distance')
     if mode == 'lockstep':
         topics.append('/clock')
     return topics, False
@@ -544,7 +545,8 @@ class Monitor:
                                or [f'/{n}/cmd_accel' for n in scenario.robots])
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         self._trigger = Trigger
-        self.client = self.node.create_client(Trigger, START_SERVICE)
+        self.start_service = f'/{node_params.sim_node_name(scenario)}/start'
+        self.client = self.node.create_client(Trigger, self.start_service)
         self._subs = []
         if mode == 'lockstep':
             self._subs.append(self.node.create_subscription(
@@ -609,14 +611,14 @@ class Monitor:
                 verb = 'publishing' if kind == 'pub' else 'subscribed to'
                 lines.append(f'{fqn} {verb} {topic}')
         for topic in self.record_topics:
-            if topic == MIN_DISTANCE_TOPIC or topic.endswith('/path') \
+            if topic.endswith('/min_distance') or topic.endswith('/path') \
                     or self.explicit_record:
                 if not endpoints(topic, 'pub'):
                     continue    # optional topic that nobody publishes: nothing to record
             if self.recorder not in endpoints(topic, 'sub'):
                 lines.append(f'{self.recorder} subscribed to {topic}')
         if not self.client.service_is_ready():
-            lines.append(f'the service {START_SERVICE}')
+            lines.append(f'the service {self.start_service}')
         return lines
 
     def call_start(self, timeout=10.0):
@@ -630,15 +632,17 @@ class Monitor:
             future = self.client.call_async(self._trigger.Request())
             while not future.done():
                 if time.monotonic() > deadline:
-                    raise RunError(f'{START_SERVICE} did not answer within {timeout:g} s')
+                    raise RunError(f'{self.start_service} did not answer within '
+                                   f'{timeout:g} s')
                 self.spin(0.05)
             response = future.result()
             if response.success:
                 return response.message
             if not response.message.startswith('waiting for '):
-                raise RunError(f'{START_SERVICE} refused to start: {response.message}')
+                raise RunError(f'{self.start_service} refused to start: {response.message}')
             if time.monotonic() > deadline:
-                raise RunError(f'{START_SERVICE} still {response.message} after {timeout:g} s')
+                raise RunError(f'{self.start_service} still {response.message} after '
+                               f'{timeout:g} s')
             self.spin(0.05)
 
     def max_errors(self):

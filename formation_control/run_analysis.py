@@ -51,6 +51,8 @@ VECTOR_TYPE = 'geometry_msgs/msg/Vector3Stamped'
 CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
 FLOAT64_TYPE = 'std_msgs/msg/Float64'
 MIN_DISTANCE_TOPIC = '/unicycle_sim/min_distance'
+# the same from the MuJoCo plant (scenario plant: mujoco)
+MUJOCO_MIN_DISTANCE_TOPIC = '/mujoco_sim/min_distance'
 ODOM_FIELDS = ('x', 'y', 'qz', 'qw', 'v', 'v_lat', 'omega')
 FORMATION_TOPICS = {'error': ('e_l', 'e_psi'), 'measured': ('l', 'psi'),
                     'desired': ('l_d', 'psi_d'), 'sliding': ('s_l', 's_psi'),
@@ -346,6 +348,7 @@ def _wanted_topics(run, robots, followers):
         for name in FORMATION_TOPICS:
             wanted[f'/{f}/formation/{name}'] = VECTOR_TYPE
     wanted[MIN_DISTANCE_TOPIC] = FLOAT64_TYPE
+    wanted[MUJOCO_MIN_DISTANCE_TOPIC] = FLOAT64_TYPE
     if run.scenario is None:
         wanted['/clock'] = CLOCK_TYPE   # the end of a lockstep run without its scenario
     return wanted
@@ -485,8 +488,9 @@ def _build(run, sinks, robots, followers):
             run.duplicates[topic] = dup
     if '/clock' in tables and len(tables['/clock'][0]):
         run.clock_end_ns = int(tables['/clock'][0][-1])
-    if MIN_DISTANCE_TOPIC in sinks and len(sinks[MIN_DISTANCE_TOPIC].values):
-        run.min_distance_sim = float(sinks[MIN_DISTANCE_TOPIC].values[-1])
+    for topic in (MIN_DISTANCE_TOPIC, MUJOCO_MIN_DISTANCE_TOPIC):
+        if topic in sinks and len(sinks[topic].values):
+            run.min_distance_sim = float(sinks[topic].values[-1])
     odom = {r: tables.get(f'/{r}/odom', _empty(7)) for r in robots}
     _time_frame(run, [int(o[0][0]) for o in odom.values() if len(o[0])])
     origin = run.origin_ns

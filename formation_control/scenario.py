@@ -175,6 +175,9 @@ class Scenario:
         self.slip = True
         self.world_frame = 'world'
         self.velocity_lag = 0.0       # s, first-order lag of velocity-commanded bases
+        self.plant = 'unicycle'       # unicycle (unicycle_sim) | mujoco (mujoco_sim)
+        self.base = {}                # mujoco: base geometry (sim_nodes.mujoco_base.DEFAULTS)
+        self.physics_step = 0.0005    # mujoco: MuJoCo's timestep (s)
         self.controllers = {}
         self.robots = {}
         self.record_topics = []
@@ -247,7 +250,9 @@ class _UniqueKeyLoader(yaml.SafeLoader):
 
 _TOP = {'name', 'description', 'duration', 'control_period', 'integration_step', 'time_mode',
         'seed', 'fluctuation_range', 'robot_radius', 'slip', 'world_frame', 'controllers',
-        'robots', 'record', 'hosts', 'network', 'velocity_lag'}
+        'robots', 'record', 'hosts', 'network', 'velocity_lag', 'plant', 'base',
+        'physics_step'}
+PLANTS = ('unicycle', 'mujoco')
 _ROBOT = {'leader', 'trajectory', 'tracking_gains', 'pose', 'initial', 'velocity', 'desired',
           'controller', 'gains', 'limits', 'disturbance', 'fluctuation', 'odom_timeout',
           'respawn', 'schedule', 'transition_time', 'host', 'command_interface'}
@@ -320,6 +325,7 @@ def parse_scenario(data):
     sc.slip = slip
     sc.velocity_lag = number(data.get('velocity_lag', 0.0), 'velocity_lag', 0.0,
                              allow_equal=True)
+    _parse_plant(sc, data)
     sc.world_frame = data.get('world_frame', 'world')
     if not isinstance(sc.world_frame, str) or not sc.world_frame:
         raise ScenarioError('world_frame', 'must be a non-empty string')
@@ -337,6 +343,14 @@ def parse_scenario(data):
                                                   '(they become ROS namespaces)')
         specs[name] = _parse_robot(sc, name, _mapping(rdata, f'robots.{name}'))
     sc.robots = _order_and_place(sc, specs)
+    if sc.plant == 'mujoco':      # MuJoCo bases take velocity commands
+        for name, spec in sc.robots.items():
+            if 'command_interface' not in robots[name]:
+                spec.command_interface = 'twist_stamped'
+            elif spec.command_interface == 'accel':
+                raise ScenarioError(f'robots.{name}.command_interface',
+                                    'plant mujoco takes velocity commands (twist_stamped or '
+                                    "twist), got 'accel'")
     if not sc.leaders:
         raise ScenarioError('robots', 'no robot has a trajectory: one leader is needed')
     record = _mapping(data.get('record', {}) or {}, 'record')
@@ -465,6 +479,29 @@ def _parse_hosts(sc, data, robots):
         'discovery_server': _host_name(net.get('discovery_server', simulator),
                                        'network.discovery_server', hosts),
         'multicast': multicast, 'partitions': cuts}
+
+
+def _parse_plant(sc, data):
+    """Read plant, base and physics_step (the MuJoCo base of plant: mujoco)."""
+    sc.plant = data.get('plant', 'unicycle')
+    if sc.plant not in PLANTS:
+        raise ScenarioError('plant', f'must be one of {", ".join(PLANTS)}, got {sc.plant!r}')
+    for key in ('base', 'physics_step'):
+        if key in data and sc.plant != 'mujoco':
+            raise ScenarioError(key, 'only plant: mujoco takes it')
+    if sc.plant != 'mujoco':
+        return
+    base = _mapping(data.get('base', {}) or {}, 'base')
+    from sim_nodes.mujoco_base import check_geometry
+    try:
+        geometry = check_geometry(base)
+    except ValueError as exc:
+        key, _, reason = str(exc).partition(': ')
+        raise ScenarioError(f'base.{key}', reason) from None
+    sc.base = {k: v for k, v in geometry.items() if k in base}
+    sc.physics_step = number(data.get('physics_step', sc.physics_step), 'physics_step', 0.0)
+    if sc.physics_step > sc.control_period:
+        raise ScenarioError('physics_step', 'must not exceed control_period')
 
 
 def _parse_controllers(sc, table):

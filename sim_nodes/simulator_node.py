@@ -174,8 +174,13 @@ def parse_accel(data, msg_type=AccelStamped):
 
 
 def parse_twist(data):
-    """Return (stamp_ns, v, omega) of a serialized geometry_msgs/TwistStamped."""
-    return parse_accel(data, TwistStamped)
+    """Return (stamp_ns, v, omega, frame_id) of a serialized geometry_msgs/TwistStamped."""
+    if data[0] == 0 and data[1] == 1 and len(data) >= 16:
+        length = struct.unpack_from('<I', data, 12)[0]
+        frame = bytes(data[16:15 + length]).decode('utf-8', 'replace')
+    else:
+        frame = deserialize_message(data, TwistStamped).header.frame_id
+    return parse_accel(data, TwistStamped) + (frame,)
 
 
 class SimRobot:
@@ -249,8 +254,10 @@ def _ptype_of(default):
 class SimulatorNode(Node):
     """Simulate N unicycle robots; lockstep (sim owns time) or realtime (wall clock)."""
 
+    NODE_NAME = NODE_NAME
+
     def __init__(self, **kwargs):
-        super().__init__(NODE_NAME, **kwargs)
+        super().__init__(self.NODE_NAME, **kwargs)
         self._declared = set()
         self._read_parameters()
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
@@ -677,8 +684,18 @@ class SimulatorNode(Node):
             self.ignored_commands += 1
 
     def _stamped_twist_lockstep(self, r, data):
-        stamp_ns, v, w = parse_twist(data)
+        stamp_ns, v, w, frame = parse_twist(data)
+        if not self._frame_ok(r, frame):
+            v = w = math.nan         # refused like a non-finite command: hold the last one
         self._command_lockstep(r, stamp_ns, v, w)
+
+    def _frame_ok(self, r, frame):
+        """Return whether a TwistStamped frame_id is the robot's base frame (or empty)."""
+        if frame in ('', f'{r.name}/base_link'):
+            return True
+        self.get_logger().warning(f'{r.name}: cmd_vel frame_id {frame!r} is not '
+                                  f"'{r.name}/base_link'", throttle_duration_sec=2.0)
+        return False
 
     def _command_lockstep(self, r, stamp_ns, u0, u1):
         """Lockstep: take a stamped command; the stamp must name the awaited step."""
@@ -754,7 +771,9 @@ class SimulatorNode(Node):
         self._accept_zoh(r, a, b)
 
     def _stamped_twist_realtime(self, r, data):
-        _, v, w = parse_twist(data)
+        _, v, w, frame = parse_twist(data)
+        if not self._frame_ok(r, frame):
+            v = w = math.nan
         self._accept_zoh(r, v, w)
 
     def _twist_callback_realtime(self, r, msg):
@@ -883,6 +902,12 @@ class SimulatorNode(Node):
 
 def main(args=None):
     """Run the unicycle_sim node until SIGINT/SIGTERM; return the exit code."""
+    return serve(SimulatorNode, args)
+
+
+def serve(node_class, args=None):
+    """Run a simulator node of ``node_class`` until SIGINT/SIGTERM; return the exit code."""
+    name = node_class.NODE_NAME
     stop = []
 
     def on_signal(signum, frame):
@@ -893,7 +918,7 @@ def main(args=None):
         # minimum distance (rclpy's handlers shut it down first).
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     except Exception as exc:    # bad --ros-args (e.g. an unreadable params file)
-        print(f'{NODE_NAME}: error: {exc}', file=sys.stderr)
+        print(f'{name}: error: {exc}', file=sys.stderr)
         return 2
     previous = {}
     for signum in (signal.SIGINT, signal.SIGTERM):
@@ -904,9 +929,9 @@ def main(args=None):
     node = None
     try:
         try:
-            node = SimulatorNode()
+            node = node_class()
         except ConfigError as exc:
-            print(f'{NODE_NAME}: error: {exc}', file=sys.stderr)
+            print(f'{name}: error: {exc}', file=sys.stderr)
             return 2
         from rclpy.experimental import EventsExecutor
         executor = EventsExecutor()

@@ -23,7 +23,7 @@ import pytest
 
 PACKAGE = 'formation_control'
 ROOT = Path(__file__).resolve().parents[1]
-NODES = ('unicycle_sim', 'leader_trajectory', 'follower_controller', 'recorder')
+NODES = ('unicycle_sim', 'mujoco_sim', 'leader_trajectory', 'follower_controller', 'recorder')
 CONSOLE_SCRIPTS = NODES + ('formation-run', 'formation-paper', 'formation-analyze',
                            'formation-replay', 'formation-bench')
 LAUNCHER_MARKER = 'formation_control ros2-run launcher'
