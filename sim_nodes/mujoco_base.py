@@ -2,9 +2,11 @@
 
 Each robot is its own MuJoCo world (``MujocoBase``): a floor plane and a rigid base on a free
 joint, carrying two driven wheels (hinge joints with velocity-servo actuators whose torque is
-limited to ±``torque_max``) and a passive ball caster at the rear. Wheel–floor contact has
-Coulomb friction ``friction``; the caster is frictionless (condim 1), so it carries weight
-but no traction. Slip, motor saturation and inertia come from MuJoCo's contact dynamics.
+limited to ±``torque_max``) and passive ball casters: the base rests on the wheels and the
+rear caster (chassis centre of mass a sixth of ``caster_offset`` behind the axle), a front
+caster 2 mm above the floor catches forward pitch. Wheel–floor contact has Coulomb friction
+``friction``; the casters are frictionless (condim 1): they carry weight, not traction.
+Slip, motor saturation and inertia come from MuJoCo's contact dynamics.
 Robots do not touch each other (one world each, as in unicycle_sim).
 
 Commands are body velocities (v, ω) (m/s, rad/s), turned into wheel speeds as ros2_control's
@@ -80,6 +82,10 @@ def base_xml(geometry, x=0.0, y=0.0, theta=0.0, timestep=0.001):
     cz = -(r - rc)              # caster centre below the axle: it touches the floor too
     tau = g['torque_max']
     solref = 4.0 * timestep     # contact time constant: stiff, and >= 2 timesteps (stable)
+    # The base rests on the wheels and the rear caster, its chassis centre of mass a little
+    # behind the axle (so the rear caster carries a sixth of the chassis); the front caster
+    # clears the floor by 2 mm and only catches a forward pitch under hard braking.
+    com_x = -g['caster_offset'] / 6.0
     # the chassis sits above the axle; it has no contacts (contype 0)
     return f"""
 <mujoco model="diff_drive_base">
@@ -90,7 +96,7 @@ def base_xml(geometry, x=0.0, y=0.0, theta=0.0, timestep=0.001):
     <body name="base" pos="{x!r} {y!r} {r!r}" euler="0 0 {theta!r}">
       <freejoint name="base"/>
       <geom name="chassis" type="box" size="{length / 2!r} {width / 2!r} {height / 2!r}"
-            pos="0 0 {height / 2!r}" mass="{g['base_mass']!r}"
+            pos="{com_x!r} 0 {height / 2!r}" mass="{g['base_mass']!r}"
             contype="0" conaffinity="0"/>
       <body name="left_wheel" pos="0 {b / 2!r} 0">
         <joint name="left_wheel" type="hinge" axis="0 1 0" damping="0"/>
@@ -110,7 +116,8 @@ def base_xml(geometry, x=0.0, y=0.0, theta=0.0, timestep=0.001):
             pos="{-g['caster_offset']!r} 0 {cz!r}" mass="{g['caster_mass'] / 2!r}" contype="2"
             conaffinity="1" condim="1" solref="{solref!r} 1"/>
       <geom name="front_caster" type="sphere" size="{rc!r}"
-            pos="{g['caster_offset']!r} 0 {cz!r}" mass="{g['caster_mass'] / 2!r}" contype="2"
+            pos="{g['caster_offset']!r} 0 {cz + 0.002!r}" mass="{g['caster_mass'] / 2!r}"
+            contype="2"
             conaffinity="1" condim="1" solref="{solref!r} 1"/>
     </body>
   </worldbody>
