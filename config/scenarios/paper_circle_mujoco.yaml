@@ -37,6 +37,7 @@ robots:
     tracking_gains: {k_v: 5.0, k_omega: 5.0}
     disturbance: {amplitude: [0.5, 0.5, 0.5], frequency: 1.0}
     command_interface: twist_stamped
+    limits: {v_max: 1.5, omega_max: 6.0, a_max: 2.0, beta_max: 10.0}
   robot2:
     leader: robot1
     initial: {l: 0.5, psi: 3.2*pi/4, theta: 0.0}
@@ -44,6 +45,7 @@ robots:
     controller: dit_smc_ndob
     disturbance: {amplitude: [0.2, 0.2, 0.2], frequency: 0.5}
     command_interface: twist_stamped
+    limits: {v_max: 1.5, omega_max: 6.0, a_max: 2.0, beta_max: 10.0}
   robot3:
     leader: robot1
     initial: {l: 0.707, psi: 3*pi/4, theta: 0.0}
@@ -51,4 +53,5 @@ robots:
     controller: dit_smc_ndob
     disturbance: {amplitude: [0.2, 0.2, 0.2], frequency: 0.5}
     command_interface: twist_stamped
+    limits: {v_max: 1.5, omega_max: 6.0, a_max: 2.0, beta_max: 10.0}
 record: {topics: []}
