@@ -47,6 +47,10 @@ STATE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=20000,
 # Controllers' subscriptions: only the latest odometry matters to them.
 INPUT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                        reliability=ReliabilityPolicy.RELIABLE)
+# Realtime odometry subscriptions: best effort, which matches reliable publishers and the
+# best-effort (sensor-data QoS) ones robot drivers use; a reliable reader ignores the latter.
+REALTIME_ODOM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                               reliability=ReliabilityPolicy.BEST_EFFORT)
 BRAKE_GAIN = 2.0
 
 _U32 = {'<': struct.Struct('<I'), '>': struct.Struct('>I')}
@@ -125,6 +129,30 @@ class OdometryReader:
         except Exception as exc:  # noqa: B902 - rclpy raises plain exceptions here
             raise ValueError(f'cannot deserialize Odometry ({exc})') from None
         return sample_from_odometry(msg, self.world_frame)
+
+
+def declare_odom_frames(node, world_frame):
+    """Declare odom_frames and odom_frame_offsets; return their frames.OdomFrames."""
+    from formation_control.frames import OdomFrames
+    frames = declare(node, 'odom_frames', None, 'odometry frames other than world_frame that '
+                     'are accepted (REP 105 <robot>/odom), with a static transform each',
+                     ros_type=ParameterType.PARAMETER_STRING_ARRAY, read_only=True)
+    offsets = declare(node, 'odom_frame_offsets', None, 'pose [x (m), y (m), theta (rad)] in '
+                      'world_frame of each frame of odom_frames, flat',
+                      ros_type=ParameterType.PARAMETER_DOUBLE_ARRAY, read_only=True)
+    try:
+        return OdomFrames(frames, offsets, world_frame)
+    except ValueError as exc:
+        name, _, reason = str(exc).partition(': ')
+        raise ParameterError(name, reason) from None
+
+
+def in_common_frame(sample, frames):
+    """Return ``sample`` with its pose in the common frame when its frame has a transform."""
+    if sample.frame_ok or sample.frame_id not in frames:
+        return sample
+    return OdometrySample(sample.stamp_ns, True, sample.frame_id,
+                          frames.to_common(sample.frame_id, sample.fields))
 
 
 def sample_from_odometry(msg, world_frame):
@@ -348,7 +376,15 @@ def declare(node, name, default, description, *, ros_type=None, check=None, **de
             overrides[name] = Parameter(name, value=fixed)
     try:
         if default is None:
-            param = node.declare_parameter(name, Parameter.Type(want), d)
+            # No value (an empty list: rclpy cannot type one): dynamically typed and NOT_SET
+            # rather than statically typed and uninitialized, whose get_parameters answer is
+            # empty for every name asked with it (so `ros2 param dump` showed nothing).
+            d.dynamic_typing = True
+            param = node.declare_parameter(name, None, d)
+            given = param.value
+            if given is not None and _ros_type(given) != want:
+                raise ParameterError(name, f'must be of type '
+                                           f'{Parameter.Type(want).name.lower()}, got {given!r}')
         else:
             param = node.declare_parameter(name, default, d)
     except InvalidParameterTypeException:

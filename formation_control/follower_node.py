@@ -182,6 +182,7 @@ class FollowerNode(Node):
 
         # --- state
         self._reader = conv.OdometryReader(world)
+        self._frames = conv.declare_odom_frames(self, world)
         self._throttle = conv.Throttle(2.0)
         self._own = None          # latest OdometrySample of this robot
         self._own_meas = None
@@ -218,12 +219,13 @@ class FollowerNode(Node):
         self._sat_pub = self.create_publisher(Vector3Stamped, SATURATION_TOPIC, conv.STATE_QOS)
         self._sat_writer = conv.vector_writer('')
         odom = _odometry_type()
+        odom_qos = conv.INPUT_QOS if mode == 'lockstep' else conv.REALTIME_ODOM_QOS
         if mode == 'lockstep':
             own_cb, lead_cb = self._on_own_lockstep, self._on_leader_lockstep
         else:
             own_cb, lead_cb = self._on_own_realtime, self._on_leader_realtime
-        self._own_sub = self.create_subscription(odom, 'odom', own_cb, conv.INPUT_QOS, raw=True)
-        self._lead_sub = self.create_subscription(odom, leader_topic, lead_cb, conv.INPUT_QOS,
+        self._own_sub = self.create_subscription(odom, 'odom', own_cb, odom_qos, raw=True)
+        self._lead_sub = self.create_subscription(odom, leader_topic, lead_cb, odom_qos,
                                                   raw=True)
         self._stamp_clock = conv.StampClock.attach(self) \
             if mode == 'lockstep' and clock_from_odom else None
@@ -311,6 +313,7 @@ class FollowerNode(Node):
         except ValueError as exc:
             self._warn(f'bad-{who}', f'ignoring {who} odometry: {exc}')
             return None
+        sample = conv.in_common_frame(sample, self._frames)
         if not sample.frame_ok:
             self._warn(f'frame-{who}', f'{who} odometry has frame_id {sample.frame_id!r}, '
                                        f'expected {self.world_frame!r}: braking')

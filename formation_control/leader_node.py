@@ -145,6 +145,7 @@ class LeaderNode(Node):
         self.world_frame = world
 
         self._reader = conv.OdometryReader(world)
+        self._frames = conv.declare_odom_frames(self, world)
         self._throttle = conv.Throttle(2.0)
         self._latest = None        # realtime: latest OdometrySample
         self._latest_meas = None
@@ -164,7 +165,9 @@ class LeaderNode(Node):
                                   conv.limit('a_max', a_max), conv.limit('beta_max', beta_max))
         self._path_pub = self.create_publisher(Path, 'path', PATH_QOS)
         cb = self._on_odom_lockstep if mode == 'lockstep' else self._on_odom_realtime
-        self._sub = self.create_subscription(Odometry, 'odom', cb, conv.INPUT_QOS, raw=True)
+        self._sub = self.create_subscription(Odometry, 'odom', cb, conv.INPUT_QOS
+                                             if mode == 'lockstep' else conv.REALTIME_ODOM_QOS,
+                                             raw=True)
         self._stamp_clock = conv.StampClock.attach(self) \
             if mode == 'lockstep' and clock_from_odom else None
         self._timer = None
@@ -228,7 +231,7 @@ class LeaderNode(Node):
 
     def _read(self, data):
         try:
-            return self._reader.read(data)
+            return conv.in_common_frame(self._reader.read(data), self._frames)
         except ValueError as exc:
             self._warn('bad', f'ignoring odometry: {exc}')
             return None

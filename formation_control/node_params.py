@@ -187,7 +187,7 @@ def leader_params(scenario, name, mode):
         'trajectory.type': kind,
         'trajectory.start_pose': _floats(spec.pose),
     })
-    params.update(command_params(spec))
+    params.update(command_params(spec, scenario))
     params['a_max'] = float(spec.limits[0])
     params['beta_max'] = float(spec.limits[1])
     defaults = {k: v for k, v in _defaults(TRAJECTORIES[kind].__init__).items()
@@ -203,11 +203,16 @@ def leader_params(scenario, name, mode):
     return params
 
 
-def command_params(spec):
-    """Return a controller's command_interface, v_max and omega_max parameters."""
-    return {'command_interface': spec.command_interface,
-            'v_max': float(spec.velocity_limits[0]),
-            'omega_max': float(spec.velocity_limits[1])}
+def command_params(spec, scenario=None):
+    """Return a controller's command_interface, v_max, omega_max (and odom_frames) parameters."""
+    params = {'command_interface': spec.command_interface,
+              'v_max': float(spec.velocity_limits[0]),
+              'omega_max': float(spec.velocity_limits[1])}
+    frames = getattr(scenario, 'odom_frames', None)
+    if frames:
+        params['odom_frames'] = list(frames)
+        params['odom_frame_offsets'] = [float(v) for pose in frames.values() for v in pose]
+    return params
 
 
 def gain_params(kind, gains):
@@ -252,7 +257,7 @@ def follower_params(scenario, name, mode):
         'mode': mode,
         'world_frame': scenario.world_frame,
     })
-    params.update(command_params(spec))
+    params.update(command_params(spec, scenario))
     params['transition_time'] = float(getattr(spec, 'transition_time', 3.0))
     schedule = list(getattr(spec, 'schedule', []) or [])
     if schedule:      # formation changes: parallel arrays, one entry per change

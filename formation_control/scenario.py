@@ -16,6 +16,8 @@ before anything starts. Angles may be written as numbers or as simple expression
     slip: true                  # eq. (2) literally (lateral slip) or the no-slip model
     world_frame: world
     velocity_lag: 0.0           # s, first-order lag of velocity-commanded bases (0: ideal)
+    odom_frames:                # odometry frames accepted beside world_frame (REP 105)
+      robot2/odom: {x: 0.0, y: 0.0, theta: 0.0}   # the frame's pose in world_frame
     controllers:                # gains per controller type (defaults: the paper's values)
       dit_smc_ndob: {K: [2.0, 2.0]}
     robots:
@@ -178,6 +180,7 @@ class Scenario:
         self.plant = 'unicycle'       # unicycle (unicycle_sim) | mujoco (mujoco_sim)
         self.base = {}                # mujoco: base geometry (sim_nodes.mujoco_base.DEFAULTS)
         self.physics_step = 0.0005    # mujoco: MuJoCo's timestep (s)
+        self.odom_frames = {}         # frame -> (x, y, theta) in world_frame (real robots)
         self.controllers = {}
         self.robots = {}
         self.record_topics = []
@@ -251,7 +254,7 @@ class _UniqueKeyLoader(yaml.SafeLoader):
 _TOP = {'name', 'description', 'duration', 'control_period', 'integration_step', 'time_mode',
         'seed', 'fluctuation_range', 'robot_radius', 'slip', 'world_frame', 'controllers',
         'robots', 'record', 'hosts', 'network', 'velocity_lag', 'plant', 'base',
-        'physics_step'}
+        'physics_step', 'odom_frames'}
 PLANTS = ('unicycle', 'mujoco')
 _ROBOT = {'leader', 'trajectory', 'tracking_gains', 'pose', 'initial', 'velocity', 'desired',
           'controller', 'gains', 'limits', 'disturbance', 'fluctuation', 'odom_timeout',
@@ -326,6 +329,13 @@ def parse_scenario(data):
     sc.velocity_lag = number(data.get('velocity_lag', 0.0), 'velocity_lag', 0.0,
                              allow_equal=True)
     _parse_plant(sc, data)
+    frames = _mapping(data.get('odom_frames', {}) or {}, 'odom_frames')
+    for frame, pose in frames.items():
+        pose = _mapping(pose, f'odom_frames.{frame}')
+        _only(pose, {'x', 'y', 'theta'}, f'odom_frames.{frame}')
+        sc.odom_frames[str(frame)] = tuple(
+            number(pose.get(k, 0.0), f'odom_frames.{frame}.{k}', expression=(k == 'theta'))
+            for k in ('x', 'y', 'theta'))
     sc.world_frame = data.get('world_frame', 'world')
     if not isinstance(sc.world_frame, str) or not sc.world_frame:
         raise ScenarioError('world_frame', 'must be a non-empty string')

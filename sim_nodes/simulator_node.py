@@ -284,7 +284,12 @@ class SimulatorNode(Node):
         self._declared.add(name)
         try:
             if default is None:
-                param = self.declare_parameter(name, Parameter.Type(ptype), desc)
+                # dynamically typed and NOT_SET, not uninitialized: an uninitialized parameter
+                # empties the get_parameters answer of every name asked with it
+                desc.dynamic_typing = True
+                param = self.declare_parameter(name, None, desc)
+                if param.value is not None and param.type_.value != ptype:
+                    raise InvalidParameterTypeException(param, Parameter.Type(ptype))
             else:
                 param = self.declare_parameter(name, default, desc)
         except InvalidParameterTypeException:
