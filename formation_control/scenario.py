@@ -37,6 +37,11 @@ before anything starts. Angles may be written as numbers or as simple expression
         disturbance: {amplitude: [0.2, 0.2, 0.2], frequency: 0.5}
     record: {topics: []}        # empty: every topic
 
+Plants (doc/real_bases.md): ``plant: unicycle`` (default, unicycle_sim) or ``plant: mujoco``
+(mujoco_sim: every robot a MuJoCo differential-drive base taking velocity commands, its
+``command_interface`` twist_stamped unless given) with ``base: {wheel_radius: 0.033, ...}``
+(sim_nodes.mujoco_base.DEFAULTS) and ``physics_step: 0.0005`` (s).
+
 Optional hosts (formation_control.hosts, README "Running across hosts"): ``host: NAME`` per
 robot (default ``local``: this machine's own network) and, at the top level::
 

@@ -147,3 +147,20 @@ def test_scenario_keys_are_checked(tmp_path):
     path.write_text(text.replace('{0}', 'twist') + '    limits: {v_max: -1}\n')
     with pytest.raises(ScenarioError, match=r'robots\.robot1\.limits\.v_max'):
         load_scenario(path)
+
+
+def test_plant_mujoco_keys(tmp_path):
+    from formation_control.scenario import load_scenario, ScenarioError
+    head = 'robots:\n  robot1:\n    trajectory: {type: line, v: 0.5}\n'
+    path = tmp_path / 's.yaml'
+    path.write_text('plant: mujoco\nbase: {wheel_radius: 0.05}\n' + head)
+    sc = load_scenario(path)
+    assert sc.robots['robot1'].command_interface == 'twist_stamped'   # the plant's default
+    assert sc.base == {'wheel_radius': 0.05}
+    for text, key in (('plant: gazebo\n', 'plant'), ('base: {wheel_radius: 0.05}\n', 'base'),
+                      ('plant: mujoco\nbase: {wheels: 3}\n', 'base.wheels'),
+                      ('plant: mujoco\n', 'robots.robot1.command_interface')):
+        extra = '    command_interface: accel\n' if key.startswith('robots') else ''
+        path.write_text(text + head + extra)
+        with pytest.raises(ScenarioError, match=key.replace('.', r'\.')):
+            load_scenario(path)
