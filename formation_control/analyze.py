@@ -762,7 +762,8 @@ def export_csv(bag, out_dir, scenario=None):
     """Write ``robot_<name>.csv`` and ``follower_<name>.csv`` into ``out_dir``; return paths.
 
     Robot files: one row per odometry stamp with the pose, twist and the robot's command at
-    that stamp (NaN where it has none). Follower files: one row per control stamp with l, ψ,
+    that stamp (NaN where it has none), and for a velocity-commanded robot its cmd_vel
+    (v_cmd, omega_cmd). Follower files: one row per control stamp with l, ψ,
     their desired values, errors, sliding variables, d̂, the NDOB error d − d̂ and the
     command. Floats are written with repr (they read back exactly).
     """
@@ -779,7 +780,13 @@ def export_csv(bag, out_dir, scenario=None):
             aligned[k] = run_analysis.align(stamps, src.reshape(-1, 1), odom.stamps_ns)[:, 0]
         cols = [odom.t, odom.stamps_ns, odom.log_ns] + \
             [odom.fields[k] for k in ROBOT_COLUMNS[3:11]] + [aligned['a'], aligned['beta']]
-        written.append(_write_csv(out_dir / f'robot_{r}.csv', ROBOT_COLUMNS, cols))
+        header = ROBOT_COLUMNS
+        vel = run.velocity_commands.get(r)
+        if vel is not None:       # a velocity-commanded base: its cmd_vel too
+            header = ROBOT_COLUMNS + ('v_cmd', 'omega_cmd')
+            cols += [run_analysis.align(vel.stamps_ns, vel.fields[k].reshape(-1, 1),
+                                        odom.stamps_ns)[:, 0] for k in ('v', 'omega')]
+        written.append(_write_csv(out_dir / f'robot_{r}.csv', header, cols))
     for f, s in run.followers.items():
         ed = run.disturbance_error.get(f)
         nan = np.full(len(s), np.nan)

@@ -47,6 +47,7 @@ from formation_control.metrics import follower_metrics, format_metric, METRIC_KE
 
 ODOM_TYPE = 'nav_msgs/msg/Odometry'
 ACCEL_TYPE = 'geometry_msgs/msg/AccelStamped'
+TWIST_TYPE = 'geometry_msgs/msg/TwistStamped'     # cmd_vel of velocity-commanded bases
 VECTOR_TYPE = 'geometry_msgs/msg/Vector3Stamped'
 CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
 FLOAT64_TYPE = 'std_msgs/msg/Float64'
@@ -116,6 +117,8 @@ def _slow_fields(type_name, msg):
                                           tw.angular.z)
     if type_name == ACCEL_TYPE:
         return _stamp(msg.header.stamp), (msg.accel.linear.x, msg.accel.angular.z)
+    if type_name == TWIST_TYPE:
+        return _stamp(msg.header.stamp), (msg.twist.linear.x, msg.twist.angular.z)
     if type_name == VECTOR_TYPE:
         return _stamp(msg.header.stamp), (msg.vector.x, msg.vector.y)
     if type_name == CLOCK_TYPE:
@@ -123,7 +126,9 @@ def _slow_fields(type_name, msg):
     return 0, (float(msg.data),)
 
 
+# a TwistStamped has AccelStamped's layout: header, linear (3 d), angular (3 d)
 DECODERS = {ODOM_TYPE: (_decode_odom, 7), ACCEL_TYPE: (_stamped_decoder(_ACCEL), 2),
+            TWIST_TYPE: (_stamped_decoder(_ACCEL), 2),
             VECTOR_TYPE: (_stamped_decoder(_VECTOR), 2), CLOCK_TYPE: (_decode_clock, 0),
             FLOAT64_TYPE: (_decode_float64, 1)}
 
@@ -252,6 +257,7 @@ class RunData:
         self.end_ns = None
         self.robots = {}           # name -> Series of odometry
         self.commands = {}         # name -> Series (a, beta)
+        self.velocity_commands = {}  # name -> Series (v, omega) of cmd_vel, when recorded
         self.followers = {}        # name -> Series (e_l, e_psi, l, psi, l_d, psi_d, s_*, dhat_*,
         #                            a, beta)
         self.leaders_of = {}       # follower -> leader (None when unknown)
@@ -344,6 +350,7 @@ def _wanted_topics(run, robots, followers):
     for r in robots:
         wanted[f'/{r}/odom'] = ODOM_TYPE
         wanted[f'/{r}/cmd_accel'] = ACCEL_TYPE
+        wanted[f'/{r}/cmd_vel'] = TWIST_TYPE
     for f in followers:
         for name in FORMATION_TOPICS:
             wanted[f'/{f}/formation/{name}'] = VECTOR_TYPE
@@ -503,6 +510,11 @@ def _build(run, sinks, robots, followers):
         stamps, logs, values, _ = tables.get(f'/{r}/cmd_accel', _empty(2))
         run.commands[r] = Series(stamps, (stamps - origin) / 1e9,
                                  {'a': values[:, 0], 'beta': values[:, 1]}, logs)
+        if f'/{r}/cmd_vel' in tables:
+            stamps, logs, values, _ = tables[f'/{r}/cmd_vel']
+            run.velocity_commands[r] = Series(stamps, (stamps - origin) / 1e9,
+                                              {'v': values[:, 0], 'omega': values[:, 1]},
+                                              logs)
     for f, leader in followers.items():
         stamps, logs, _, _ = tables.get(f'/{f}/formation/error', _empty(2))
         if run.end_ns is not None:

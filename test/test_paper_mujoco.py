@@ -8,6 +8,7 @@
   formation error from t = 10 s on.
 """
 
+import csv
 import subprocess
 import sys
 from pathlib import Path
@@ -59,3 +60,17 @@ def test_formation_run_on_mujoco_bases(tmp_path):
                             timeout=120)
     assert result.returncode == 0, result.stdout + result.stderr
     assert 'robot2' in result.stdout and 'robot3' in result.stdout, result.stdout
+    csv_dir = tmp_path / 'csv'
+    result = subprocess.run([sys.executable, '-m', 'formation_control.analyze', 'export',
+                             str(run_dir / 'bag'), '--csv', str(csv_dir)],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stdout + result.stderr
+    rows = list(csv.DictReader(open(csv_dir / 'robot_robot2.csv', encoding='utf-8')))
+    v = np.array([float(r['v_cmd']) for r in rows])
+    w = np.array([float(r['omega_cmd']) for r in rows])
+    assert len(v) == 1201 and np.isfinite(v).all() and np.isfinite(w).all()
+    # the scenario's limits, seen in the recorded commands: |v| <= 1.5 m/s, |Δv| <= a_max T,
+    # |Δω| <= beta_max T (2 m/s² and 10 rad/s² at T = 10 ms); the base is driven from them
+    assert np.abs(v).max() <= 1.5 and np.abs(np.diff(v)).max() <= 2.0 * 0.01 + 1e-12
+    assert np.abs(np.diff(w)).max() <= 10.0 * 0.01 + 1e-12
+    assert np.abs(np.diff(w)).max() > 0.09        # and they bind (the law asks for more)
