@@ -47,10 +47,14 @@ STATE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=20000,
 # Controllers' subscriptions: only the latest odometry matters to them.
 INPUT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                        reliability=ReliabilityPolicy.RELIABLE)
-# Realtime odometry subscriptions: best effort, which matches reliable publishers and the
-# best-effort (sensor-data QoS) ones robot drivers use; a reliable reader ignores the latter.
-REALTIME_ODOM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
-                               reliability=ReliabilityPolicy.BEST_EFFORT)
+# Realtime odometry subscriptions with odom_reliability best_effort: they match reliable
+# publishers and the best-effort (sensor-data QoS) ones robot drivers use, which a reliable
+# reader ignores. Not the default: a best-effort reader of a reliable writer gets no
+# retransmissions, and under load here that cost the respawn test (test_faults) its
+# re-convergence in 4 of 5 runs against 0 of 3 with reliable readers.
+BEST_EFFORT_ODOM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                                  reliability=ReliabilityPolicy.BEST_EFFORT)
+ODOM_RELIABILITY = ('reliable', 'best_effort')
 BRAKE_GAIN = 2.0
 
 _U32 = {'<': struct.Struct('<I'), '>': struct.Struct('>I')}
@@ -145,6 +149,32 @@ def declare_odom_frames(node, world_frame):
     except ValueError as exc:
         name, _, reason = str(exc).partition(': ')
         raise ParameterError(name, reason) from None
+
+
+def declare_odom_qos(node, mode):
+    """Declare odom_reliability; return the QoS of the odometry subscriptions in ``mode``."""
+    value = declare(node, 'odom_reliability', 'reliable', 'realtime: reliability of the '
+                    'odometry subscriptions: reliable, or best_effort to match best-effort '
+                    '(sensor-data QoS) publishers too; lockstep is always reliable',
+                    read_only=True)
+    if value not in ODOM_RELIABILITY:
+        raise ParameterError('odom_reliability', f'must be reliable or best_effort, got '
+                                                 f'{value!r}')
+    return BEST_EFFORT_ODOM_QOS if mode == 'realtime' and value == 'best_effort' \
+        else INPUT_QOS
+
+
+def odom_events(node, topic):
+    """Return subscription event callbacks that name the fix for an incompatible publisher."""
+    from rclpy.event_handler import SubscriptionEventCallbacks
+
+    def incompatible(status):
+        node.get_logger().warning(
+            f'{topic}: a publisher with incompatible QoS is not matched ({status.total_count} '
+            'so far); for a best-effort (sensor-data QoS) odometry publisher set '
+            'odom_reliability:=best_effort (realtime)', throttle_duration_sec=5.0)
+    return SubscriptionEventCallbacks(incompatible_qos=incompatible,
+                                      use_default_callbacks=False)
 
 
 def in_common_frame(sample, frames):

@@ -219,14 +219,16 @@ class FollowerNode(Node):
         self._sat_pub = self.create_publisher(Vector3Stamped, SATURATION_TOPIC, conv.STATE_QOS)
         self._sat_writer = conv.vector_writer('')
         odom = _odometry_type()
-        odom_qos = conv.INPUT_QOS if mode == 'lockstep' else conv.REALTIME_ODOM_QOS
+        odom_qos = conv.declare_odom_qos(self, mode)
         if mode == 'lockstep':
             own_cb, lead_cb = self._on_own_lockstep, self._on_leader_lockstep
         else:
             own_cb, lead_cb = self._on_own_realtime, self._on_leader_realtime
-        self._own_sub = self.create_subscription(odom, 'odom', own_cb, odom_qos, raw=True)
-        self._lead_sub = self.create_subscription(odom, leader_topic, lead_cb, odom_qos,
-                                                  raw=True)
+        self._own_sub = self.create_subscription(odom, 'odom', own_cb, odom_qos, raw=True,
+                                                 event_callbacks=conv.odom_events(self, 'odom'))
+        self._lead_sub = self.create_subscription(
+            odom, leader_topic, lead_cb, odom_qos, raw=True,
+            event_callbacks=conv.odom_events(self, leader_topic))
         self._stamp_clock = conv.StampClock.attach(self) \
             if mode == 'lockstep' and clock_from_odom else None
         self._timer = None

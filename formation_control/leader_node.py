@@ -165,9 +165,9 @@ class LeaderNode(Node):
                                   conv.limit('a_max', a_max), conv.limit('beta_max', beta_max))
         self._path_pub = self.create_publisher(Path, 'path', PATH_QOS)
         cb = self._on_odom_lockstep if mode == 'lockstep' else self._on_odom_realtime
-        self._sub = self.create_subscription(Odometry, 'odom', cb, conv.INPUT_QOS
-                                             if mode == 'lockstep' else conv.REALTIME_ODOM_QOS,
-                                             raw=True)
+        self._sub = self.create_subscription(Odometry, 'odom', cb,
+                                             conv.declare_odom_qos(self, mode), raw=True,
+                                             event_callbacks=conv.odom_events(self, 'odom'))
         self._stamp_clock = conv.StampClock.attach(self) \
             if mode == 'lockstep' and clock_from_odom else None
         self._timer = None

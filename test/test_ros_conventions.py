@@ -1,9 +1,10 @@
 """ROS conventions a robot's stack expects (issue 12, deliverable 5).
 
-* realtime odometry subscriptions match best-effort publishers (robot drivers publish odometry
-  with sensor-data QoS), and odometry in a per-robot frame (REP 105 ``robot2/odom``) is used
-  through its static transform to the common frame: the follower steps and measures the
-  formation from the transformed pose;
+* realtime odometry subscriptions with ``odom_reliability: best_effort`` match best-effort
+  publishers (robot drivers publish odometry with sensor-data QoS; with the default, reliable,
+  the follower names the parameter in a warning), and odometry in a per-robot frame (REP 105
+  ``robot2/odom``) is used through its static transform to the common frame: the follower
+  steps and measures the formation from the transformed pose;
 * ``ros2 param dump``'s service call, get_parameters for every name list_parameters gives,
   answers every parameter of every node (an uninitialized parameter empties the answer).
 """
@@ -54,7 +55,8 @@ def test_follower_steps_on_best_effort_odometry_in_its_own_odom_frame(nodes, ros
     ros = ros_factory(domain)
     frame = (1.0, -0.5, 0.7)
     params = dict(lf.FOLLOWER, use_sim_time=False, mode='realtime', odom_timeout=0.5,
-                  odom_frames=['robot2/odom'], odom_frame_offsets=list(frame))
+                  odom_frames=['robot2/odom'], odom_frame_offsets=list(frame),
+                  odom_reliability='best_effort')
     proc = nodes.start('formation_control.follower_node', '/robot2', params, domain, 'f')
     ros.watch.append(proc)
     lead_pub = ros.node.create_publisher(Odometry, '/robot1/odom', BEST_EFFORT)
@@ -85,6 +87,18 @@ def test_follower_steps_on_best_effort_odometry_in_its_own_odom_frame(nodes, ros
     assert (got.x, got.y) == pytest.approx((want.l, want.psi), abs=1e-9)
     assert proc.stop() == 0
     assert ' 0 braking commands' in proc.output() and 'braking:' not in proc.output()
+
+
+def test_reliable_follower_names_the_fix_for_a_best_effort_publisher(nodes, ros_factory):
+    domain = 90
+    ros = ros_factory(domain)
+    params = dict(lf.FOLLOWER, use_sim_time=False, mode='realtime')
+    proc = nodes.start('formation_control.follower_node', '/robot2', params, domain, 'f')
+    ros.watch.append(proc)
+    ros.node.create_publisher(Odometry, '/robot2/odom', BEST_EFFORT)
+    ros.spin_until(lambda: 'odom_reliability:=best_effort' in proc.output(), 30.0,
+                   'the incompatible-QoS warning')
+    assert proc.stop() == 0
 
 
 def _all_parameters_answered(ros, fqn):
