@@ -43,3 +43,11 @@ def test_twist_stamped_lockstep_equals_offline(tmp_path):
     # the runs are the velocity runs: the commanded speed hit its limit
     v = [math.hypot(s[3], s[4]) for s in offline.states['robot3']]
     assert 0.59 < max(v) <= 0.6 + 1e-9
+
+
+def test_plain_twist_lockstep_equals_offline(tmp_path):
+    # a Twist has no stamp: the simulator takes the first one after each step's odometry
+    path = velocity_scenario(tmp_path, interface='twist', lag=0.0)
+    dds, _ = _run_and_offline([path, '--domain-id', 114], load_scenario(path), 3.0,
+                              tmp_path / 'runs')
+    assert set(dds) == {'robot2', 'robot3'}
