@@ -31,6 +31,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 
 CONSOLE_SCRIPTS = {
     'unicycle_sim': 'sim_nodes.simulator_node:main',
+    'mujoco_sim': 'sim_nodes.mujoco_node:main',
     'leader_trajectory': 'formation_control.nodes.leader_trajectory:main',
     'follower_controller': 'formation_control.nodes.follower_controller:main',
     'recorder': 'formation_control.nodes.recorder:main',
@@ -125,6 +126,8 @@ setup(
         'lz4==4.4.5',
         # formation-sweep runs its cases on a Dask distributed cluster with --scheduler
         'dask[distributed]==2026.8.0',
+        # mujoco_sim: rigid differential-drive bases on MuJoCo's physics
+        'mujoco==4.0.0',
     ],
     extras_require={
         'test': [

@@ -10,7 +10,11 @@ Topics (robot names come from the ``robots`` parameter):
 
 * sub ``/<robot>/cmd_accel`` (geometry_msgs/AccelStamped, dynamic model): a = accel.linear.x,
   β = accel.angular.z, header.stamp = the stamp of the odometry it answers;
-* sub ``/<robot>/cmd_vel`` (geometry_msgs/Twist, kinematic model): v = linear.x, ω = angular.z;
+* sub ``/<robot>/cmd_vel`` (kinematic model; geometry_msgs/TwistStamped, or plain Twist):
+  v = linear.x, ω = angular.z; a TwistStamped's header.stamp names the step it answers, as
+  for cmd_accel. Each robot's ``command_interface`` (accel | twist_stamped | twist) picks its
+  model and topic; empty: accel for the dynamic ``model``, twist for the kinematic one.
+  ``velocity_lag`` (s) gives the kinematic robots a first-order velocity lag (0: ideal);
 * pub ``/<robot>/odom`` (nav_msgs/Odometry): the fields of ``unicycle.odom_fields``;
 * pub ``/clock`` (rosgraph_msgs/Clock, lockstep mode) and ``/unicycle_sim/min_distance``
   (std_msgs/Float64, running minimum distance between robot centres, 1 Hz and at exit);
@@ -36,7 +40,7 @@ import struct
 import sys
 import time
 
-from geometry_msgs.msg import AccelStamped, Twist
+from geometry_msgs.msg import AccelStamped, Twist, TwistStamped
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rcl_interfaces.msg import ParameterType
@@ -77,7 +81,10 @@ ROBOT_FIELDS = {
     'controlled': (True, 'a controller answers this robot: lockstep waits for its commands'),
     'odom_subscribers': (0, 'subscriptions the odometry writer must have matched before the '
                             'run starts (0: one, if the robot is controlled)'),
+    'command_interface': ('', "accel (cmd_accel, dynamic model), twist_stamped or twist "
+                              "(cmd_vel, kinematic model); empty: from 'model'"),
 }
+COMMAND_INTERFACES = ('accel', 'twist_stamped', 'twist')
 ARRAY_LENGTHS = {'pose': 3, 'velocity': 2, 'disturbance_amplitude': 3, 'disturbance_offset': 3}
 
 _TYPE_NAMES = {ParameterType.PARAMETER_BOOL: 'a bool', ParameterType.PARAMETER_INTEGER:
@@ -146,12 +153,13 @@ _LE_STAMP = struct.Struct('<iII').unpack_from
 _LE_DOUBLE = struct.Struct('<d').unpack_from
 
 
-def parse_accel(data):
+def parse_accel(data, msg_type=AccelStamped):
     """Return (stamp_ns, a, beta) of a serialized geometry_msgs/AccelStamped.
 
     Reads only the stamp, accel.linear.x and accel.angular.z of little-endian classic CDR (what
     Fast DDS sends here, ~1 µs against ~12 µs for a full conversion); anything else goes
-    through rclpy's deserializer.
+    through rclpy's deserializer. A geometry_msgs/TwistStamped has the same layout
+    (``parse_twist``: stamp, linear.x = v, angular.z = ω).
     """
     if data[0] == 0 and data[1] == 1 and len(data) >= 16:
         sec, nanosec, length = _LE_STAMP(data, 4)
@@ -160,19 +168,33 @@ def parse_accel(data):
         if offset + 48 <= len(data):
             return (sec * NS_PER_S + nanosec, _LE_DOUBLE(data, offset)[0],
                     _LE_DOUBLE(data, offset + 40)[0])
-    msg = deserialize_message(data, AccelStamped)
+    msg = deserialize_message(data, msg_type)
     stamp = msg.header.stamp
-    return stamp.sec * NS_PER_S + stamp.nanosec, msg.accel.linear.x, msg.accel.angular.z
+    body = msg.accel if msg_type is AccelStamped else msg.twist
+    return stamp.sec * NS_PER_S + stamp.nanosec, body.linear.x, body.angular.z
+
+
+def parse_twist(data):
+    """Return (stamp_ns, v, omega, frame_id) of a serialized geometry_msgs/TwistStamped."""
+    if data[0] == 0 and data[1] == 1 and len(data) >= 16:
+        length = struct.unpack_from('<I', data, 12)[0]
+        frame = bytes(data[16:15 + length]).decode('utf-8', 'replace')
+    else:
+        frame = deserialize_message(data, TwistStamped).header.frame_id
+    return parse_accel(data, TwistStamped) + (frame,)
 
 
 class SimRobot:
     """One simulated robot: dynamics, held command, its odometry buffer and publisher."""
 
     __slots__ = ('name', 'robot', 'controlled', 'odom_subscribers', 'initial_cmd', 'cmd',
-                 'answered_ns', 'last_cmd_wall', 'odom', 'packers', 'pub', 'sub', 'published')
+                 'answered_ns', 'last_cmd_wall', 'odom', 'packers', 'pub', 'sub', 'published',
+                 'interface')
 
-    def __init__(self, name, robot, controlled, odom_subscribers, initial_cmd, world_frame):
+    def __init__(self, name, robot, controlled, odom_subscribers, initial_cmd, world_frame,
+                 interface='accel'):
         self.name = name
+        self.interface = interface
         self.robot = robot
         self.controlled = controlled
         self.odom_subscribers = odom_subscribers
@@ -233,8 +255,10 @@ def _ptype_of(default):
 class SimulatorNode(Node):
     """Simulate N unicycle robots; lockstep (sim owns time) or realtime (wall clock)."""
 
+    NODE_NAME = NODE_NAME
+
     def __init__(self, **kwargs):
-        super().__init__(NODE_NAME, **kwargs)
+        super().__init__(self.NODE_NAME, **kwargs)
         self._declared = set()
         self._read_parameters()
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
@@ -261,7 +285,12 @@ class SimulatorNode(Node):
         self._declared.add(name)
         try:
             if default is None:
-                param = self.declare_parameter(name, Parameter.Type(ptype), desc)
+                # dynamically typed and NOT_SET, not uninitialized: an uninitialized parameter
+                # empties the get_parameters answer of every name asked with it
+                desc.dynamic_typing = True
+                param = self.declare_parameter(name, None, desc)
+                if param.value is not None and param.type_.value != ptype:
+                    raise InvalidParameterTypeException(param, Parameter.Type(ptype))
             else:
                 param = self.declare_parameter(name, default, desc)
         except InvalidParameterTypeException:
@@ -326,6 +355,9 @@ class SimulatorNode(Node):
                                    fp_range=(0.0, 0.99))
         self.slip = d('slip', True, 'model lateral slip (eq. (2) literally); false: rolling '
                       'constraint, planar disturbance projected on the heading')
+        self.velocity_lag = d('velocity_lag', 0.0, 'kinematic robots: time constant of the '
+                              'first-order lag from the commanded to the actual (v, omega) '
+                              '(s, 0: ideal)', fp_range=(0.0, 1e6))
         self.world_frame = d('world_frame', 'world', 'frame_id of the odometry (world frame)')
         if not self.world_frame:
             raise ConfigError('world_frame', 'must be a non-empty string')
@@ -369,6 +401,9 @@ class SimulatorNode(Node):
                 if len(value) != ARRAY_LENGTHS[field]:
                     raise ConfigError(pname, f'must have {ARRAY_LENGTHS[field]} entries, got '
                                              f'{value!r}')
+            if field == 'command_interface' and value not in ('',) + COMMAND_INTERFACES:
+                raise ConfigError(pname, f'must be empty or one of '
+                                         f'{", ".join(COMMAND_INTERFACES)}, got {value!r}')
             if field == 'fluctuation' and value:
                 if len(value) != 2 or any(not abs(v) < 1.0 for v in value):
                     raise ConfigError(pname, f'must be empty or [eps_a, eps_beta] with entries '
@@ -406,18 +441,23 @@ class SimulatorNode(Node):
             if not fluct:
                 fluct = draw_fluctuation(self.seed, name, self.fluctuation_range)
             x, y, th = p['pose']
+            interface = p['command_interface'] or \
+                ('accel' if self.model == 'dynamic' else 'twist')
+            model = 'dynamic' if interface == 'accel' else 'kinematic'
             robot = UnicycleRobot(x, y, th, v=p['velocity'][0], omega=p['velocity'][1],
                                   fluctuation=fluct,
                                   disturbance=Disturbance(p['disturbance_amplitude'],
                                                           p['disturbance_frequency'],
                                                           p['disturbance_phase'],
                                                           p['disturbance_offset']),
-                                  slip=self.slip, model=self.model)
+                                  slip=self.slip, model=model,
+                                  velocity_lag=self.velocity_lag)
             # Kinematic robots keep their initial velocity until commanded; dynamic ones coast.
             initial_cmd = (float(p['velocity'][0]), float(p['velocity'][1])) \
-                if self.model == 'kinematic' else (0.0, 0.0)
+                if model == 'kinematic' else (0.0, 0.0)
             self.robots.append(SimRobot(name, robot, bool(p['controlled']),
-                                        p['odom_subscribers'], initial_cmd, self.world_frame))
+                                        p['odom_subscribers'], initial_cmd, self.world_frame,
+                                        interface))
         self.controlled = [r for r in self.robots if r.controlled]
 
     def _setup_interfaces(self):
@@ -425,9 +465,13 @@ class SimulatorNode(Node):
         lockstep = self.mode == 'lockstep'
         for r in self.robots:
             r.pub = self.create_publisher(Odometry, f'/{r.name}/odom', qos)
-            if self.model == 'dynamic':
+            if r.interface == 'accel':
                 cb = self._accel_callback_lockstep if lockstep else self._accel_callback_realtime
                 r.sub = self.create_subscription(AccelStamped, f'/{r.name}/cmd_accel',
+                                                 self._bind(cb, r), qos, raw=True)
+            elif r.interface == 'twist_stamped':
+                cb = self._stamped_twist_lockstep if lockstep else self._stamped_twist_realtime
+                r.sub = self.create_subscription(TwistStamped, f'/{r.name}/cmd_vel',
                                                  self._bind(cb, r), qos, raw=True)
             else:
                 cb = self._twist_callback_lockstep if lockstep else self._twist_callback_realtime
@@ -646,6 +690,30 @@ class SimulatorNode(Node):
         elif self.running:
             self.ignored_commands += 1
 
+    def _stamped_twist_lockstep(self, r, data):
+        stamp_ns, v, w, frame = parse_twist(data)
+        if not self._frame_ok(r, frame):
+            v = w = math.nan         # refused like a non-finite command: hold the last one
+        self._command_lockstep(r, stamp_ns, v, w)
+
+    def _frame_ok(self, r, frame):
+        """Return whether a TwistStamped frame_id is the robot's base frame (or empty)."""
+        if frame in ('', f'{r.name}/base_link'):
+            return True
+        self.get_logger().warning(f'{r.name}: cmd_vel frame_id {frame!r} is not '
+                                  f"'{r.name}/base_link'", throttle_duration_sec=2.0)
+        return False
+
+    def _command_lockstep(self, r, stamp_ns, u0, u1):
+        """Lockstep: take a stamped command; the stamp must name the awaited step."""
+        if not r.controlled:
+            self._accept_zoh(r, u0, u1)
+        elif stamp_ns == self.t_ns and self.running:
+            if r.answered_ns != stamp_ns:     # else a re-sent answer to re-sent odometry
+                self._answer(r, u0, u1)
+        elif self.running:
+            self.ignored_commands += 1
+
     def _twist_callback_lockstep(self, r, msg):
         if not r.controlled:
             self._accept_zoh(r, msg.linear.x, msg.angular.z)
@@ -710,6 +778,12 @@ class SimulatorNode(Node):
         _, a, b = parse_accel(data)
         self._accept_zoh(r, a, b)
 
+    def _stamped_twist_realtime(self, r, data):
+        _, v, w, frame = parse_twist(data)
+        if not self._frame_ok(r, frame):
+            v = w = math.nan
+        self._accept_zoh(r, v, w)
+
     def _twist_callback_realtime(self, r, msg):
         self._accept_zoh(r, msg.linear.x, msg.angular.z)
 
@@ -729,12 +803,11 @@ class SimulatorNode(Node):
         if self.total_steps is not None:
             dt = min(dt, self.duration - self.sim_time)
         substeps = max(1, int(round(dt / self.integration_step)))
-        kinematic = self.model == 'kinematic'
         timeout = self.cmd_timeout
         for r in self.robots:
             cmd = r.cmd
             if now - r.last_cmd_wall > timeout:
-                if kinematic:
+                if r.robot.model == 'kinematic':
                     cmd = (0.0, 0.0)
                 else:       # brake: a = -2 v, beta = -2 omega
                     x, y, th, vx, vy, w = r.robot.state
@@ -850,6 +923,12 @@ class SimulatorNode(Node):
 
 def main(args=None):
     """Run the unicycle_sim node until SIGINT/SIGTERM; return the exit code."""
+    return serve(SimulatorNode, args)
+
+
+def serve(node_class, args=None):
+    """Run a simulator node of ``node_class`` until SIGINT/SIGTERM; return the exit code."""
+    name = node_class.NODE_NAME
     stop = []
 
     def on_signal(signum, frame):
@@ -860,7 +939,7 @@ def main(args=None):
         # minimum distance (rclpy's handlers shut it down first).
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     except Exception as exc:    # bad --ros-args (e.g. an unreadable params file)
-        print(f'{NODE_NAME}: error: {exc}', file=sys.stderr)
+        print(f'{name}: error: {exc}', file=sys.stderr)
         return 2
     previous = {}
     for signum in (signal.SIGINT, signal.SIGTERM):
@@ -871,9 +950,9 @@ def main(args=None):
     node = None
     try:
         try:
-            node = SimulatorNode()
+            node = node_class()
         except ConfigError as exc:
-            print(f'{NODE_NAME}: error: {exc}', file=sys.stderr)
+            print(f'{name}: error: {exc}', file=sys.stderr)
             return 2
         from rclpy.experimental import EventsExecutor
         executor = EventsExecutor()

@@ -26,8 +26,10 @@ LEADER_NODE = 'leader_trajectory'
 FOLLOWER_NODE = 'follower_controller'
 RECORDER_NODE = 'recorder'
 
+MUJOCO_SIM_NODE = 'mujoco_sim'
 MODULES = {
     'sim': 'sim_nodes.simulator_node',
+    'mujoco_sim': 'sim_nodes.mujoco_node',
     'leader': 'formation_control.nodes.leader_trajectory',
     'follower': 'formation_control.nodes.follower_controller',
     'recorder': 'formation_control.nodes.recorder',
@@ -45,8 +47,9 @@ class NodeSpec:
     """
 
     def __init__(self, label, role, node_name, params, robot=None, namespace='',
-                 respawn=False):
+                 respawn=False, module_key=None):
         self.label = label
+        self.module_key = module_key or role
         self.role = role
         self.node_name = node_name
         self.params = params
@@ -57,7 +60,7 @@ class NodeSpec:
     @property
     def module(self):
         """The Python module run with ``python -m``."""
-        return MODULES[self.role]
+        return MODULES[self.module_key]
 
     @property
     def fqn(self):
@@ -118,6 +121,11 @@ def start_subscribers(scenario, mode):
     return counts
 
 
+def sim_node_name(scenario):
+    """Return the simulator node of the scenario's plant: unicycle_sim or mujoco_sim."""
+    return MUJOCO_SIM_NODE if getattr(scenario, 'plant', 'unicycle') == 'mujoco' else SIM_NODE
+
+
 def sim_params(scenario, mode):
     """Return the unicycle_sim parameters (the orchestrator starts it with autostart false)."""
     subscribers = start_subscribers(scenario, mode)
@@ -134,6 +142,7 @@ def sim_params(scenario, mode):
         'slip': bool(scenario.slip),
         'world_frame': scenario.world_frame,
         'autostart': False,
+        'velocity_lag': float(scenario.velocity_lag),
     })
     if '/clock' in subscribers:
         params['clock_subscribers'] = subscribers['/clock']
@@ -148,7 +157,13 @@ def sim_params(scenario, mode):
         if spec.fluctuation is not None:   # else: drawn by the sim from (seed, name)
             params[f'{name}.fluctuation'] = _floats(spec.fluctuation)
         params[f'{name}.controlled'] = True
+        params[f'{name}.command_interface'] = spec.command_interface
         params[f'{name}.odom_subscribers'] = subscribers[f'/{name}/odom']
+    if getattr(scenario, 'plant', 'unicycle') == 'mujoco':
+        params['physics_step'] = float(scenario.physics_step)
+        for key, value in scenario.base.items():
+            params[f'base.{key}'] = _floats(value) if isinstance(value, (list, tuple)) \
+                else float(value)
     return params
 
 
@@ -172,6 +187,9 @@ def leader_params(scenario, name, mode):
         'trajectory.type': kind,
         'trajectory.start_pose': _floats(spec.pose),
     })
+    params.update(command_params(spec, scenario))
+    params['a_max'] = float(spec.limits[0])
+    params['beta_max'] = float(spec.limits[1])
     defaults = {k: v for k, v in _defaults(TRAJECTORIES[kind].__init__).items()
                 if k not in ('x0', 'y0', 'theta0')}
     for key, default in defaults.items():
@@ -182,6 +200,18 @@ def leader_params(scenario, name, mode):
             params[f'trajectory.{key}'] = float(value)
     for key, default in _defaults(LeaderController.__init__).items():
         params[f'tracking_gains.{key}'] = float(spec.tracking_gains.get(key, default))
+    return params
+
+
+def command_params(spec, scenario=None):
+    """Return a controller's command_interface, v_max, omega_max (and odom_frames) parameters."""
+    params = {'command_interface': spec.command_interface,
+              'v_max': float(spec.velocity_limits[0]),
+              'omega_max': float(spec.velocity_limits[1])}
+    frames = getattr(scenario, 'odom_frames', None)
+    if frames:
+        params['odom_frames'] = list(frames)
+        params['odom_frame_offsets'] = [float(v) for pose in frames.values() for v in pose]
     return params
 
 
@@ -227,6 +257,7 @@ def follower_params(scenario, name, mode):
         'mode': mode,
         'world_frame': scenario.world_frame,
     })
+    params.update(command_params(spec, scenario))
     params['transition_time'] = float(getattr(spec, 'transition_time', 3.0))
     schedule = list(getattr(spec, 'schedule', []) or [])
     if schedule:      # formation changes: parallel arrays, one entry per change
@@ -256,7 +287,9 @@ def recorder_params(scenario, mode, output, compression=None):
 
 def node_plan(scenario, mode, bag_dir, compression=None):
     """Return the NodeSpecs of a run: simulator, leaders, followers, recorder (start order)."""
-    plan = [NodeSpec(SIM_NODE, 'sim', SIM_NODE, sim_params(scenario, mode))]
+    sim = sim_node_name(scenario)
+    plan = [NodeSpec(sim, 'sim', sim, sim_params(scenario, mode),
+                     module_key='mujoco_sim' if sim == MUJOCO_SIM_NODE else 'sim')]
     for name in scenario.leaders:
         plan.append(NodeSpec(f'{name}_{LEADER_NODE}', 'leader', LEADER_NODE,
                              leader_params(scenario, name, mode), robot=name,

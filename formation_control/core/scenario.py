@@ -15,6 +15,9 @@ before anything starts. Angles may be written as numbers or as simple expression
     robot_radius: 0.05          # r, reference-point offset (m)
     slip: true                  # eq. (2) literally (lateral slip) or the no-slip model
     world_frame: world
+    velocity_lag: 0.0           # s, first-order lag of velocity-commanded bases (0: ideal)
+    odom_frames:                # odometry frames accepted beside world_frame (REP 105)
+      robot2/odom: {x: 0.0, y: 0.0, theta: 0.0}   # the frame's pose in world_frame
     controllers:                # gains per controller type (defaults: the paper's values)
       dit_smc_ndob: {K: [2.0, 2.0]}
     robots:
@@ -27,10 +30,18 @@ before anything starts. Angles may be written as numbers or as simple expression
         initial: {l: 0.5, psi: 3.2*pi/4, theta: 0.0}   # or pose: {x, y, theta}
         desired: {l: 0.13, psi: pi/2}
         schedule: [{t: 15.0, l: 0.2, psi: 2*pi/3}]     # optional formation changes
+        command_interface: accel   # accel | twist_stamped | twist (cmd_vel, velocity mode)
+        limits: {a_max: .inf, beta_max: .inf, v_max: .inf, omega_max: .inf}
         transition_time: 3.0                           # s, minimum-jerk to each new target
         controller: dit_smc_ndob
         disturbance: {amplitude: [0.2, 0.2, 0.2], frequency: 0.5}
     record: {topics: []}        # empty: every topic
+
+Plants (doc/real_bases.md): ``plant: unicycle`` (default, unicycle_sim) or ``plant: mujoco``
+(mujoco_sim: every robot a MuJoCo differential-drive base taking velocity commands, its
+``command_interface`` twist_stamped unless given) with ``base: {wheel_radius: 0.033, ...}``
+(sim_nodes.mujoco_base.DEFAULTS) and ``physics_step: 0.0005`` (s).
+
 
 Optional hosts (formation_control.orchestration.hosts, doc/hosts.md): ``host: NAME`` per
 robot (default ``local``: this machine's own network) and, at the top level::
@@ -59,6 +70,7 @@ from formation_control.controllers import CONTROLLERS, ParameterError
 from formation_control.core.input_limits import (
     AliasLimitMixin, check_robot_name, check_run_name, InputLimitError, read_limited_text)
 from formation_control.core.trajectories import TRAJECTORIES
+from formation_control.core.velocity_command import COMMAND_INTERFACES
 
 
 class ScenarioError(ValueError):
@@ -154,6 +166,8 @@ class RobotSpec:
         self.schedule = []            # [(t, l_d, psi_d)] formation changes
         self.transition_time = 3.0    # s, minimum-jerk transition to a new target
         self.host = 'local'           # the host its controller runs on (orchestration.hosts)
+        self.command_interface = 'accel'   # accel | twist_stamped | twist (command_output)
+        self.velocity_limits = (math.inf, math.inf)   # v_max (m/s), omega_max (rad/s)
 
 
 class Scenario:
@@ -170,6 +184,11 @@ class Scenario:
         self.robot_radius = 0.05
         self.slip = True
         self.world_frame = 'world'
+        self.velocity_lag = 0.0       # s, first-order lag of velocity-commanded bases
+        self.plant = 'unicycle'       # unicycle (unicycle_sim) | mujoco (mujoco_sim)
+        self.base = {}                # mujoco: base geometry (sim_nodes.mujoco_base.DEFAULTS)
+        self.physics_step = 0.0005    # mujoco: MuJoCo's timestep (s)
+        self.odom_frames = {}         # frame -> (x, y, theta) in world_frame (real robots)
         self.controllers = {}
         self.robots = {}
         self.record_topics = []
@@ -245,10 +264,12 @@ class _UniqueKeyLoader(AliasLimitMixin, yaml.SafeLoader):
 
 _TOP = {'name', 'description', 'duration', 'control_period', 'integration_step', 'time_mode',
         'seed', 'fluctuation_range', 'robot_radius', 'slip', 'world_frame', 'controllers',
-        'robots', 'record', 'hosts', 'network'}
+        'robots', 'record', 'hosts', 'network', 'velocity_lag', 'plant', 'base',
+        'physics_step', 'odom_frames'}
+PLANTS = ('unicycle', 'mujoco')
 _ROBOT = {'leader', 'trajectory', 'tracking_gains', 'pose', 'initial', 'velocity', 'desired',
           'controller', 'gains', 'limits', 'disturbance', 'fluctuation', 'odom_timeout',
-          'respawn', 'schedule', 'transition_time', 'host'}
+          'respawn', 'schedule', 'transition_time', 'host', 'command_interface'}
 
 
 def load_scenario(path):
@@ -323,6 +344,16 @@ def parse_scenario(data):
     if not isinstance(slip, bool):
         raise ScenarioError('slip', f'must be true or false, got {slip!r}')
     sc.slip = slip
+    sc.velocity_lag = number(data.get('velocity_lag', 0.0), 'velocity_lag', 0.0,
+                             allow_equal=True)
+    _parse_plant(sc, data)
+    frames = _mapping(data.get('odom_frames', {}) or {}, 'odom_frames')
+    for frame, pose in frames.items():
+        pose = _mapping(pose, f'odom_frames.{frame}')
+        _only(pose, {'x', 'y', 'theta'}, f'odom_frames.{frame}')
+        sc.odom_frames[str(frame)] = tuple(
+            number(pose.get(k, 0.0), f'odom_frames.{frame}.{k}', expression=(k == 'theta'))
+            for k in ('x', 'y', 'theta'))
     sc.world_frame = data.get('world_frame', 'world')
     if not isinstance(sc.world_frame, str) or not sc.world_frame:
         raise ScenarioError('world_frame', 'must be a non-empty string')
@@ -341,6 +372,14 @@ def parse_scenario(data):
             raise ScenarioError('robots', str(exc)) from None
         specs[name] = _parse_robot(sc, name, _mapping(rdata, f'robots.{name}'))
     sc.robots = _order_and_place(sc, specs)
+    if sc.plant == 'mujoco':      # MuJoCo bases take velocity commands
+        for name, spec in sc.robots.items():
+            if 'command_interface' not in robots[name]:
+                spec.command_interface = 'twist_stamped'
+            elif spec.command_interface == 'accel':
+                raise ScenarioError(f'robots.{name}.command_interface',
+                                    'plant mujoco takes velocity commands (twist_stamped or '
+                                    "twist), got 'accel'")
     if not sc.leaders:
         raise ScenarioError('robots', 'no robot has a trajectory: one leader is needed')
     record = _mapping(data.get('record', {}) or {}, 'record')
@@ -471,6 +510,29 @@ def _parse_hosts(sc, data, robots):
         'multicast': multicast, 'partitions': cuts}
 
 
+def _parse_plant(sc, data):
+    """Read plant, base and physics_step (the MuJoCo base of plant: mujoco)."""
+    sc.plant = data.get('plant', 'unicycle')
+    if sc.plant not in PLANTS:
+        raise ScenarioError('plant', f'must be one of {", ".join(PLANTS)}, got {sc.plant!r}')
+    for key in ('base', 'physics_step'):
+        if key in data and sc.plant != 'mujoco':
+            raise ScenarioError(key, 'only plant: mujoco takes it')
+    if sc.plant != 'mujoco':
+        return
+    base = _mapping(data.get('base', {}) or {}, 'base')
+    from sim_nodes.mujoco_base import check_geometry
+    try:
+        geometry = check_geometry(base)
+    except ValueError as exc:
+        key, _, reason = str(exc).partition(': ')
+        raise ScenarioError(f'base.{key}', reason) from None
+    sc.base = {k: v for k, v in geometry.items() if k in base}
+    sc.physics_step = number(data.get('physics_step', sc.physics_step), 'physics_step', 0.0)
+    if sc.physics_step > sc.control_period:
+        raise ScenarioError('physics_step', 'must not exceed control_period')
+
+
 def _parse_controllers(sc, table):
     _mapping(table, 'controllers')
     for kind, gains in table.items():
@@ -523,6 +585,19 @@ def _parse_robot(sc, name, d):
         _only(pose, {'x', 'y', 'theta'}, f'{key}.pose')
         spec.pose = tuple(number(pose.get(k, 0.0), f'{key}.pose.{k}', expression=(k == 'theta'))
                           for k in ('x', 'y', 'theta'))
+    if 'command_interface' in d:
+        spec.command_interface = d['command_interface']
+        if spec.command_interface not in COMMAND_INTERFACES:
+            raise ScenarioError(f'{key}.command_interface',
+                                f'must be one of {", ".join(COMMAND_INTERFACES)}, got '
+                                f'{spec.command_interface!r}')
+    if 'limits' in d:
+        lim = _mapping(d['limits'], f'{key}.limits')
+        _only(lim, {'a_max', 'beta_max', 'v_max', 'omega_max'}, f'{key}.limits')
+        spec.limits = tuple(_limit(lim.get(k, math.inf), f'{key}.limits.{k}')
+                            for k in ('a_max', 'beta_max'))
+        spec.velocity_limits = tuple(_limit(lim.get(k, math.inf), f'{key}.limits.{k}')
+                                     for k in ('v_max', 'omega_max'))
     if 'respawn' in d:
         if not isinstance(d['respawn'], bool):
             raise ScenarioError(f'{key}.respawn', 'must be true or false')
@@ -612,11 +687,6 @@ def _parse_follower(sc, spec, d, key):
                                                    **spec.gains))
     except ParameterError as exc:
         raise ScenarioError(f'{key}.gains.{exc.name}', exc.reason) from None
-    if 'limits' in d:
-        lim = _mapping(d['limits'], f'{key}.limits')
-        _only(lim, {'a_max', 'beta_max'}, f'{key}.limits')
-        spec.limits = tuple(_limit(lim.get(k, math.inf), f'{key}.limits.{k}')
-                            for k in ('a_max', 'beta_max'))
     if 'odom_timeout' in d:
         spec.odom_timeout = number(d['odom_timeout'], f'{key}.odom_timeout', 0.0)
     if 'transition_time' in d:

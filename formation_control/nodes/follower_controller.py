@@ -5,7 +5,9 @@ A thin wrapper around ``formation_control.core.follower.Follower``: it reads its
 acceleration command on ``cmd_accel`` and the controller's internals on ``formation/measured``,
 ``formation/desired``, ``formation/error``, ``formation/sliding`` and
 ``formation/disturbance_estimate`` (geometry_msgs/Vector3Stamped, x = l channel, y = ψ
-channel), every message stamped with the odometry stamp it was computed from.
+channel), every message stamped with the odometry stamp it was computed from. With
+``command_interface`` twist_stamped / twist it also drives a velocity-commanded base on
+``cmd_vel`` (formation_control.ros.command_output).
 
 Time modes (parameter ``mode``):
 
@@ -32,6 +34,7 @@ from rclpy.node import Node
 from rclpy.validate_topic_name import validate_topic_name
 
 from formation_control.ros import conversions as conv
+from formation_control.ros.command_output import CommandOutput, declare_command_parameters
 from formation_control.controllers import CONTROLLERS, make_controller, ParameterError
 from formation_control.core.follower import Follower
 from formation_control.core.geometry import RobotMeasurement
@@ -139,6 +142,7 @@ class FollowerNode(Node):
         beta_max = d(self, 'beta_max', conv.INF, 'angular acceleration limit (rad/s^2, > 0, '
                      'inf allowed)', lo=0.0, hi=conv.INF,
                      check=lambda v: conv.limit('beta_max', v))
+        interface, v_max, omega_max = declare_command_parameters(self)
         odom_timeout = d(self, 'odom_timeout', 0.5, 'odometry older than this (s) is stale '
                          '(realtime: brake)', lo=0.0, hi=conv.INF,
                          check=lambda v: conv.finite('odom_timeout', v, 0.0))
@@ -178,6 +182,7 @@ class FollowerNode(Node):
 
         # --- state
         self._reader = conv.OdometryReader(world)
+        self._frames = conv.declare_odom_frames(self, world)
         self._throttle = conv.Throttle(2.0)
         self._own = None          # latest OdometrySample of this robot
         self._own_meas = None
@@ -187,7 +192,6 @@ class FollowerNode(Node):
         self._lead_meas = None
         self._lead_problem = None
         self._done_ns = None      # stamp of the last command (computed or braking)
-        self._cached = (0, 0.0, 0.0)
         self._cpu0 = None         # process CPU time at the first step
         self.steps = 0            # controller steps taken
         self.brakes = 0           # braking commands sent
@@ -204,10 +208,10 @@ class FollowerNode(Node):
 
         # --- interfaces
         base = f'{robot}/base_link' if robot else 'base_link'
-        self._accel = conv.accel_writer(base)
+        self._out = CommandOutput(self, interface, base, self.period_ns / 1e9, v_max,
+                                  omega_max, controller.a_max, controller.beta_max)
         self._vectors = [conv.vector_writer('') for _ in FORMATION_TOPICS]
         from geometry_msgs.msg import AccelStamped, Vector3Stamped
-        self._cmd_pub = self.create_publisher(AccelStamped, 'cmd_accel', conv.STATE_QOS)
         self._formation_pubs = [
             self.create_publisher(Vector3Stamped, f'formation/{name}', conv.STATE_QOS)
             for name in FORMATION_TOPICS]
@@ -215,13 +219,16 @@ class FollowerNode(Node):
         self._sat_pub = self.create_publisher(Vector3Stamped, SATURATION_TOPIC, conv.STATE_QOS)
         self._sat_writer = conv.vector_writer('')
         odom = _odometry_type()
+        odom_qos = conv.declare_odom_qos(self, mode)
         if mode == 'lockstep':
             own_cb, lead_cb = self._on_own_lockstep, self._on_leader_lockstep
         else:
             own_cb, lead_cb = self._on_own_realtime, self._on_leader_realtime
-        self._own_sub = self.create_subscription(odom, 'odom', own_cb, conv.INPUT_QOS, raw=True)
-        self._lead_sub = self.create_subscription(odom, leader_topic, lead_cb, conv.INPUT_QOS,
-                                                  raw=True)
+        self._own_sub = self.create_subscription(odom, 'odom', own_cb, odom_qos, raw=True,
+                                                 event_callbacks=conv.odom_events(self, 'odom'))
+        self._lead_sub = self.create_subscription(
+            odom, leader_topic, lead_cb, odom_qos, raw=True,
+            event_callbacks=conv.odom_events(self, leader_topic))
         self._stamp_clock = conv.StampClock.attach(self) \
             if mode == 'lockstep' and clock_from_odom else None
         self._timer = None
@@ -237,7 +244,8 @@ class FollowerNode(Node):
         self.add_on_set_parameters_callback(self._validate_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
         self.get_logger().info(
-            f'{kind} follower of {leader_topic} ({mode}, T = {self.period_ns / 1e9:g} s, '
+            f'{kind} follower of {leader_topic} ({mode}, {interface}, '
+            f'T = {self.period_ns / 1e9:g} s, '
             f'desired l = {l_d:g} m, psi = {psi_d:g} rad)')
 
     def _declare_schedule(self):
@@ -285,10 +293,10 @@ class FollowerNode(Node):
             l50, l99 = period_percentiles(self._latency, (0.5, 0.99))
             report['latency_s'] = {'p50': l50, 'p99': l99, 'count': measured}
         ns = self.get_namespace().rstrip('/')
-        counts = [('cmd_accel', self.commands_sent)]
-        counts += [(f'formation/{name}', self.steps) for name in FORMATION_TOPICS]
-        counts.append((SATURATION_TOPIC, self.saturated))
-        report['published'] = {f'{ns}/{topic}': n for topic, n in counts}
+        counts = self._out.counts(ns)
+        counts += [(f'{ns}/formation/{name}', self.steps) for name in FORMATION_TOPICS]
+        counts.append((f'{ns}/{SATURATION_TOPIC}', self.saturated))
+        report['published'] = dict(counts)
         return report
 
     def summary(self, report=None):
@@ -324,21 +332,20 @@ class FollowerNode(Node):
         except ValueError as exc:
             self._warn(f'bad-{who}', f'ignoring {who} odometry: {exc}')
             return None
+        sample = conv.in_common_frame(sample, self._frames)
         if not sample.frame_ok:
             self._warn(f'frame-{who}', f'{who} odometry has frame_id {sample.frame_id!r}, '
                                        f'expected {self.world_frame!r}: braking')
         return sample
 
-    def _publish_command(self, stamp, a, b, cache=True):
-        if cache:
-            self._cached = (stamp, a, b)
+    def _publish_command(self, stamp, a, b, meas, braking=False, cache=True):
         self.commands_sent += 1
-        self._cmd_pub.publish(self._accel.data(stamp, a, 0.0, 0.0, 0.0, 0.0, b))
+        v, w = (None, None) if meas is None else (meas.v, meas.omega)
+        self._out.send(stamp, a, b, v, w, braking, cache)
 
     def _republish(self):
-        stamp, a, b = self._cached
         self.commands_sent += 1
-        self._cmd_pub.publish(self._accel.data(stamp, a, 0.0, 0.0, 0.0, 0.0, b))
+        self._out.resend()
 
     def _brake(self, stamp, meas, reason, cache=True):
         if meas is None:
@@ -346,14 +353,14 @@ class FollowerNode(Node):
         else:
             a, b = self.follower.brake(meas)
         self.brakes += 1
-        self._publish_command(stamp, a, b, cache)
+        self._publish_command(stamp, a, b, meas, True, cache)
         self._warn(conv.warning_key(reason), f'braking: {reason}')
 
     def _step(self, stamp):
         """Step the controller with the held pair (both usable) and publish everything."""
         fol = self.follower
         a, b, problem = fol.command(self._lead_meas, self._own_meas, stamp / 1e9)
-        self._publish_command(stamp, a, b)
+        self._publish_command(stamp, a, b, self._own_meas, problem is not None)
         if problem is not None:
             self.brakes += 1
             self._warn('cmd-' + problem.split()[0], f'braking: {problem}')
@@ -537,7 +544,7 @@ class FollowerNode(Node):
                 out[name] = conv.finite(name, value, 0.0)
             elif name == 'desired_psi':
                 out[name] = conv.finite(name, value)
-            elif name in ('a_max', 'beta_max'):
+            elif name in ('a_max', 'beta_max', 'v_max', 'omega_max'):
                 out[name] = conv.limit(name, value)
             elif name == 'odom_timeout':
                 out[name] = conv.finite(name, value, 0.0)
@@ -579,6 +586,8 @@ class FollowerNode(Node):
             ctrl.a_max = changes['a_max']
         if 'beta_max' in changes:
             ctrl.beta_max = changes['beta_max']
+        self._out.set_limits(**{k: v for k, v in changes.items()
+                                if k in ('a_max', 'beta_max', 'v_max', 'omega_max')})
         if 'odom_timeout' in changes:
             self._odom_timeout_ns = int(changes['odom_timeout'] * 1e9)
         if 'l_min' in changes:
