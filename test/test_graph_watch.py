@@ -85,11 +85,8 @@ def _types():
      r'/robot2/follower_controller may command robot2\)'),
     (41, 'rogue', '/robot3', '/robot3/cmd_vel', 'Twist',
      'an unexpected publisher on /robot3/cmd_vel: /robot3/rogue'),
-    # a second node with the controller's name: its endpoint was seen without its node's
-    # name for over a second in one of two tries, then it is reported as unknown
     (42, 'follower_controller', '/robot2', '/robot2/cmd_accel', 'AccelStamped',
-     r'(2 publishers named /robot2/follower_controller on|an unexpected publisher on '
-     r'/robot2/cmd_accel: a node whose name is not known)'),
+     r'2 publishers named /robot2/follower_controller on'),
     (43, 'unicycle_sim', '/', '/robot1/odom', 'Odometry',
      r'2 nodes named /unicycle_sim on ROS_DOMAIN_ID=43 \(another run on this domain\)'),
     (44, 'plotter', '/', '/robot1/odom', 'Odometry',
@@ -112,6 +109,11 @@ def test_an_intruder_during_the_run_fails_it(launcher, domain, name, namespace, 
         intruder.close()
     code, out, err = orch.wait(60)
     assert code == 1, err
+    # a foreign endpoint can show in the graph before its node's name does (seen under load
+    # for over a second): it is reported at once, as a publisher of unknown name
+    if topic.endswith(('/cmd_accel', '/cmd_vel')):
+        reason = (f'({reason}|an unexpected publisher on {re.escape(topic)}: a node whose '
+                  'name is not known)')
     assert re.search(reason, err), err
     assert 'Traceback' not in err
     metrics = json.loads((orch.run_dir() / 'metrics.json').read_text())

@@ -63,16 +63,18 @@ def ports_in_use(domain_id):
     return False
 
 
-PROBE_WAIT = 1.0     # s of discovery before the graph of a busy domain is read
+PROBE_WAIT = 3.0     # s to discover a busy domain's publishers (well under 1 s when idle)
+PROBE_POLL = 0.1     # s between looks at the graph
 IGNORED_TOPICS = ('/rosout', '/parameter_events')   # every rclpy node publishes these
 
 
 def publishers_on(domain_id, wait=PROBE_WAIT):
     """Return [(topic, node fqn)] of the publishers seen on ``domain_id`` within ``wait`` s.
 
-    Joins the domain with its own rclpy context and node for ``wait`` seconds (discovery on one
-    machine: well under a second), then reads the graph; /rosout and /parameter_events, which
-    every node publishes, do not count.
+    Joins the domain with its own rclpy context and node and looks at the graph every
+    PROBE_POLL s: it returns as soon as a publisher shows (discovery on a loaded machine can
+    take well over a second, so a single look after a fixed sleep missed them), or [] after
+    ``wait`` s. /rosout and /parameter_events, which every node publishes, do not count.
     """
     import rclpy
     import time
@@ -82,14 +84,18 @@ def publishers_on(domain_id, wait=PROBE_WAIT):
         node = rclpy.create_node(f'_formation_run_probe_{os.getpid()}', context=context,
                                  start_parameter_services=False, enable_rosout=False)
         try:
-            time.sleep(wait)
-            found = []
-            for topic, _ in node.get_topic_names_and_types():
-                if topic in IGNORED_TOPICS:
-                    continue
-                for info in node.get_publishers_info_by_topic(topic):
-                    found.append((topic, f'{info.node_namespace.rstrip("/")}/{info.node_name}'))
-            return sorted(found)
+            deadline = time.monotonic() + wait
+            while True:
+                found = []
+                for topic, _ in node.get_topic_names_and_types():
+                    if topic in IGNORED_TOPICS:
+                        continue
+                    for info in node.get_publishers_info_by_topic(topic):
+                        found.append((topic,
+                                      f'{info.node_namespace.rstrip("/")}/{info.node_name}'))
+                if found or time.monotonic() >= deadline:
+                    return sorted(found)
+                time.sleep(PROBE_POLL)
         finally:
             node.destroy_node()
     finally:
