@@ -36,7 +36,7 @@ from formation_control.analysis import export, offline_bag
 from formation_control.bag import BagWriter, message_definition, open_bag
 from formation_control.bench import analysis as bench_analysis
 from formation_control.core.metrics import METRIC_KEYS
-from formation_control.orchestration.orchestrator import effective_scenario
+from formation_control.orchestration.run_setup import effective_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / 'config' / 'scenarios' / 'paper_circle.yaml'

@@ -186,13 +186,13 @@ def test_the_simulator_waits_for_every_reader_of_its_first_messages(scenario):
 
 def test_start_subscribers_match_the_expected_graph():
     """A chain (robot3 follows robot2) with a topic list: the counts the graph implies."""
-    from formation_control.orchestration import orchestrator
+    from formation_control.orchestration import graph
     data = yaml.safe_load(PAPER.read_text(encoding='utf-8'))
     data['robots']['robot3']['leader'] = 'robot2'
     data['record'] = {'topics': ['/robot2/odom', '/robot3/cmd_accel']}
     chain = parse_scenario(data)
     plan = node_params.node_plan(chain, 'realtime', '/tmp/bag')
-    edges = orchestrator.expected_graph(chain, plan, 'realtime')
+    edges = graph.expected_graph(chain, plan, 'realtime')
     counts = node_params.start_subscribers(chain, 'realtime')
     for name in chain.robots:
         topic = f'/{name}/odom'

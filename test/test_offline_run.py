@@ -22,7 +22,7 @@ import yaml
 from formation_control.core import closed_loop
 from formation_control.orchestration import offline_run
 from formation_control.bag import open_bag
-from formation_control.orchestration.orchestrator import recorder_topics
+from formation_control.orchestration.graph import recorder_topics
 from formation_control.core.scenario import load_scenario, parse_scenario
 
 ROOT = Path(__file__).resolve().parents[1]

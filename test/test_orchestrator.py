@@ -32,6 +32,10 @@ import yaml
 
 from formation_control.core import closed_loop
 from formation_control.orchestration import orchestrator
+from formation_control.orchestration import summary
+from formation_control.orchestration import run_setup
+from formation_control.orchestration import errors
+from formation_control.orchestration import dds_env
 from formation_control.orchestration import host_plan
 from formation_control.core.metrics import METRIC_KEYS
 from formation_control.core.scenario import load_scenario
@@ -50,7 +54,7 @@ TYPES = {'odom': 'nav_msgs/msg/Odometry', 'cmd_accel': 'geometry_msgs/msg/AccelS
 
 # UDP only on one machine: FASTDDS_BUILTIN_TRANSPORTS=UDPv4 with the SUBNET discovery range.
 # Under LOCALHOST rmw_fastrtps adds shared memory whatever the builtin transports say (see
-# orchestrator.discovery_range), and a SIGKILLed process leaves its ports in /dev/shm: its peers
+# dds_env.discovery_range), and a SIGKILLed process leaves its ports in /dev/shm: its peers
 # then stalled 0.3 s (the likely cause, not proven, of a node that once hung at start in CI).
 # 4 MiB socket buffers, as across hosts (host_plan.UDP_TRANSPORTS).
 UDP_ONLY = {'FASTDDS_BUILTIN_TRANSPORTS': host_plan.UDP_TRANSPORTS,
@@ -193,17 +197,17 @@ def _pid_of(out_dir, label):
 # --- pure parts ---------------------------------------------------------------------------------
 
 def test_discovery_range_comes_from_the_option_the_variable_or_localhost(capsys):
-    assert orchestrator.discovery_range(None, {}) == 'LOCALHOST'
+    assert dds_env.discovery_range(None, {}) == 'LOCALHOST'
     env = {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'SUBNET', 'FASTDDS_BUILTIN_TRANSPORTS': 'UDPv4'}
-    assert orchestrator.discovery_range(None, env) == 'SUBNET'
-    assert orchestrator.discovery_range('OFF', env) == 'OFF'
+    assert dds_env.discovery_range(None, env) == 'SUBNET'
+    assert dds_env.discovery_range('OFF', env) == 'OFF'
     assert capsys.readouterr().err == ''
-    with pytest.raises(orchestrator.UsageError, match='ROS_AUTOMATIC_DISCOVERY_RANGE=.LAN.'):
-        orchestrator.discovery_range(None, {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LAN'})
+    with pytest.raises(errors.UsageError, match='ROS_AUTOMATIC_DISCOVERY_RANGE=.LAN.'):
+        dds_env.discovery_range(None, {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LAN'})
     # UDP asked for under LOCALHOST: rmw_fastrtps would add shared memory anyway
-    assert orchestrator.discovery_range('LOCALHOST', env) == 'LOCALHOST'
+    assert dds_env.discovery_range('LOCALHOST', env) == 'LOCALHOST'
     assert 'warning' in capsys.readouterr().err
-    orchestrator.discovery_range('LOCALHOST', {'FASTDDS_BUILTIN_TRANSPORTS': 'SHM'})
+    dds_env.discovery_range('LOCALHOST', {'FASTDDS_BUILTIN_TRANSPORTS': 'SHM'})
     assert capsys.readouterr().err == ''
 
 
@@ -223,12 +227,12 @@ def test_a_teardown_hang_is_a_warning_and_other_unclean_stops_are_problems():
 
 
 def test_overrides_are_validated_and_written(tmp_path):
-    sc, data, overrides = orchestrator.effective_scenario(PAPER, 'realtime', 2.5, 'smc')
+    sc, data, overrides = run_setup.effective_scenario(PAPER, 'realtime', 2.5, 'smc')
     assert overrides == {'time_mode': 'realtime', 'duration': 2.5, 'controller': 'smc'}
     assert sc.time_mode == 'realtime' and sc.duration == 2.5
     assert {sc.robots[f].controller for f in sc.followers} == {'smc'}
     path = tmp_path / 'scenario.yaml'
-    path.write_text(orchestrator.scenario_file_text(PAPER, data, overrides))
+    path.write_text(run_setup.scenario_file_text(PAPER, data, overrides))
     again = load_scenario(path)
     reference = load_scenario(PAPER).with_controller('smc')
     for f in sc.followers:
@@ -237,13 +241,13 @@ def test_overrides_are_validated_and_written(tmp_path):
     assert again.duration == 2.5 and again.time_mode == 'realtime'
     assert PAPER.read_text().splitlines()[0] in path.read_text()   # the input, quoted
     same = tmp_path / 'same.yaml'
-    _, data, none = orchestrator.effective_scenario(PAPER)
-    same.write_text(orchestrator.scenario_file_text(PAPER, data, none))
+    _, data, none = run_setup.effective_scenario(PAPER)
+    same.write_text(run_setup.scenario_file_text(PAPER, data, none))
     assert none == {} and same.read_text().endswith(PAPER.read_text())
-    with pytest.raises(orchestrator.UsageError, match='duration'):
-        orchestrator.effective_scenario(PAPER, duration=0.001)
-    with pytest.raises(orchestrator.UsageError, match='unknown controller'):
-        orchestrator.effective_scenario(PAPER, controller='pid')
+    with pytest.raises(errors.UsageError, match='duration'):
+        run_setup.effective_scenario(PAPER, duration=0.001)
+    with pytest.raises(errors.UsageError, match='unknown controller'):
+        run_setup.effective_scenario(PAPER, controller='pid')
 
 
 def test_params_files_read_back_exactly_through_rcl(tmp_path):
@@ -659,7 +663,7 @@ def test_respawn_keeps_the_run_going(launcher, tmp_path):
     # and the new process's formation topics until the recorder matched its writers) are a
     # note of the summary, not a loss that fails the run
     partial = np.zeros(len(series.t), dtype=bool)
-    for key in orchestrator.SERIES_KEYS:
+    for key in summary.SERIES_KEYS:
         partial |= np.isnan(getattr(series, key))
     lacking = 3000 - len(series.t) + int(partial.sum())
     assert ('robot3: ' in out and 'lack data in the bag' in out) == (lacking > 0), out

@@ -166,9 +166,9 @@ def test_the_bag_writer_on_a_full_disk(small_disk):
                                           ({'FASTDDS_BUILTIN_TRANSPORTS': 'UDPv4'}, False)])
 def test_the_run_profile_sets_a_100_ms_writer_heartbeat(tmp_path, environ, shm):
     """Fast DDS's default 3 s heartbeat made each exit flush wait ~2 s (the 9 s stop)."""
-    from formation_control.orchestration import orchestrator
+    from formation_control.orchestration import dds_env
     import xml.etree.ElementTree as ET
-    path = orchestrator.fastdds_profile(tmp_path, environ)
+    path = dds_env.fastdds_profile(tmp_path, environ)
     ns = {'f': 'http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles'}
     root = ET.parse(path).getroot()
     writer = root.find('f:profiles/f:data_writer', ns)
@@ -177,5 +177,5 @@ def test_the_run_profile_sets_a_100_ms_writer_heartbeat(tmp_path, environ, shm):
     assert (int(period.find('f:sec', ns).text), int(period.find('f:nanosec', ns).text)) == \
         (0, 100_000_000)
     assert (root.find('f:profiles/f:transport_descriptors', ns) is not None) == shm
-    assert orchestrator.fastdds_profile(
+    assert dds_env.fastdds_profile(
         tmp_path / 'x', dict(environ, FASTRTPS_DEFAULT_PROFILES_FILE='/own.xml')) is None

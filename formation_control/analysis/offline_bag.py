@@ -90,7 +90,7 @@ def write_offline_bag(run_dir: Union[str, Path], scenario_path: Union[str, Path]
     Returns (Scenario, bag path, message count).
     """
     from formation_control.bag import BagWriter, qos_profile, qos_profiles_yaml
-    from formation_control.orchestration.orchestrator import effective_scenario, scenario_file_text
+    from formation_control.orchestration.run_setup import effective_scenario, scenario_file_text
     scenario, data, overrides = effective_scenario(scenario_path, duration=duration,
                                                    controller=controller)
     run_dir = Path(run_dir)

@@ -28,6 +28,8 @@ import time
 from formation_control.analysis import runs as run_analysis
 from formation_control.analysis import offline_bag
 from formation_control.bag import BagWriter, cdr, qos_profile, qos_profiles_yaml
+from formation_control.orchestration import run_setup, summary
+from formation_control.orchestration.errors import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK
 from formation_control.core.closed_loop import build_leader, min_distance, simulate
 from formation_control.analysis.runs import MIN_DISTANCE_TOPIC
 
@@ -144,13 +146,12 @@ def run_offline(args, scenario, data, overrides, out=sys.stdout, err=sys.stderr)
     """Run ``scenario`` offline into a new run directory; print the summary; return exit code.
 
     ``args`` is formation-run's parsed command line (``scenario``, ``out``, ``compression``,
-    ``quiet``); ``data``/``overrides`` as returned by orchestrator.effective_scenario.
+    ``quiet``); ``data``/``overrides`` as returned by run_setup.effective_scenario.
     """
-    from formation_control.orchestration import orchestrator as orc
-    run_dir = orc.make_run_dir(args.out, scenario.name, MODE, datetime.datetime.now())
+    run_dir = run_setup.make_run_dir(args.out, scenario.name, MODE, datetime.datetime.now())
     bag_dir = run_dir / 'bag'
     (run_dir / 'scenario.yaml').write_text(
-        orc.scenario_file_text(args.scenario, data, overrides), encoding='utf-8')
+        run_setup.scenario_file_text(args.scenario, data, overrides), encoding='utf-8')
     record = _Record(scenario, run_dir, bag_dir)
     if not args.quiet:
         print(f'{scenario.name} ({MODE}, {scenario.duration:g} s) in {run_dir}', file=err)
@@ -160,10 +161,10 @@ def run_offline(args, scenario, data, overrides, out=sys.stdout, err=sys.stderr)
         wall = time.monotonic() - start
         write_bag(bag_dir, scenario, run, args.compression or 'zstd')
     except KeyboardInterrupt:
-        orc.write_metrics_json(record, {'completed': False, 'failure': None,
-                                        'interrupted': True})
+        summary.write_metrics_json(record, {'completed': False, 'failure': None,
+                                            'interrupted': True})
         print('interrupted: the run was stopped', file=err)
-        return orc.EXIT_INTERRUPTED
+        return EXIT_INTERRUPTED
     result = {'scenario': scenario.name, 'source': str(args.scenario), 'mode': MODE,
               'overrides': overrides, 'run_dir': str(run_dir), 'bag': str(bag_dir),
               'domain_id': None, 'duration': scenario.duration,
@@ -174,7 +175,7 @@ def run_offline(args, scenario, data, overrides, out=sys.stdout, err=sys.stderr)
               'failed_node': None, 'interrupted': False}
     loaded = run_analysis.load_run(bag_dir, scenario)
     problems = list(loaded.problems)
-    problems += orc.lockstep_gaps(loaded, scenario)[0]
+    problems += summary.lockstep_gaps(loaded, scenario)[0]
     metrics = loaded.metrics()
     result.update({'metrics': metrics, 'min_distance': loaded.min_distance(),
                    'min_distance_sim': loaded.min_distance_sim,
@@ -188,14 +189,14 @@ def run_offline(args, scenario, data, overrides, out=sys.stdout, err=sys.stderr)
         print(f'real-time factor: {scenario.duration / wall:.2f} ({scenario.duration:g} s '
               f'simulated in {wall:.2f} s of wall time, offline)', file=out)
     print(f'bag: {bag_dir}', file=out)
-    orc.write_metrics_json(record, result)
+    summary.write_metrics_json(record, result)
     for line in problems:
         print(line, file=err)
-    return orc.EXIT_FAILED if problems else orc.EXIT_OK
+    return EXIT_FAILED if problems else EXIT_OK
 
 
 class _Record:
-    """What orchestrator.write_metrics_json reads of a run: scenario, mode and paths."""
+    """What summary.write_metrics_json reads of a run: scenario, mode and paths."""
 
     def __init__(self, scenario, run_dir, bag_dir):
         self.scenario = scenario

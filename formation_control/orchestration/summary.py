@@ -1,0 +1,176 @@
+"""The end of a run: the bag analysed, the summary printed, metrics.json written."""
+
+import json
+import math
+import os
+import sys
+
+from formation_control.ros import exit_report
+from formation_control.orchestration import host_report
+from formation_control.orchestration.processes import log_tail
+
+
+def sim_report(log_dir):
+    """Return the simulator's exit report from the run's ``log_dir`` ({} when it has none).
+
+    Keys as formation_control.ros.exit_report lists them: 'steps', 'missed_steps', 'resends', ...
+    """
+    sims = exit_report.of_role(exit_report.read(log_dir), 'simulator')
+    return sims[-1] if sims else {}
+
+
+def bag_write_failure(proc, run_dir):
+    """Return one line when the recorder stopped because it could not write (None otherwise).
+
+    Its log says so (``cannot write the bag ...``) when the line fitted on the disk; else a
+    disk with (almost) no free space says it.
+    """
+    for line in reversed(log_tail(proc.log_path, lines=400).splitlines()):
+        if 'cannot write the bag' in line:
+            return 'the recorder stopped: ' + line.split(']: ', 1)[-1].strip()
+    try:
+        info = os.statvfs(run_dir)
+    except OSError:
+        return None
+    free = info.f_bavail * info.f_frsize
+    if free < 64 * 1024:
+        return (f'the recorder stopped: the disk of {run_dir} is full ({free // 1024} KiB '
+                'free); the bag keeps what was written before')
+    return None
+
+
+def _indent(text, prefix='    '):
+    return '\n'.join(prefix + line for line in text.splitlines()) if text else prefix + '(empty)'
+
+
+def _json_value(value):
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {str(k): _json_value(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_value(v) for v in value]
+    return value
+
+
+def report(orch, summary_out=sys.stdout):
+    """Analyse the run's bag, print the summary and write metrics.json; return problems."""
+    from formation_control.analysis import runs as run_analysis
+    problems = []
+    sc = orch.scenario
+    wall = None
+    if orch.stepping and orch.stepping[1] is not None:
+        wall = orch.stepping[1] - orch.stepping[0]
+    sim = sim_report(orch.run_dir / 'logs')
+    result = {'scenario': sc.name, 'source': str(orch.args.scenario), 'mode': orch.mode,
+              'overrides': orch.overrides, 'run_dir': str(orch.run_dir),
+              'bag': str(orch.bag_dir), 'domain_id': orch.domain_id,
+              'duration': sc.duration, 'control_period': sc.control_period,
+              'steps': sc.steps if orch.mode == 'lockstep' else None,
+              'wall_time_stepping': wall,
+              'real_time_factor': (sc.duration / wall if wall else None),
+              'missed_steps': sim.get('missed_steps'), 'resends': sim.get('resends'),
+              'completed': orch.failure is None and not orch.interrupted,
+              'failure': orch.failure, 'failed_node': orch.failed_node,
+              'interrupted': orch.interrupted}
+    run = None
+    if orch.bag_dir.exists():
+        try:
+            run = run_analysis.load_run(orch.bag_dir, sc)
+        except Exception as exc:  # noqa: BLE001 - report, do not crash the summary
+            problems.append(f'cannot analyse the bag {orch.bag_dir}: {exc}')
+    else:
+        problems.append(f'the recorder wrote no bag ({orch.bag_dir} does not exist)')
+    if run is not None:
+        if run.truncated:
+            ends = [s.t[-1] for s in run.robots.values() if len(s)]
+            held = (f'; it holds {sum(run.topic_counts.values())} readable messages'
+                    + (f', odometry up to t = {max(ends):.2f} s' if ends else ''))
+            problems.append(f'the bag {orch.bag_dir} is not finalised: {run.truncated}{held}')
+        gap_notes = []
+        recorder_failed = (orch.failed_node or {}).get('role') == 'recorder'
+        if orch.mode == 'lockstep' and not recorder_failed:   # else the failure says it
+            restarted = {p.spec.robot for p in orch.procs
+                         if p.spec.role == 'follower' and p.starts > 1}
+            if None in restarted:       # the followers' shared process was restarted
+                restarted = set(sc.followers)
+            lost, gap_notes = lockstep_gaps(run, sc, restarted)
+            problems.extend(lost)
+        metrics = run.metrics()
+        result.update({'metrics': metrics, 'min_distance': run.min_distance(),
+                       'min_distance_sim': run.min_distance_sim,
+                       'samples': {f: len(s.t) for f, s in run.followers.items()},
+                       'topics': run.topic_counts})
+        print(run_analysis.format_table(metrics), file=summary_out)
+        lines = []
+        md = run.min_distance()
+        if md is not None:
+            extra = (f' (simulator: {run.min_distance_sim:.4f} m)'
+                     if run.min_distance_sim is not None else '')
+            lines.append(f'minimum inter-robot distance: {md:.4f} m{extra}')
+        if wall:
+            lines.append(f'real-time factor: {sc.duration / wall:.2f} ({sc.duration:g} s '
+                         f'simulated in {wall:.2f} s of wall time)')
+        if orch.mode == 'lockstep':
+            missed = sim.get('missed_steps')
+            lines.append('missed lockstep steps: '
+                         + (str(missed) if missed is not None else 'not reported'))
+        lines.extend(gap_notes)
+        print('\n'.join(lines), file=summary_out)
+    host_report.report(orch, run, result, summary_out)
+    print(f'bag: {orch.bag_dir}', file=summary_out)
+    result['problems'] = problems
+    try:
+        write_metrics_json(orch, result)
+    except OSError as exc:          # a full disk
+        problems.append(exc.strerror)
+    summary_out.flush()
+    return problems
+
+
+SERIES_KEYS = ('e_l', 'e_psi', 'l', 'psi', 's_l', 's_psi', 'dhat_l', 'dhat_psi', 'a', 'beta')
+
+
+def lockstep_gaps(run, sc, restarted=()):
+    """Return (problems, notes): a line per follower whose control steps are not all in the bag.
+
+    In lockstep every step's command and formation topics exist (the simulator waited for
+    them), so a missing or partial step was lost between the nodes and the recorder: a
+    problem. For a follower in ``restarted`` a gap is expected, a note: its killed process may
+    have answered a step without publishing all of it, and the recorder matches the new
+    process's writers one by one while the run goes on (measured: up to about 800 steps of its
+    formation topics missing, its cmd_accel complete, in 5 of 9 runs of
+    test_respawn_keeps_the_run_going).
+    """
+    import numpy as np
+    problems, notes = [], []
+    for name, series in run.followers.items():
+        partial = np.zeros(len(series.t), dtype=bool)
+        for key in SERIES_KEYS:
+            partial |= np.isnan(np.asarray(getattr(series, key), dtype=float))
+        missing = sc.steps - len(series.t) + int(partial.sum())
+        if not missing:
+            continue
+        if name in restarted:
+            notes.append(f'{name}: {missing} of the {sc.steps} control steps lack data in the '
+                         'bag, around its restart (the killed process\'s last step; what the '
+                         'new process published before the recorder matched its writers)')
+        else:
+            problems.append(f'the bag lacks data of {missing} of the {sc.steps} control steps '
+                            f'of {name} (messages lost between the nodes and the recorder)')
+    return problems, notes
+
+
+def write_metrics_json(orch, result):
+    """Write the run's metrics.json (non-finite numbers as null)."""
+    base = {'scenario': orch.scenario.name, 'mode': orch.mode, 'run_dir': str(orch.run_dir),
+            'bag': str(orch.bag_dir)}
+    base.update(result)
+    path = orch.run_dir / 'metrics.json'
+    tmp = path.with_name(path.name + '.tmp')
+    try:
+        tmp.write_text(json.dumps(_json_value(base), indent=2) + '\n', encoding='utf-8')
+        os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)     # no stray .tmp, no half file on a full disk
+        raise OSError(exc.errno, f'cannot write {path}: {exc.strerror or exc}') from None
