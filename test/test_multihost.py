@@ -397,7 +397,7 @@ def test_lockstep_on_hosts_reproduces_the_offline_loop(launcher, offline, discov
     log = (run_dir / 'logs' / 'robot2_follower_controller.log').read_text()
     assert f'netns exec {net["hosts"]["pc2"]["namespace"]} ' in log.splitlines()[0]
     script = (run_dir / 'hosts' / 'pc2.sh').read_text()
-    assert 'FASTDDS_BUILTIN_TRANSPORTS=' in script and 'follower_node' in script
+    assert 'FASTDDS_BUILTIN_TRANSPORTS=' in script and 'follower_controller' in script
     assert f'ROS_DOMAIN_ID={domain}' in script
     if discovery == 'server':
         assert f'ROS_DISCOVERY_SERVER=10.201.0.1:{host_plan.SERVER_PORT}' in script

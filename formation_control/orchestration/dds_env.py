@@ -164,7 +164,7 @@ def node_command(spec, params_path):
 
 
 def group_followers(procs, run_dir, env):
-    """Replace the follower processes by one ``follower_node --robots ...`` process.
+    """Replace the follower processes by one ``follower_controller --robots ...`` process.
 
     Its params file ``params/followers_follower_controller.yaml`` holds every follower's
     parameters keyed by its node (``/<robot>/follower_controller:``); each node behaves

@@ -155,7 +155,7 @@ def build_parser():
                              'the same run directory, bag topics and metrics as a lockstep '
                              'run (orchestration.offline_run); DDS options are ignored')
     parser.add_argument('--followers-in-one-process', action='store_true',
-                        help='host every follower_controller in one process (follower_node '
+                        help='host every follower_controller in one process (follower_controller '
                              '--robots: one executor, one DDS participant)')
     return parser
 
