@@ -43,43 +43,37 @@ interrupted.
 """
 
 import argparse
-import copy
 import datetime
-import json
 import math
 import os
-from pathlib import Path
 import signal
-import struct
-import subprocess
 import sys
 import time
 
-import yaml
-
-from formation_control import SOURCE_ROOT
-from formation_control.ros import exit_report
 from formation_control.core import node_params
-from formation_control.orchestration import host_report, hosts
+from formation_control.orchestration import hosts
 from formation_control.orchestration import capacity
 from formation_control.orchestration import domains
 from formation_control.orchestration import graph_watch
 from formation_control.orchestration import staged_stop
 from formation_control.orchestration import stop_signals
 from formation_control.controllers import CONTROLLERS
-from formation_control.core.scenario import load_scenario, parse_scenario, ScenarioError
+from formation_control.orchestration.errors import (
+    EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, PROG, RunError, UsageError)
+from formation_control.orchestration.run_setup import (
+    effective_scenario, make_run_dir, scenario_file_text)
+from formation_control.orchestration.processes import (
+    describe_exit, kill_all, NodeProcess, stop_processes, STOP_TIMEOUTS)
+from formation_control.orchestration.graph import Monitor
+from formation_control.orchestration.dds_env import (
+    child_environment, discovery_range, DISCOVERY_RANGES, group_followers, node_command,
+    PROFILE_VARIABLES)
+from formation_control.orchestration.summary import (
+    _indent, bag_write_failure, report, write_metrics_json)
 
-PROG = 'formation-run'
-EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 DEFAULT_OUT = os.path.join('out', 'runs')
-DISCOVERY_RANGES = ('LOCALHOST', 'SUBNET', 'SYSTEM_DEFAULT', 'OFF')
 MAX_DOMAIN_ID = domains.MAX_DOMAIN_ID
 AUTO_DOMAIN_IDS = domains.AUTO_DOMAIN_IDS
-FORMATION_TOPICS = ('measured', 'desired', 'error', 'sliding', 'disturbance_estimate')
-# the simulator's (unicycle_sim's; mujoco_sim's for plant: mujoco) start service and distance
-START_SERVICE = '/unicycle_sim/start'
-MIN_DISTANCE_TOPIC = '/unicycle_sim/min_distance'
-IGNORED_TOPICS = ('/rosout', '/parameter_events')
 RESPAWN_DELAY = 1.0          # s before a respawn
 MAX_RESPAWNS = 10            # per node and run
 STALL_TIMEOUT = 30.0         # s without progress of /clock (lockstep) before giving up
@@ -92,20 +86,10 @@ RECORDER_IDLE_TICKS = 2      # windows in a row (CPU clock ticks, usually 10 ms,
 RECORDER_CATCH_UP_TIMEOUT = 30.0
 FLUSH_TIMEOUT = 5.0          # s to wait for the last stamp's commands after the end
 RECORDER_GRACE = 0.5         # s between the other nodes' exit and the recorder's SIGINT
-STOP_TIMEOUTS = (10.0, 3.0, 2.0)          # SIGINT (nodes flush up to 5 s), SIGTERM, SIGKILL waits
 RECORDER_STOP_TIMEOUTS = (20.0, 5.0, 2.0)
 # realtime: after a node died (without respawn), the others keep running this long plus the
 # largest odom_timeout, so the bag records how the formation reacts (followers braking)
 FAILURE_GRACE = 3.0
-LOG_TAIL_LINES = 15
-
-
-class UsageError(Exception):
-    """A bad command line or scenario: one line on stderr, exit code 2, nothing started."""
-
-
-class RunError(Exception):
-    """The run failed; the message says what happened (it may span several lines)."""
 
 
 def _raise_interrupt(signum, frame):
@@ -131,29 +115,6 @@ def _seconds(text):
         raise argparse.ArgumentTypeError(f'must be a number of seconds, got {text!r}') from None
     if not (math.isfinite(value) and value > 0.0):
         raise argparse.ArgumentTypeError(f'must be a positive number of seconds, got {text}')
-    return value
-
-
-def discovery_range(given, environ):
-    """Return the discovery range: given, else $ROS_AUTOMATIC_DISCOVERY_RANGE, else LOCALHOST.
-
-    Under LOCALHOST, rmw_fastrtps adds its own shared-memory transport whatever
-    FASTDDS_BUILTIN_TRANSPORTS selects (measured: a node with FASTDDS_BUILTIN_TRANSPORTS=UDPv4
-    maps /dev/shm/fastrtps_port* segments under LOCALHOST, none under SUBNET), so a request
-    for UDP only on one machine gets a warning that names SUBNET.
-    """
-    value = given
-    if value is None:
-        value = environ.get('ROS_AUTOMATIC_DISCOVERY_RANGE', '').strip() or 'LOCALHOST'
-        if value not in DISCOVERY_RANGES:
-            raise UsageError(f'ROS_AUTOMATIC_DISCOVERY_RANGE={value!r} is not one of '
-                             + ', '.join(DISCOVERY_RANGES))
-    transports = environ.get('FASTDDS_BUILTIN_TRANSPORTS', '')
-    if value == 'LOCALHOST' and transports and not transports.upper().startswith(
-            ('DEFAULT', 'SHM')):
-        print(f'{PROG}: warning: FASTDDS_BUILTIN_TRANSPORTS={transports} with discovery range '
-              'LOCALHOST: rmw_fastrtps still adds shared memory between processes on one '
-              'machine; for UDP only use --discovery-range SUBNET', file=sys.stderr)
     return value
 
 
@@ -194,80 +155,9 @@ def build_parser():
                              'the same run directory, bag topics and metrics as a lockstep '
                              'run (orchestration.offline_run); DDS options are ignored')
     parser.add_argument('--followers-in-one-process', action='store_true',
-                        help='host every follower_controller in one process (follower_node '
+                        help='host every follower_controller in one process (follower_controller '
                              '--robots: one executor, one DDS participant)')
     return parser
-
-
-def effective_scenario(path, mode=None, duration=None, controller=None):
-    """Load and validate ``path`` with the command-line overrides applied.
-
-    Returns (scenario, data, overrides): the validated Scenario, the scenario data (the parsed
-    YAML with the overrides written in) and {key: value} of the overrides. Raises UsageError
-    with one line naming the file, the key and the reason.
-    """
-    try:
-        scenario = load_scenario(path)
-    except ScenarioError as exc:
-        raise UsageError(str(exc)) from None
-    if controller is not None and controller not in CONTROLLERS:
-        raise UsageError(f'--controller: unknown controller {controller!r} (known: '
-                         f'{", ".join(CONTROLLERS)})')
-    with open(path, encoding='utf-8') as stream:
-        data = yaml.safe_load(stream)
-    overrides = {}
-    if mode is not None and mode != scenario.time_mode:
-        overrides['time_mode'] = mode
-        data['time_mode'] = mode
-    if duration is not None and duration != scenario.duration:
-        overrides['duration'] = duration
-        data['duration'] = duration
-    if controller is not None:
-        overrides['controller'] = controller
-        for name in scenario.followers:
-            robot = data['robots'][name]
-            robot['controller'] = controller
-            robot.pop('gains', None)   # as Scenario.with_controller: the type's gains apply
-    if overrides:
-        try:
-            scenario = parse_scenario(copy.deepcopy(data))
-        except ScenarioError as exc:
-            flags = ', '.join(f'--{k.replace("time_mode", "mode")} {v}'
-                              for k, v in overrides.items())
-            raise UsageError(f'{path} (with {flags}): {exc}') from None
-        scenario.source = str(path)
-    return scenario, data, overrides
-
-
-def scenario_file_text(source, data, overrides):
-    """Return the run's scenario.yaml: the input, verbatim or with the overrides applied."""
-    original = Path(source).read_text(encoding='utf-8')
-    if not overrides:
-        return f'# formation-run: copy of {source} (no overrides)\n' + original
-    listed = ', '.join(f'{k} = {v}' for k, v in overrides.items())
-    body = yaml.safe_dump(data, sort_keys=False, allow_unicode=True, default_flow_style=None,
-                          width=99)
-    quoted = ''.join(f'# {line}'.rstrip() + '\n' for line in original.splitlines())
-    return (f'# formation-run: effective scenario of this run: {source}\n'
-            f'# with the overrides {listed}\n{body}'
-            f'#\n# ---- {source}, as given ----\n{quoted}')
-
-
-def make_run_dir(out, name, mode, now=None):
-    """Create and return ``out/<name>-<mode>-<YYYYmmdd-HHMMSS>`` (suffix -2, -3... if taken)."""
-    now = now or datetime.datetime.now()
-    base = Path(out) / f'{name}-{mode}-{now.strftime("%Y%m%d-%H%M%S")}'
-    if base.parent != Path(out) or os.sep in name or name in ('.', '..'):
-        raise RunError(f'the run name {name!r} is not one path component')
-    Path(out).mkdir(parents=True, exist_ok=True)
-    for i in range(1, 1000):
-        candidate = base if i == 1 else Path(f'{base}-{i}')
-        try:
-            candidate.mkdir()
-        except FileExistsError:
-            continue
-        return candidate.absolute()
-    raise RunError(f'cannot create a run directory next to {base}')
 
 
 domain_in_use = domains.ports_in_use     # (kept for callers of the old name)
@@ -275,386 +165,8 @@ domain_in_use = domains.ports_in_use     # (kept for callers of the old name)
 
 # --- processes --------------------------------------------------------------------------------
 
-def describe_exit(code):
-    """Return 'exit code N' or 'killed by SIGxxx' for a Popen return code."""
-    if code is None:
-        return 'still running'
-    if code < 0:
-        try:
-            return f'killed by {signal.Signals(-code).name}'
-        except ValueError:
-            return f'killed by signal {-code}'
-    return f'exit code {code}'
-
-
-def log_tail(path, lines=LOG_TAIL_LINES):
-    """Return the last ``lines`` lines of a log file ('' if unreadable)."""
-    try:
-        with open(path, 'rb') as stream:
-            stream.seek(0, os.SEEK_END)
-            size = stream.tell()
-            stream.seek(max(0, size - 16384))
-            text = stream.read().decode('utf-8', 'replace')
-    except OSError:
-        return ''
-    return '\n'.join(text.splitlines()[-lines:])
-
-
-class NodeProcess:
-    """One node's process (and process group): start, watch, signal, stop."""
-
-    def __init__(self, spec, command, log_path, env, cwd):
-        self.spec = spec
-        self.command = command
-        self.log_path = Path(log_path)
-        self.env = env
-        self.cwd = cwd
-        self.popen = None
-        self.starts = 0
-        self.respawn_at = None     # monotonic time of a pending respawn
-        self.stop_code = None      # exit code of the final stop
-        self.stop_signal = None    # strongest signal the final stop needed
-        self.niceness = 0          # added to the orchestrator's niceness (os.nice)
-
-    @property
-    def label(self):
-        return self.spec.label
-
-    def start(self):
-        """Start (or restart) the process in its own session, logging to its log file."""
-        self.starts += 1
-        with open(self.log_path, 'ab') as log:
-            stamp = datetime.datetime.now().isoformat(timespec='seconds')
-            what = 'started' if self.starts == 1 else f'respawned ({self.starts - 1})'
-            log.write(f'# formation-run: {what} at {stamp}: '
-                      f'{" ".join(self.command)}\n'.encode())
-            log.flush()
-            self.popen = subprocess.Popen(self.command, stdout=log, stderr=subprocess.STDOUT,
-                                          stdin=subprocess.DEVNULL, env=self.env, cwd=self.cwd,
-                                          start_new_session=True,
-                                          preexec_fn=_child_setup(self.niceness))
-        self.respawn_at = None
-
-    @property
-    def pid(self):
-        return self.popen.pid if self.popen is not None else None
-
-    def poll(self):
-        """Return the exit code of the current process, or None while it runs."""
-        return None if self.popen is None else self.popen.poll()
-
-    def group_alive(self):
-        """Tell whether any process of the node's process group is still alive."""
-        if self.popen is None:
-            return False
-        self.popen.poll()
-        try:
-            os.killpg(self.popen.pid, 0)
-        except ProcessLookupError:
-            return False
-        except PermissionError:
-            return True
-        return True
-
-    def signal(self, sig):
-        """Send ``sig`` to the node's process group (ignored if it is gone)."""
-        if self.popen is None:
-            return
-        try:
-            os.killpg(self.popen.pid, sig)
-        except (ProcessLookupError, PermissionError):
-            pass
-
-    def tail(self):
-        return log_tail(self.log_path)
-
-    def cpu_ticks(self):
-        """Return the process's CPU time (user + system, all threads) in clock ticks."""
-        try:
-            with open(f'/proc/{self.popen.pid}/stat', 'rb') as stream:
-                fields = stream.read().rsplit(b')', 1)[1].split()
-        except (OSError, AttributeError, IndexError):
-            return None
-        return int(fields[11]) + int(fields[12])
-
-
-def _child_setup(niceness):
-    """Return what the child runs before exec: the parent-death signal and its niceness.
-
-    PR_SET_PDEATHSIG (Linux, best effort): the child gets SIGTERM if the orchestrator dies,
-    so even a SIGKILLed orchestrator leaves no node behind (SIGTERM stops a node cleanly).
-    A niceness the user may not set (a negative one without privileges) is skipped.
-    """
-    def setup():
-        try:
-            import ctypes
-            ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM))
-        except (OSError, AttributeError):
-            pass
-        if niceness:
-            try:
-                os.nice(niceness)
-            except OSError:
-                pass
-    return setup
-
-
-def stop_processes(procs, timeouts=STOP_TIMEOUTS):
-    """Stop ``procs`` together: SIGINT, then SIGTERM, then SIGKILL, each after a timeout."""
-    procs = [p for p in procs if p.popen is not None]
-    for sig, timeout in zip((signal.SIGINT, signal.SIGTERM, signal.SIGKILL), timeouts):
-        alive = [p for p in procs if p.group_alive()]
-        if not alive:
-            break
-        for proc in alive:
-            proc.signal(sig)
-            proc.stop_signal = sig
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline and any(p.group_alive() for p in alive):
-            time.sleep(0.02)
-    for proc in procs:
-        try:
-            proc.popen.wait(timeout=1.0)
-        except subprocess.TimeoutExpired:
-            pass
-        proc.stop_code = proc.popen.returncode
-
-
-def kill_all(procs):
-    """SIGKILL every process group of ``procs`` that is still alive and reap the leaders."""
-    for proc in procs:
-        if proc.group_alive():
-            proc.signal(signal.SIGKILL)
-    for proc in procs:
-        if proc.popen is not None:
-            try:
-                proc.popen.wait(timeout=2.0)
-            except subprocess.TimeoutExpired:
-                pass
-
 
 # --- the graph ------------------------------------------------------------------------------
-
-def _stamp_ns(raw):
-    """Return header.stamp (ns) of a CDR message starting with a header (or a Clock)."""
-    fmt = '<iI' if raw[1] == 1 else '>iI'
-    sec, nanosec = struct.unpack_from(fmt, raw, 4)
-    return sec * 1_000_000_000 + nanosec
-
-
-def _vector3_stamped(raw):
-    """Return (stamp_ns, x, y) of a CDR geometry_msgs/Vector3Stamped."""
-    little = raw[1] == 1
-    end = '<' if little else '>'
-    sec, nanosec, length = struct.unpack_from(end + 'iII', raw, 4)
-    pos = 12 + length                 # after the frame_id, relative to the CDR body
-    pos = (pos + 7) & ~7
-    x, y = struct.unpack_from(end + 'dd', raw, 4 + pos)
-    return sec * 1_000_000_000 + nanosec, x, y
-
-
-def expected_graph(scenario, plan, mode):
-    """Return the connections a run needs, as [(topic, 'pub'|'sub', node fqn)].
-
-    Each robot's odom: the simulator publishes, the robot's own controller and every follower
-    of the robot subscribe; each cmd_accel: the robot's controller publishes, the simulator
-    subscribes; lockstep: the simulator publishes /clock. The recorder's subscriptions are
-    checked separately (recorder_topics).
-    """
-    sim = f'/{node_params.sim_node_name(scenario)}'
-    controller = {spec.robot: spec.fqn for spec in plan if spec.robot is not None}
-    edges = []
-    for name, robot in scenario.robots.items():
-        edges.append((f'/{name}/odom', 'pub', sim))
-        edges.append((f'/{name}/odom', 'sub', controller[name]))
-        edges.append((f'/{name}/cmd_accel', 'pub', controller[name]))
-        # a velocity-commanded base takes cmd_vel (cmd_accel then only feeds the recorder)
-        drive = 'cmd_accel' if getattr(robot, 'command_interface', 'accel') == 'accel' \
-            else 'cmd_vel'
-        if drive != 'cmd_accel':
-            edges.append((f'/{name}/{drive}', 'pub', controller[name]))
-        edges.append((f'/{name}/{drive}', 'sub', sim))
-        if robot.leader is not None:
-            edges.append((f'/{robot.leader}/odom', 'sub', controller[name]))
-            for topic in FORMATION_TOPICS:
-                edges.append((f'/{name}/formation/{topic}', 'pub', controller[name]))
-    if mode == 'lockstep':
-        # the controllers may take their time from the odometry stamps instead of /clock
-        edges.append(('/clock', 'pub', sim))
-    return edges
-
-
-def recorder_topics(scenario, mode):
-    """Return the topics the recorder must be subscribed to before the run starts.
-
-    With ``record.topics`` those topics (the ones that have a publisher); otherwise every
-    data topic of the run: odometry, commands, the followers' formation topics, /clock in
-    lockstep and the simulator's min_distance (and leaders' paths when they publish one).
-    """
-    if scenario.record_topics:
-        return list(scenario.record_topics), True
-    topics = []
-    for name, robot in scenario.robots.items():
-        topics += [f'/{name}/odom', f'/{name}/cmd_accel']
-        if getattr(robot, 'command_interface', 'accel') != 'accel':
-            topics.append(f'/{name}/cmd_vel')
-        if robot.leader is not None:
-            topics += [f'/{name}/formation/{t}' for t in FORMATION_TOPICS + ('saturation',)]
-        else:
-            topics.append(f'/{name}/path')
-    topics.append(f'/{node_params.sim_node_name(scenario)}/min_distance')
-    if mode == 'lockstep':
-        topics.append('/clock')
-    return topics, False
-
-
-class Monitor:
-    """The orchestrator's own rclpy node: graph checks, the start call, progress, the end."""
-
-    def __init__(self, scenario, plan, mode, domain_id):
-        import rclpy
-        from rclpy.experimental import EventsExecutor
-        from rclpy.qos import QoSProfile, ReliabilityPolicy
-        from geometry_msgs.msg import AccelStamped, Vector3Stamped
-        from rosgraph_msgs.msg import Clock
-        from std_srvs.srv import Trigger
-
-        self._rclpy = rclpy
-        self.context = rclpy.Context()
-        rclpy.init(args=[], context=self.context, domain_id=domain_id)
-        self.node = rclpy.create_node(f'formation_run_{os.getpid()}', context=self.context,
-                                      start_parameter_services=False)
-        self.executor = EventsExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        self.scenario, self.plan, self.mode = scenario, plan, mode
-        self.edges = expected_graph(scenario, plan, mode)
-        self.record_topics, self.explicit_record = recorder_topics(scenario, mode)
-        self.recorder = next(s.fqn for s in plan if s.role == 'recorder')
-        self.clock_ns = None
-        self.clock_wall = None
-        self.errors = {}
-        self.last_stamp = {}
-        self.stamped_topics = ([f'/{f}/formation/error' for f in scenario.followers]
-                               or [f'/{n}/cmd_accel' for n in scenario.robots])
-        reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-        self._trigger = Trigger
-        self.start_service = f'/{node_params.sim_node_name(scenario)}/start'
-        self.client = self.node.create_client(Trigger, self.start_service)
-        self._subs = []
-        if mode == 'lockstep':
-            self._subs.append(self.node.create_subscription(
-                Clock, '/clock', self._on_clock,
-                QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT), raw=True))
-        # Few subscriptions (every reader costs the publishers): the followers' errors show
-        # the progress and, with the leaders' commands when there is no follower, tell when
-        # the final step has been answered.
-        for name in scenario.followers:
-            self._subs.append(self.node.create_subscription(
-                Vector3Stamped, f'/{name}/formation/error',
-                lambda raw, n=name: self._on_error(n, raw), reliable, raw=True))
-        if not scenario.followers:
-            for name in scenario.robots:
-                self._subs.append(self.node.create_subscription(
-                    AccelStamped, f'/{name}/cmd_accel',
-                    lambda raw, t=f'/{name}/cmd_accel': self._on_stamped(t, raw), reliable,
-                    raw=True))
-
-    def _on_clock(self, raw):
-        stamp = _stamp_ns(raw)
-        if self.clock_ns is None or stamp > self.clock_ns:
-            self.clock_ns = stamp
-            self.clock_wall = time.monotonic()
-
-    def _on_error(self, name, raw):
-        self.errors[name] = values = _vector3_stamped(raw)
-        self._seen(f'/{name}/formation/error', values[0])
-
-    def _on_stamped(self, topic, raw):
-        self._seen(topic, _stamp_ns(raw))
-
-    def _seen(self, topic, stamp):
-        if stamp > self.last_stamp.get(topic, -1):
-            self.last_stamp[topic] = stamp
-
-    def all_stamped(self, stamp_ns):
-        """Tell whether the watched topics (errors, or commands) have reached ``stamp_ns``."""
-        return all(self.last_stamp.get(t, -1) >= stamp_ns for t in self.stamped_topics)
-
-    def spin(self, seconds=0.05):
-        """Run callbacks for up to ``seconds``."""
-        self.executor.spin_once(timeout_sec=seconds)
-
-    def _endpoints(self, topic, kind):
-        infos = (self.node.get_publishers_info_by_topic(topic) if kind == 'pub'
-                 else self.node.get_subscriptions_info_by_topic(topic))
-        return {f'{i.node_namespace.rstrip("/")}/{i.node_name}' for i in infos}
-
-    def missing(self):
-        """Return what the graph still lacks, as readable lines ([] when connected)."""
-        cache = {}
-
-        def endpoints(topic, kind):
-            if (topic, kind) not in cache:
-                cache[topic, kind] = self._endpoints(topic, kind)
-            return cache[topic, kind]
-
-        lines = []
-        for topic, kind, fqn in self.edges:
-            if fqn not in endpoints(topic, kind):
-                verb = 'publishing' if kind == 'pub' else 'subscribed to'
-                lines.append(f'{fqn} {verb} {topic}')
-        for topic in self.record_topics:
-            if topic.endswith('/min_distance') or topic.endswith('/path') \
-                    or self.explicit_record:
-                if not endpoints(topic, 'pub'):
-                    continue    # optional topic that nobody publishes: nothing to record
-            if self.recorder not in endpoints(topic, 'sub'):
-                lines.append(f'{self.recorder} subscribed to {topic}')
-        if not self.client.service_is_ready():
-            lines.append(f'the service {self.start_service}')
-        return lines
-
-    def call_start(self, timeout=10.0):
-        """Call /unicycle_sim/start until it starts; RunError if it refuses or times out.
-
-        The simulator answers 'waiting for ...' while its writers have not matched every
-        subscription the run needs (node_params.start_subscribers): ask again until they have.
-        """
-        deadline = time.monotonic() + timeout
-        while True:
-            future = self.client.call_async(self._trigger.Request())
-            while not future.done():
-                if time.monotonic() > deadline:
-                    raise RunError(f'{self.start_service} did not answer within '
-                                   f'{timeout:g} s')
-                self.spin(0.05)
-            response = future.result()
-            if response.success:
-                return response.message
-            if not response.message.startswith('waiting for '):
-                raise RunError(f'{self.start_service} refused to start: {response.message}')
-            if time.monotonic() > deadline:
-                raise RunError(f'{self.start_service} still {response.message} after '
-                               f'{timeout:g} s')
-            self.spin(0.05)
-
-    def max_errors(self):
-        """Return (max |e_l|, max |e_ψ|) over the followers' latest errors (None if none)."""
-        if not self.errors:
-            return None
-        return (max(abs(e[1]) for e in self.errors.values()),
-                max(abs(e[2]) for e in self.errors.values()))
-
-    def close(self):
-        try:
-            self.executor.shutdown(timeout_sec=1.0)
-        except Exception:  # noqa: BLE001 - best effort at exit
-            pass
-        try:
-            self.node.destroy_node()
-        finally:
-            if self.context.ok():
-                self._rclpy.shutdown(context=self.context)
 
 
 # --- the run ---------------------------------------------------------------------------------
@@ -699,165 +211,10 @@ class Progress:
         print(f'{PROG}: {text}', file=sys.stderr, flush=True)
 
 
-FASTDDS_PROFILE = """\
-<?xml version="1.0" encoding="UTF-8"?>
-<!-- Written by formation-run for the processes of one run (FASTRTPS_DEFAULT_PROFILES_FILE).
-     Fast DDS's shared-memory transport queues at most 512 messages per receiving port by
-     default: when the recorder falls behind the lockstep loop for a few tens of ms (a busy
-     machine), later messages are dropped at the transport and the publishers' keep-last
-     history (depth 10) is already past them when the reliable protocol asks again. Bigger
-     port queues and segments let a reader lag by seconds without losing anything. -->
-<dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
-  <profiles>
-    <transport_descriptors>
-      <transport_descriptor>
-        <transport_id>formation_run_shm</transport_id>
-        <type>SHM</type>
-        <segment_size>{segment_size}</segment_size>
-        <port_queue_capacity>{port_queue_capacity}</port_queue_capacity>
-      </transport_descriptor>
-      <transport_descriptor>
-        <transport_id>formation_run_udp</transport_id>
-        <type>UDPv4</type>
-      </transport_descriptor>
-    </transport_descriptors>
-    <!-- A reliable writer learns that a reader holds its last sample from the reader's
-         acknowledgement, which follows the writer's next heartbeat: every 3 s by default, so
-         a node's exit flush waited up to 2-3 s for it (measured: 2.005 s for a follower's
-         cmd_accel). Every 100 ms the flush takes at most that. -->
-    <data_writer profile_name="formation_run_writer" is_default_profile="true">
-      <times>
-        <heartbeatPeriod><sec>0</sec><nanosec>100000000</nanosec></heartbeatPeriod>
-      </times>
-    </data_writer>
-    <participant profile_name="formation_run" is_default_profile="true">
-      <rtps>
-        <userTransports>
-          <transport_id>formation_run_shm</transport_id>
-          <transport_id>formation_run_udp</transport_id>
-        </userTransports>
-        <useBuiltinTransports>false</useBuiltinTransports>
-      </rtps>
-    </participant>
-  </profiles>
-</dds>
-"""
-WRITER_PROFILE = """\
-<?xml version="1.0" encoding="UTF-8"?>
-<!-- Written by formation-run for the processes of one run whose transports the environment
-     selects (FASTDDS_BUILTIN_TRANSPORTS): reliable writers send a heartbeat every 100 ms
-     instead of every 3 s, so a node's exit flush does not wait seconds for the last
-     acknowledgement (see fastdds.xml of a run with the default transports). -->
-<dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
-  <profiles>
-    <data_writer profile_name="formation_run_writer" is_default_profile="true">
-      <times>
-        <heartbeatPeriod><sec>0</sec><nanosec>100000000</nanosec></heartbeatPeriod>
-      </times>
-    </data_writer>
-  </profiles>
-</dds>
-"""
 # The recorder must keep up with the lockstep loop (its subscriptions and the publishers hold
 # 20000 messages per topic, recorder.RECORD_DEPTH): when the CPU is short it goes first, if
 # permitted.
 RECORDER_NICENESS = -10
-SHM_SEGMENT_SIZE = 8 * 1024 * 1024   # bytes per participant (default 512 KiB)
-SHM_PORT_QUEUE_CAPACITY = 16384      # messages per receiving port (default 512)
-PROFILE_VARIABLES = ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE')
-
-
-def fastdds_profile(run_dir, environ=None):
-    """Write the run's Fast DDS profile; return its path, or None if the user configures DDS.
-
-    Nothing is written when the environment already names a profiles file or uses another
-    middleware. When it selects the builtin transports (FASTDDS_BUILTIN_TRANSPORTS) only the
-    writers' 100 ms heartbeat is written (WRITER_PROFILE), the transports stay the user's.
-    """
-    environ = os.environ if environ is None else environ
-    rmw = environ.get('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
-    if any(environ.get(v) for v in PROFILE_VARIABLES) or not rmw.startswith('rmw_fastrtps'):
-        return None
-    path = Path(run_dir) / 'fastdds.xml'
-    if environ.get('FASTDDS_BUILTIN_TRANSPORTS'):
-        path.write_text(WRITER_PROFILE, encoding='utf-8')
-        return path
-    path.write_text(FASTDDS_PROFILE.format(segment_size=SHM_SEGMENT_SIZE,
-                                           port_queue_capacity=SHM_PORT_QUEUE_CAPACITY),
-                    encoding='utf-8')
-    return path
-
-
-def child_environment(domain_id, discovery_range, run_dir):
-    """Return the environment of the run's processes (and set the orchestrator's own)."""
-    env = dict(os.environ)
-    package_root = str(SOURCE_ROOT)
-    path = [package_root] + [p for p in env.get('PYTHONPATH', '').split(os.pathsep)
-                             if p and p != package_root]
-    env.update({
-        'ROS_DOMAIN_ID': str(domain_id),
-        'ROS_AUTOMATIC_DISCOVERY_RANGE': discovery_range,
-        'PYTHONPATH': os.pathsep.join(path),
-        'PYTHONUNBUFFERED': '1',
-        'ROS_LOG_DIR': str(Path(run_dir) / 'logs' / 'ros'),
-        'RCUTILS_COLORIZED_OUTPUT': '0',
-        exit_report.ENV_VAR: str(Path(run_dir) / 'logs' / exit_report.FILE_NAME),
-    })
-    env.pop('ROS_LOCALHOST_ONLY', None)
-    profile = fastdds_profile(run_dir, env)
-    if profile is not None:
-        for variable in PROFILE_VARIABLES:
-            env[variable] = str(profile)
-    return env
-
-
-def node_command(spec, params_path):
-    """Return the argv that starts ``spec``'s node from the running Python."""
-    cmd = [sys.executable, '-m', spec.module, '--ros-args']
-    if spec.namespace:
-        cmd += ['-r', f'__ns:={spec.namespace}']
-    if spec.role == 'recorder':
-        cmd += ['-r', f'__node:={spec.node_name}']
-    return cmd + ['--params-file', str(params_path)]
-
-
-def group_followers(procs, run_dir, env):
-    """Replace the follower processes by one ``follower_node --robots ...`` process.
-
-    Its params file ``params/followers_follower_controller.yaml`` holds every follower's
-    parameters keyed by its node (``/<robot>/follower_controller:``); each node behaves
-    exactly as when run alone (the lockstep run still reproduces the offline loop).
-    """
-    followers = [p for p in procs if p.spec.role == 'follower']
-    if len(followers) < 2:
-        return procs
-    run_dir = Path(run_dir)
-    label = f'followers_{node_params.FOLLOWER_NODE}'
-    params_path = run_dir / 'params' / f'{label}.yaml'
-    texts = []
-    for proc in followers:
-        text = node_params.params_file_text(proc.spec.params)
-        texts.append(f'{proc.spec.fqn}:' + text[len('/**:'):])
-    params_path.write_text(''.join(texts), encoding='utf-8')
-    robots = [p.spec.robot for p in followers]
-    spec = node_params.NodeSpec(label, 'follower', f'{node_params.FOLLOWER_NODE} (--robots '
-                                f'{" ".join(robots)})', {},
-                                respawn=any(p.spec.respawn for p in followers))
-    command = [sys.executable, '-m', spec.module, '--robots', *robots, '--ros-args',
-               '--params-file', str(params_path)]
-    group = NodeProcess(spec, command, run_dir / 'logs' / f'{label}.log', env, str(run_dir))
-    index = procs.index(followers[0])
-    rest = [p for p in procs if p.spec.role != 'follower']
-    return rest[:index] + [group] + rest[index:]
-
-
-def sim_report(log_dir):
-    """Return the simulator's exit report from the run's ``log_dir`` ({} when it has none).
-
-    Keys as formation_control.ros.exit_report lists them: 'steps', 'missed_steps', 'resends', ...
-    """
-    sims = exit_report.of_role(exit_report.read(log_dir), 'simulator')
-    return sims[-1] if sims else {}
 
 
 class Orchestrator:
@@ -1208,163 +565,6 @@ class Orchestrator:
                 lines.append(f'node {proc.label} did not stop cleanly ({how} after {needed}); '
                              f'last lines of {proc.log_path}:\n' + _indent(proc.tail()))
         return lines
-
-
-def bag_write_failure(proc, run_dir):
-    """Return one line when the recorder stopped because it could not write (None otherwise).
-
-    Its log says so (``cannot write the bag ...``) when the line fitted on the disk; else a
-    disk with (almost) no free space says it.
-    """
-    for line in reversed(log_tail(proc.log_path, lines=400).splitlines()):
-        if 'cannot write the bag' in line:
-            return 'the recorder stopped: ' + line.split(']: ', 1)[-1].strip()
-    try:
-        info = os.statvfs(run_dir)
-    except OSError:
-        return None
-    free = info.f_bavail * info.f_frsize
-    if free < 64 * 1024:
-        return (f'the recorder stopped: the disk of {run_dir} is full ({free // 1024} KiB '
-                'free); the bag keeps what was written before')
-    return None
-
-
-def _indent(text, prefix='    '):
-    return '\n'.join(prefix + line for line in text.splitlines()) if text else prefix + '(empty)'
-
-
-def _json_value(value):
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {str(k): _json_value(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_value(v) for v in value]
-    return value
-
-
-def report(orch, summary_out=sys.stdout):
-    """Analyse the run's bag, print the summary and write metrics.json; return problems."""
-    from formation_control.analysis import runs as run_analysis
-    problems = []
-    sc = orch.scenario
-    wall = None
-    if orch.stepping and orch.stepping[1] is not None:
-        wall = orch.stepping[1] - orch.stepping[0]
-    sim = sim_report(orch.run_dir / 'logs')
-    result = {'scenario': sc.name, 'source': str(orch.args.scenario), 'mode': orch.mode,
-              'overrides': orch.overrides, 'run_dir': str(orch.run_dir),
-              'bag': str(orch.bag_dir), 'domain_id': orch.domain_id,
-              'duration': sc.duration, 'control_period': sc.control_period,
-              'steps': sc.steps if orch.mode == 'lockstep' else None,
-              'wall_time_stepping': wall,
-              'real_time_factor': (sc.duration / wall if wall else None),
-              'missed_steps': sim.get('missed_steps'), 'resends': sim.get('resends'),
-              'completed': orch.failure is None and not orch.interrupted,
-              'failure': orch.failure, 'failed_node': orch.failed_node,
-              'interrupted': orch.interrupted}
-    run = None
-    if orch.bag_dir.exists():
-        try:
-            run = run_analysis.load_run(orch.bag_dir, sc)
-        except Exception as exc:  # noqa: BLE001 - report, do not crash the summary
-            problems.append(f'cannot analyse the bag {orch.bag_dir}: {exc}')
-    else:
-        problems.append(f'the recorder wrote no bag ({orch.bag_dir} does not exist)')
-    if run is not None:
-        if run.truncated:
-            ends = [s.t[-1] for s in run.robots.values() if len(s)]
-            held = (f'; it holds {sum(run.topic_counts.values())} readable messages'
-                    + (f', odometry up to t = {max(ends):.2f} s' if ends else ''))
-            problems.append(f'the bag {orch.bag_dir} is not finalised: {run.truncated}{held}')
-        gap_notes = []
-        recorder_failed = (orch.failed_node or {}).get('role') == 'recorder'
-        if orch.mode == 'lockstep' and not recorder_failed:   # else the failure says it
-            restarted = {p.spec.robot for p in orch.procs
-                         if p.spec.role == 'follower' and p.starts > 1}
-            if None in restarted:       # the followers' shared process was restarted
-                restarted = set(sc.followers)
-            lost, gap_notes = lockstep_gaps(run, sc, restarted)
-            problems.extend(lost)
-        metrics = run.metrics()
-        result.update({'metrics': metrics, 'min_distance': run.min_distance(),
-                       'min_distance_sim': run.min_distance_sim,
-                       'samples': {f: len(s.t) for f, s in run.followers.items()},
-                       'topics': run.topic_counts})
-        print(run_analysis.format_table(metrics), file=summary_out)
-        lines = []
-        md = run.min_distance()
-        if md is not None:
-            extra = (f' (simulator: {run.min_distance_sim:.4f} m)'
-                     if run.min_distance_sim is not None else '')
-            lines.append(f'minimum inter-robot distance: {md:.4f} m{extra}')
-        if wall:
-            lines.append(f'real-time factor: {sc.duration / wall:.2f} ({sc.duration:g} s '
-                         f'simulated in {wall:.2f} s of wall time)')
-        if orch.mode == 'lockstep':
-            missed = sim.get('missed_steps')
-            lines.append('missed lockstep steps: '
-                         + (str(missed) if missed is not None else 'not reported'))
-        lines.extend(gap_notes)
-        print('\n'.join(lines), file=summary_out)
-    host_report.report(orch, run, result, summary_out)
-    print(f'bag: {orch.bag_dir}', file=summary_out)
-    result['problems'] = problems
-    try:
-        write_metrics_json(orch, result)
-    except OSError as exc:          # a full disk
-        problems.append(exc.strerror)
-    summary_out.flush()
-    return problems
-
-
-SERIES_KEYS = ('e_l', 'e_psi', 'l', 'psi', 's_l', 's_psi', 'dhat_l', 'dhat_psi', 'a', 'beta')
-
-
-def lockstep_gaps(run, sc, restarted=()):
-    """Return (problems, notes): a line per follower whose control steps are not all in the bag.
-
-    In lockstep every step's command and formation topics exist (the simulator waited for
-    them), so a missing or partial step was lost between the nodes and the recorder: a
-    problem. For a follower in ``restarted`` a gap is expected, a note: its killed process may
-    have answered a step without publishing all of it, and the recorder matches the new
-    process's writers one by one while the run goes on (measured: up to about 800 steps of its
-    formation topics missing, its cmd_accel complete, in 5 of 9 runs of
-    test_respawn_keeps_the_run_going).
-    """
-    import numpy as np
-    problems, notes = [], []
-    for name, series in run.followers.items():
-        partial = np.zeros(len(series.t), dtype=bool)
-        for key in SERIES_KEYS:
-            partial |= np.isnan(np.asarray(getattr(series, key), dtype=float))
-        missing = sc.steps - len(series.t) + int(partial.sum())
-        if not missing:
-            continue
-        if name in restarted:
-            notes.append(f'{name}: {missing} of the {sc.steps} control steps lack data in the '
-                         'bag, around its restart (the killed process\'s last step; what the '
-                         'new process published before the recorder matched its writers)')
-        else:
-            problems.append(f'the bag lacks data of {missing} of the {sc.steps} control steps '
-                            f'of {name} (messages lost between the nodes and the recorder)')
-    return problems, notes
-
-
-def write_metrics_json(orch, result):
-    """Write the run's metrics.json (non-finite numbers as null)."""
-    base = {'scenario': orch.scenario.name, 'mode': orch.mode, 'run_dir': str(orch.run_dir),
-            'bag': str(orch.bag_dir)}
-    base.update(result)
-    path = orch.run_dir / 'metrics.json'
-    tmp = path.with_name(path.name + '.tmp')
-    try:
-        tmp.write_text(json.dumps(_json_value(base), indent=2) + '\n', encoding='utf-8')
-        os.replace(tmp, path)
-    except OSError as exc:
-        tmp.unlink(missing_ok=True)     # no stray .tmp, no half file on a full disk
-        raise OSError(exc.errno, f'cannot write {path}: {exc.strerror or exc}') from None
 
 
 def main(argv=None):
