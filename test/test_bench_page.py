@@ -4,6 +4,7 @@ import json
 import pathlib
 
 from formation_control.bench import page as bench_page
+from formation_control.bench.rows import fmt
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -72,3 +73,18 @@ def test_the_performance_page_has_one_generated_table():
     block = text.split(bench_page.BEGIN)[1].split(bench_page.END)[0]
     assert block.lstrip('\n').startswith('`formation-bench')
     assert '| row | value | baseline (same run) |' in block
+
+
+def test_formation_bench_page_writes_its_own_run_into_the_page(tmp_path, capsys):
+    from formation_control.bench import benchmark
+    page = tmp_path / 'performance.md'
+    page.write_text(PAGE)
+    result = tmp_path / 'bench.json'
+    code = benchmark.main(['--rows', 'controller', '--repeat', '1', '--number', '200',
+                           '--json', str(result), '--page', str(page)])
+    assert code == 0
+    rows = json.loads(result.read_text())['rows']
+    text = page.read_text()
+    assert '| old | table |' not in text and text.endswith('## After\n\ntext that stays\n')
+    for r in rows:      # the page holds this run's rows, as formation-bench printed them
+        assert f"| {r['row']} | {fmt(r['value'])} {r['unit']} |" in text

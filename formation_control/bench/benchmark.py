@@ -32,7 +32,8 @@ from formation_control.core.closed_loop import simulate
 from formation_control.controllers import CONTROLLERS, make_controller
 from formation_control.bench.numpy_reference import NumpyDitSmcNdob
 from formation_control.core.geometry import FormationState, RobotMeasurement
-from formation_control.bench.rows import default_scenario, row
+from formation_control.bench import page
+from formation_control.bench.rows import default_scenario, fmt, format_table, row
 from formation_control.core.scenario import load_scenario
 
 
@@ -125,30 +126,14 @@ QUICK = {'followers': [2, 10], 'one_process': [10], 'lockstep_duration': 5.0,
          'realtime_duration': 4.0}
 
 
-def _fmt(value):
-    if value is None or value != value:
-        return '–'
-    magnitude = abs(value)
-    return f'{value:,.0f}' if magnitude >= 100 else f'{value:.1f}' if magnitude >= 10 else \
-        f'{value:.3g}'
-
-
-def format_table(rows):
-    """Return the rows as a Markdown table."""
-    lines = ['| row | value | baseline (same run) | baseline value | ratio | target | also '
-             'measured |', '|---|---|---|---|---|---|---|']
-    for r in rows:
-        lines.append(f'| {r["row"]} | {_fmt(r["value"])} {r["unit"]} | {r["baseline"]} | '
-                     f'{_fmt(r["baseline_value"])} {r["unit"]} | {_fmt(r["ratio"])} | '
-                     f'{r["target"] or ""} | {r.get("detail") or ""} |')
-    return '\n'.join(lines)
-
-
 def build_parser():
     """Return the argument parser of formation-bench."""
     parser = argparse.ArgumentParser(prog='formation-bench', description=__doc__.splitlines()[0])
     parser.add_argument('--scenario', default=None, help='scenario file (default: paper_circle)')
     parser.add_argument('--json', default='out/bench/bench.json', help='JSON output file')
+    parser.add_argument('--page', nargs='?', const=page.DEFAULT_PAGE, default=None,
+                        metavar='PAGE', help='also write the table into PAGE between its '
+                        f'bench-table markers (default {page.DEFAULT_PAGE})')
     parser.add_argument('--rows', nargs='+', default=None, choices=list(ROWS), metavar='GROUP',
                         help='run only these groups: ' + ', '.join(
                             f'{name} (row {rows})' for name, (rows, _) in ROWS.items()))
@@ -247,11 +232,11 @@ def compare(args, argv):
         mine = statistics.median(v for v, _ in found)
         unit = found[0][1]
         if not other:
-            print(f'| {key} | – | {_fmt(mine)} {unit} | – |')
+            print(f'| {key} | – | {fmt(mine)} {unit} | – |')
             continue
         theirs = statistics.median(v for v, _ in other)
-        print(f'| {key} | {_fmt(theirs)} {unit} | {_fmt(mine)} {unit} | '
-              f'{_fmt(mine / theirs)} |')
+        print(f'| {key} | {fmt(theirs)} {unit} | {fmt(mine)} {unit} | '
+              f'{fmt(mine / theirs)} |')
     print(f'[formation-bench] medians of {args.runs} alternating runs each, load average '
           f'{os.getloadavg()[0]:.1f}', file=sys.stderr)
     return 0
@@ -298,6 +283,13 @@ def main(argv=None):
     print(f'[formation-bench] {len(rows)} rows in {time.monotonic() - start:.0f} s, load '
           f'average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs; JSON: {args.json}',
           file=sys.stderr)
+    if args.page is not None:
+        try:
+            page.update_page(args.json, args.page)
+        except page.PageError as exc:
+            print(f'formation-bench: error: {exc}', file=sys.stderr)
+            return 2
+        print(f'[formation-bench] table written into {args.page}', file=sys.stderr)
     return 1 if failed else 0
 
 

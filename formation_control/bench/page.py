@@ -13,7 +13,7 @@ markers (one line on stderr naming the file).
 import json
 import sys
 
-from formation_control.bench.benchmark import format_table
+from formation_control.bench.rows import format_table
 
 BEGIN = '<!-- bench-table:begin -->'
 END = '<!-- bench-table:end -->'

@@ -8,7 +8,7 @@ import os
 import sys
 from typing import Dict, Optional
 
-__all__ = ['default_scenario', 'row']
+__all__ = ['default_scenario', 'fmt', 'format_table', 'row']
 
 
 def default_scenario() -> str:
@@ -29,3 +29,23 @@ def row(name: str, value: Optional[float], unit: str, baseline_name: str,
     return {'row': name, 'value': value, 'unit': unit, 'baseline': baseline_name,
             'baseline_value': baseline, 'ratio': ratio, 'target': target,
             'higher_is_better': higher_is_better, 'detail': detail}
+
+
+def fmt(value) -> str:
+    """Return a table cell for ``value`` (– when missing; 3 significant digits or whole)."""
+    if value is None or value != value:
+        return '–'
+    magnitude = abs(value)
+    return f'{value:,.0f}' if magnitude >= 100 else f'{value:.1f}' if magnitude >= 10 else \
+        f'{value:.3g}'
+
+
+def format_table(rows) -> str:
+    """Return the rows as the Markdown table (formation-bench prints it, doc/performance.md)."""
+    lines = ['| row | value | baseline (same run) | baseline value | ratio | target | also '
+             'measured |', '|---|---|---|---|---|---|---|']
+    for r in rows:
+        lines.append(f'| {r["row"]} | {fmt(r["value"])} {r["unit"]} | {r["baseline"]} | '
+                     f'{fmt(r["baseline_value"])} {r["unit"]} | {fmt(r["ratio"])} | '
+                     f'{r["target"] or ""} | {r.get("detail") or ""} |')
+    return '\n'.join(lines)
