@@ -44,21 +44,15 @@ import numpy as np
 from formation_control.bag import deserialize, message_definition, open_bag
 from formation_control.core.geometry import FormationState, RobotMeasurement
 from formation_control.core.metrics import follower_metrics, format_metric, METRIC_KEYS
+from formation_control.core.interfaces import (
+    ACCEL_TYPE, CLOCK_TYPE, MIN_DISTANCE_TOPIC, MUJOCO_MIN_DISTANCE_TOPIC, NS_PER_S, ODOM_TYPE,
+    TWIST_TYPE, VECTOR_TYPE)
 
-ODOM_TYPE = 'nav_msgs/msg/Odometry'
-ACCEL_TYPE = 'geometry_msgs/msg/AccelStamped'
-TWIST_TYPE = 'geometry_msgs/msg/TwistStamped'     # cmd_vel of velocity-commanded bases
-VECTOR_TYPE = 'geometry_msgs/msg/Vector3Stamped'
-CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
 FLOAT64_TYPE = 'std_msgs/msg/Float64'
-MIN_DISTANCE_TOPIC = '/unicycle_sim/min_distance'
-# the same from the MuJoCo plant (scenario plant: mujoco)
-MUJOCO_MIN_DISTANCE_TOPIC = '/mujoco_sim/min_distance'
 ODOM_FIELDS = ('x', 'y', 'qz', 'qw', 'v', 'v_lat', 'omega')
 FORMATION_TOPICS = {'error': ('e_l', 'e_psi'), 'measured': ('l', 'psi'),
                     'desired': ('l_d', 'psi_d'), 'sliding': ('s_l', 's_psi'),
                     'disturbance_estimate': ('dhat_l', 'dhat_psi')}
-NS_PER_S = 1_000_000_000
 _ALIGNED = tuple(f'/formation/{name}' for name in FORMATION_TOPICS if name != 'error')
 
 

@@ -8,9 +8,10 @@ import math
 import struct
 from typing import Sequence
 
+from formation_control.core.interfaces import NS_PER_S
+
 __all__ = ['cdr_accel', 'cdr_clock', 'cdr_float64', 'cdr_odometry', 'cdr_path', 'cdr_vector']
 
-NS_PER_S = 1_000_000_000
 _ENCAPSULATION = b'\x00\x01\x00\x00'   # plain CDR, little endian
 
 

@@ -36,12 +36,10 @@ import time
 from formation_control.bag import (BagError, get_message_class, INFINITE_DURATION_NS,
                                    open_bag, parse_qos_profiles)
 from formation_control.analysis.runs import bag_problems
+from formation_control.core.interfaces import CLOCK_TOPIC, CLOCK_TYPE, NS_PER_S
 
 PROG = 'formation-replay'
-CLOCK_TOPIC = '/clock'
-CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
 DEFAULT_DEPTH = 1000
-NS_PER_S = 1_000_000_000
 
 
 class UsageError(Exception):

@@ -20,6 +20,7 @@ import math
 from formation_control.controllers import CONTROLLERS
 from formation_control.core.follower import Follower
 from formation_control.core.trajectories import LeaderController, TRAJECTORIES
+from formation_control.core.interfaces import MODES
 
 SIM_NODE = 'unicycle_sim'
 LEADER_NODE = 'leader_trajectory'
@@ -34,7 +35,6 @@ MODULES = {
     'follower': 'formation_control.nodes.follower_controller',
     'recorder': 'formation_control.nodes.recorder',
 }
-MODES = ('lockstep', 'realtime')
 
 
 class NodeSpec:

@@ -46,9 +46,9 @@ from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
 from formation_control.ros import exit_report
 from formation_control.bag import (
     BagWriter, COMPRESSIONS, get_message_class, qos_profile, qos_profiles_yaml)
+from formation_control.core.interfaces import CLOCK_TOPIC
 
 RECORD_DEPTH = 20000      # = conversions.STATE_QOS.depth, see the module docstring
-CLOCK_TOPIC = '/clock'
 
 _HISTORY = {0: 'system_default', 1: 'keep_last', 2: 'keep_all'}
 _RELIABILITY = {0: 'system_default', 1: 'reliable', 2: 'best_effort', 4: 'best_available'}

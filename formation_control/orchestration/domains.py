@@ -25,6 +25,8 @@ from pathlib import Path
 import socket
 import tempfile
 
+from formation_control.core.interfaces import IGNORED_TOPICS
+
 MAX_DOMAIN_ID = 232          # highest id whose Fast DDS ports stay below 65535
 AUTO_DOMAIN_IDS = range(110, 230)  # derived ids (the test suite uses ids below 110)
 LOCK_DIR_NAME = 'formation_control-domains'
@@ -65,7 +67,6 @@ def ports_in_use(domain_id):
 
 PROBE_WAIT = 3.0     # s to discover a busy domain's publishers (well under 1 s when idle)
 PROBE_POLL = 0.1     # s between looks at the graph
-IGNORED_TOPICS = ('/rosout', '/parameter_events')   # every rclpy node publishes these
 
 
 def publishers_on(domain_id, wait=PROBE_WAIT):

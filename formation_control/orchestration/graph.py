@@ -6,19 +6,7 @@ import time
 
 from formation_control.core import node_params
 from formation_control.orchestration.errors import RunError
-
-
-FORMATION_TOPICS = ('measured', 'desired', 'error', 'sliding', 'disturbance_estimate')
-
-
-# the simulator's (unicycle_sim's; mujoco_sim's for plant: mujoco) start service and distance
-START_SERVICE = '/unicycle_sim/start'
-
-
-MIN_DISTANCE_TOPIC = '/unicycle_sim/min_distance'
-
-
-IGNORED_TOPICS = ('/rosout', '/parameter_events')
+from formation_control.core.interfaces import FORMATION_TOPICS
 
 
 def _stamp_ns(raw):

@@ -20,9 +20,10 @@ node's own cached view (no network traffic): ~0.1 ms per robot and check.
 import os
 import time
 
+from formation_control.core.interfaces import COMMAND_TOPICS
+
 PERIOD = 0.2          # s between two looks: a rogue publisher is reported within ~0.2 s
 MONITOR_PREFIX = 'formation_run_'
-COMMAND_TOPICS = ('cmd_accel', 'cmd_vel')
 UNKNOWN = '_NODE_NAME_UNKNOWN_'     # rmw's name of an endpoint whose node is not known yet
 NAME_WAIT = 1.0       # s to wait for the name of such a publisher before reporting it anyway
 

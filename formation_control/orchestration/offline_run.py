@@ -31,10 +31,10 @@ from formation_control.bag import BagWriter, cdr, qos_profile, qos_profiles_yaml
 from formation_control.orchestration import run_setup, summary
 from formation_control.orchestration.errors import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK
 from formation_control.core.closed_loop import build_leader, min_distance, simulate
-from formation_control.analysis.runs import MIN_DISTANCE_TOPIC
+from formation_control.core.interfaces import MIN_DISTANCE_TOPIC
+from formation_control.core.interfaces import PATH_TYPE
 
 MODE = 'offline'
-PATH_TYPE = 'nav_msgs/msg/Path'
 ROSOUT = {'/rosout': 'rcl_interfaces/msg/Log',
           '/parameter_events': 'rcl_interfaces/msg/ParameterEvent'}
 SATURATION = 'saturation'

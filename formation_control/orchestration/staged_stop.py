@@ -15,6 +15,8 @@ Every process then gets the rest of its SIGINT wait to end, then SIGTERM, then S
 import signal
 import time
 
+from formation_control.core.interfaces import FORMATION_TOPICS
+
 
 def stop_stage(procs, flushed, timeout, signalled, idle=lambda: time.sleep(0.02)):
     """SIGINT ``procs``; return once each has flushed (or ended), or after ``timeout`` s.
@@ -62,9 +64,6 @@ def reap(signalled, timeouts, idle=lambda: time.sleep(0.02)):
         except Exception:  # noqa: BLE001 - subprocess.TimeoutExpired: reported by the caller
             pass
         proc.stop_code = proc.popen.returncode
-
-
-FORMATION_TOPICS = ('measured', 'desired', 'error', 'sliding', 'disturbance_estimate')
 
 
 def flush_probe(node, procs, plan, robots):

@@ -35,8 +35,8 @@ from rclpy.serialization import deserialize_message, serialize_message
 from formation_control.ros import exit_report
 from formation_control.controllers import ParameterError
 from formation_control.controllers.base import check_value
+from formation_control.core.interfaces import NS_PER_S
 
-NS_PER_S = 1_000_000_000
 # State, command and formation topics: reliable, keep-last. The depth is what a slow reader (the
 # recorder on a busy machine) may lag behind before a reliable writer drops a message it never
 # acknowledged: 20000 samples (200 s at 100 Hz) instead of the usual 10. 1000 was not enough:
