@@ -584,3 +584,26 @@ def run(factories, args=None, name='node', shutdown_timeout=7.0, teardown_timeou
             signal.setitimer(signal.ITIMER_REAL, 0.0)
             faulthandler.unregister(signal.SIGALRM)
     return code
+
+
+def refuse_clock_change(params):
+    """on-set-parameters callback: ``use_sim_time`` cannot change on a running node.
+
+    Switching the clock under a running controller or simulator silences it (its stamps and
+    timeouts then refer to a clock nobody drives); it is chosen at start only.
+    """
+    from rcl_interfaces.msg import SetParametersResult
+    for p in params:
+        if p.name == 'use_sim_time':
+            return SetParametersResult(successful=False, reason='use_sim_time: cannot be '
+                                       'changed on a running node (set it at start)')
+    return SetParametersResult(successful=True)
+
+
+def ranged(name, value, inclusive_low=False):
+    """Return ``value`` if it is within ``limits.RANGES[name]``, else raise ParameterError."""
+    from formation_control.limits import range_problem
+    problem = range_problem(name, value, inclusive_low)
+    if problem:
+        raise ParameterError(name, problem)
+    return value

@@ -3,8 +3,11 @@
 ``Follower.command`` turns the two robots' measurements into the follower's acceleration
 command through its formation controller, and brakes instead when the input cannot be
 trusted: a non-finite measurement, or l below ``l_min`` (G⁻¹ scales with l; F₂, P₂ with 1/l),
-or when the law overflows on a diverged state (|ė0|^{a1} beyond the float range).
-Braking: a = −k v, β = −k ω, clipped to the controller's limits.
+or when the law overflows on a diverged state (|ė0|^{a1} beyond the float range), or when its
+command or an internal value (e, s, d̂) is non-finite or beyond ``limits.INTERNAL_BOUND``
+(the law is then reset, so it restarts from the next trusted measurement).
+Braking: a = −k v, β = −k ω, clipped to the controller's limits (it opposes the velocity, so
+it never speeds the robot up).
 
 Formation changes: a new target (l_d, ψ_d) — from ``set_desired`` or a time ``schedule`` — is
 reached along a minimum-jerk reference over ``transition_time`` T (s) from the reference's
@@ -20,6 +23,7 @@ sees a step.
 import math
 
 from formation_control.geometry import FormationState, wrap_angle
+from formation_control.limits import brake_command, internals_problem
 
 
 class Follower:
@@ -83,12 +87,13 @@ class Follower:
     def brake(self, follower):
         """Return the braking command for the follower's measurement."""
         c = self.controller
-        a = -self.brake_gain * follower.v if math.isfinite(follower.v) else 0.0
-        b = -self.brake_gain * follower.omega if math.isfinite(follower.omega) else 0.0
-        return (max(-c.a_max, min(c.a_max, a)), max(-c.beta_max, min(c.beta_max, b)))
+        return brake_command(follower.v, follower.omega, self.brake_gain, c.a_max, c.beta_max)
 
-    def command(self, leader, follower, t):
-        """Return (a, β, problem): problem is None, or why the follower brakes instead."""
+    def command(self, leader, follower, t, dt=None):
+        """Return (a, β, problem): problem is None, or why the follower brakes instead.
+
+        ``dt`` (s): the time since the previous step's measurement (None: the nominal period).
+        """
         if not (leader.is_finite() and follower.is_finite()):
             return (*self.brake(follower), 'non-finite odometry')
         fs = FormationState(leader, follower, self.controller.r)
@@ -96,8 +101,14 @@ class Follower:
             return (*self.brake(follower), f'l = {fs.l:.4f} m is below l_min = {self.l_min} m')
         self.state = fs
         try:
-            a, b = self.controller.step(fs, self.reference(t))
+            a, b = self.controller.step(fs, self.reference(t), dt)
         except OverflowError:   # |ė0|^a1 of a diverged state: brake rather than crash
+            self.controller.reset()
             return (*self.brake(follower), f'controller overflow at l = {fs.l:.4g} m, '
                                            f'l_dot = {fs.l_dot:.4g} m/s')
+        c = self.controller
+        problem = internals_problem((a, b) + c.e + c.s + c.dhat)
+        if problem is not None:
+            c.reset()
+            return (*self.brake(follower), f'controller {problem} at l = {fs.l:.4g} m: reset')
         return a, b, None

@@ -35,6 +35,7 @@ from formation_control import conversions as conv
 from formation_control.controllers import CONTROLLERS, make_controller, ParameterError
 from formation_control.follower import Follower
 from formation_control.geometry import RobotMeasurement
+from formation_control import limits
 
 NODE_NAME = 'follower_controller'
 MODES = ('lockstep', 'realtime')
@@ -42,6 +43,9 @@ FORMATION_TOPICS = ('measured', 'desired', 'error', 'sliding', 'disturbance_esti
 SATURATION_TOPIC = 'formation/saturation'
 # lockstep: a stamp of ours re-sent this many times without the leader's odometry → brake
 MAX_WAIT_REPEATS = 2
+# lockstep: this many consecutive own stamps behind the last step, each matched by the
+# leader's, mean the last step's stamp was forged: forget it (the node recovers by itself)
+MAX_BACKWARDS = 10
 # realtime: histogram of the control timer's periods, 0.1 ms bins up to 1 s (exit log p50/p99)
 PERIOD_BIN_NS = 100_000
 PERIOD_BINS = 10_000
@@ -134,11 +138,17 @@ class FollowerNode(Node):
         radius = d(self, 'robot_radius', 0.05, 'reference-point offset r (m)',
                    read_only=True, lo=0.0, hi=conv.INF,
                    check=lambda v: conv.finite('robot_radius', v, 0.0))
-        a_max = d(self, 'a_max', conv.INF, 'acceleration limit (m/s^2, > 0, inf allowed)',
+        a_max = d(self, 'a_max', limits.DEFAULT_A_MAX, 'acceleration limit (m/s^2, > 0; '
+                  'default v_max / accel_time, doc/realtime_safety.md)',
                   lo=0.0, hi=conv.INF, check=lambda v: conv.limit('a_max', v))
-        beta_max = d(self, 'beta_max', conv.INF, 'angular acceleration limit (rad/s^2, > 0, '
-                     'inf allowed)', lo=0.0, hi=conv.INF,
+        beta_max = d(self, 'beta_max', limits.DEFAULT_BETA_MAX, 'angular acceleration limit '
+                     '(rad/s^2, > 0; default a_max / robot_radius)', lo=0.0, hi=conv.INF,
                      check=lambda v: conv.limit('beta_max', v))
+        v_max = d(self, 'v_max', limits.DEFAULT_V_MAX, 'top speed of the robot (m/s): odometry '
+                  f'beyond {limits.SPEED_FACTOR:g} x is absurd (brake)', lo=0.0, hi=conv.INF)
+        omega_max = d(self, 'omega_max', limits.DEFAULT_OMEGA_MAX, 'top yaw rate (rad/s)',
+                      lo=0.0, hi=conv.INF)
+        self._limits = limits.RobotLimits(v_max, omega_max, a_max, beta_max)
         odom_timeout = d(self, 'odom_timeout', 0.5, 'odometry older than this (s) is stale '
                          '(realtime: brake)', lo=0.0, hi=conv.INF,
                          check=lambda v: conv.finite('odom_timeout', v, 0.0))
@@ -158,7 +168,10 @@ class FollowerNode(Node):
         self.period_ns = int(round(period * 1e9))
         if self.period_ns <= 0:
             raise ParameterError('control_period', f'must be at least 1 ns, got {period!r}')
-        self._odom_timeout_ns = int(conv.finite('odom_timeout', odom_timeout, 0.0) * 1e9)
+        self._odom_timeout_ns = int(conv.ranged('odom_timeout', conv.finite(
+            'odom_timeout', odom_timeout, 0.0)) * 1e9)
+        conv.ranged('desired_l', l_d)
+        conv.ranged('control_period', period)
         l_min = conv.finite('l_min', l_min, 0.0, strict=False)
         try:
             controller = make_controller(kind, self.period_ns / 1e9, radius, gains,
@@ -170,6 +183,7 @@ class FollowerNode(Node):
                        'the reference to a new desired (l, psi) (s), > 0', lo=0.0, hi=conv.INF,
                        check=lambda v: conv.finite('transition_time', v, 0.0))
         transition = conv.finite('transition_time', transition, 0.0)
+        conv.ranged('transition_time', transition)
         schedule = self._declare_schedule()
         self.follower = Follower(controller, (l_d, psi_d), l_min=l_min,
                                  transition_time=transition, schedule=schedule)
@@ -195,6 +209,9 @@ class FollowerNode(Node):
         self.saturated = 0        # saturation messages published (= clipped controller steps)
         self._sat_seen = 0        # the controller's saturation_count at the last step
         self._lead_cmd_ns = None  # realtime: monotonic time of the leader's last command
+        self._backwards = 0       # lockstep: consecutive own stamps behind the last step
+        self.refused = 0          # odometry messages refused (stamp ahead, implausible)
+        self._trusted = None      # own measurement of the last controller step
         self._silent = False      # realtime: stopped commanding (no odometry for long)
         self._tick_ns = None      # realtime: monotonic time of the last timer tick
         self._periods = array('L', bytes(array('L').itemsize * (PERIOD_BINS + 1)))
@@ -269,6 +286,7 @@ class FollowerNode(Node):
         it (what a recorder of the run must hold).
         """
         text = (f'{self.steps} controller steps, {self.brakes} braking commands, '
+                f'{self.refused} odometry messages refused, '
                 f'{self.follower.controller.saturation_count} saturated steps')
         if self._cpu0 is not None and self.steps > 1:
             cpu = (time.process_time() - self._cpu0) / (self.steps - 1)
@@ -301,11 +319,31 @@ class FollowerNode(Node):
     def _on_leader_command(self, data):
         self._lead_cmd_ns = time.monotonic_ns()
 
+    def _ahead(self, stamp, who):
+        """Return True (and warn) if ``stamp`` is too far ahead of this node's clock.
+
+        Realtime: the system clock. Lockstep: the later of the ROS clock and the last step;
+        before either exists there is no evidence to judge by, and the stamp is taken.
+        """
+        now = self.get_clock().now().nanoseconds
+        if self.mode == 'lockstep':
+            now = max(now, self._done_ns or 0)
+            if now == 0:
+                return False
+        problem = limits.stamp_problem(stamp, now)
+        if problem is None:
+            return False
+        self.refused += 1
+        self._warn(f'ahead-{who}', f'ignoring {who} odometry: {problem}')
+        return True
+
     def _read(self, data, who):
         try:
             sample = self._reader.read(data)
         except ValueError as exc:
             self._warn(f'bad-{who}', f'ignoring {who} odometry: {exc}')
+            return None
+        if self._ahead(sample.stamp_ns, who):
             return None
         if not sample.frame_ok:
             self._warn(f'frame-{who}', f'{who} odometry has frame_id {sample.frame_id!r}, '
@@ -332,10 +370,24 @@ class FollowerNode(Node):
         self._publish_command(stamp, a, b, cache)
         self._warn(conv.warning_key(reason), f'braking: {reason}')
 
-    def _step(self, stamp):
-        """Step the controller with the held pair (both usable) and publish everything."""
+    def _step(self, stamp, dt=None):
+        """Step the controller with the held pair (both usable) and publish everything.
+
+        ``dt`` (s): the time since the previous step's odometry (realtime), None: nominal.
+        """
         fol = self.follower
-        a, b, problem = fol.command(self._lead_meas, self._own_meas, stamp / 1e9)
+        own, lead = self._own_meas, self._lead_meas
+        if own.is_finite() and lead.is_finite():   # (non-finite: Follower.command brakes)
+            problem = limits.measurement_problem(own, self._limits) or \
+                limits.measurement_problem(lead, self._limits)
+            if problem is not None:
+                # brake from the latest velocity that can be trusted: this message's if it
+                # is plausible, else the last one a step was taken on
+                if self._limits.speed_problem(math.hypot(own.v, own.v_lat), own.omega):
+                    own = self._trusted
+                self._brake(stamp, own, problem)
+                return
+        a, b, problem = fol.command(self._lead_meas, self._own_meas, stamp / 1e9, dt)
         self._publish_command(stamp, a, b)
         if problem is not None:
             self.brakes += 1
@@ -343,6 +395,7 @@ class FollowerNode(Node):
             return
         if self._cpu0 is None:
             self._cpu0 = time.process_time()
+        self._trusted = own
         self.steps += 1
         fs = fol.state
         ctrl = fol.controller
@@ -368,6 +421,20 @@ class FollowerNode(Node):
         if self._stamp_clock is not None:
             self._stamp_clock(stamp)
         done = self._done_ns
+        if done is not None and stamp < done and self._lead is not None and \
+                self._lead.stamp_ns == stamp:
+            self._backwards += 1
+            if self._backwards >= MAX_BACKWARDS:
+                # both robots' odometry agrees on a time before our last step: that step's
+                # stamp was the odd one (forged or replayed from the future); forget it
+                self.get_logger().warning(f'{self._backwards} odometry stamps agree on t = '
+                                          f'{stamp / 1e9:.9g} s, before the last step '
+                                          f'({done / 1e9:.9g} s): resuming from them')
+                self._backwards = 0
+                self._done_ns = done = None
+                self._own = None
+        elif done is None or stamp >= done:
+            self._backwards = 0
         if done is not None and stamp <= done:
             if stamp == done:
                 self._republish()      # the simulator re-sent: same command, no new step
@@ -498,8 +565,16 @@ class FollowerNode(Node):
         if own.stamp_ns == self._done_ns:
             self._republish()          # no new odometry since the last step
             return
+        previous = self._done_ns
         self._done_ns = own.stamp_ns
-        self._step(own.stamp_ns)
+        # the discrete-time parts integrate over the time that really passed between the
+        # measurements (the nominal period unless the machine stalled)
+        dt = None
+        if previous is not None and self.steps:
+            elapsed = (own.stamp_ns - previous) / 1e9
+            if 0.0 < elapsed <= self._odom_timeout_ns / 1e9:
+                dt = elapsed
+        self._step(own.stamp_ns, dt)
         # odometry stamp (the simulator's system time) to this command, on the system clock
         self._latency[min(max(0, time.time_ns() - own.stamp_ns) // PERIOD_BIN_NS,
                           PERIOD_BINS)] += 1
@@ -517,17 +592,21 @@ class FollowerNode(Node):
                     raise ParameterError(name, 'unknown gain of this controller')
                 gains[key] = conv.gain_value(self._spec[key][0], value)
             elif name == 'desired_l':
-                out[name] = conv.finite(name, value, 0.0)
+                out[name] = conv.ranged(name, conv.finite(name, value, 0.0))
             elif name == 'desired_psi':
                 out[name] = conv.finite(name, value)
             elif name in ('a_max', 'beta_max'):
                 out[name] = conv.limit(name, value)
             elif name == 'odom_timeout':
-                out[name] = conv.finite(name, value, 0.0)
+                out[name] = conv.ranged(name, conv.finite(name, value, 0.0))
             elif name == 'l_min':
-                out[name] = conv.finite(name, value, 0.0, strict=False)
+                out[name] = conv.ranged(name, conv.finite(name, value, 0.0, strict=False),
+                                        inclusive_low=True)
             elif name == 'transition_time':
-                out[name] = conv.finite(name, value, 0.0)
+                out[name] = conv.ranged(name, conv.finite(name, value, 0.0))
+            elif name == 'use_sim_time':
+                raise ParameterError(name, 'cannot be changed on a running node (set it at '
+                                           'start)')
         if gains:
             ctrl = self.follower.controller
             merged = dict(ctrl.params)
@@ -559,9 +638,9 @@ class FollowerNode(Node):
             fol.set_desired(changes.get('desired_l', fol.desired[0]),
                             changes.get('desired_psi', fol.desired[1]))
         if 'a_max' in changes:
-            ctrl.a_max = changes['a_max']
+            ctrl.a_max = self._limits.a_max = changes['a_max']
         if 'beta_max' in changes:
-            ctrl.beta_max = changes['beta_max']
+            ctrl.beta_max = self._limits.beta_max = changes['beta_max']
         if 'odom_timeout' in changes:
             self._odom_timeout_ns = int(changes['odom_timeout'] * 1e9)
         if 'l_min' in changes:

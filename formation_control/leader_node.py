@@ -317,7 +317,10 @@ class LeaderNode(Node):
                                                  f'{", ".join(GAINS)})')
                 out[key] = conv.finite(p.name, p.value, 0.0, strict=False)
             elif p.name == 'odom_timeout':
-                out['odom_timeout'] = conv.finite(p.name, p.value, 0.0)
+                out['odom_timeout'] = conv.ranged(p.name, conv.finite(p.name, p.value, 0.0))
+            elif p.name == 'use_sim_time':
+                raise ParameterError(p.name, 'cannot be changed on a running node (set it at '
+                                             'start)')
         return out
 
     def _validate_parameters(self, params):

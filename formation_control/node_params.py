@@ -147,6 +147,12 @@ def sim_params(scenario, mode):
         params[f'{name}.disturbance_offset'] = _floats(dist['offset'])
         if spec.fluctuation is not None:   # else: drawn by the sim from (seed, name)
             params[f'{name}.fluctuation'] = _floats(spec.fluctuation)
+        body = spec.body
+        params[f'{name}.v_max'] = float(body.v_max)
+        params[f'{name}.omega_max'] = float(body.omega_max)
+        params[f'{name}.a_max'] = float(body.a_max)
+        params[f'{name}.beta_max'] = float(body.beta_max)
+        params[f'{name}.body_radius'] = float(body.body_radius)
         params[f'{name}.controlled'] = True
         params[f'{name}.odom_subscribers'] = subscribers[f'/{name}/odom']
     return params
@@ -223,6 +229,8 @@ def follower_params(scenario, name, mode):
         'a_max': float(spec.limits[0]),
         'beta_max': float(spec.limits[1]),
         'odom_timeout': float(spec.odom_timeout),
+        'v_max': float(spec.body.v_max),
+        'omega_max': float(spec.body.omega_max),
         'l_min': float(_defaults(Follower.__init__)['l_min']),
         'mode': mode,
         'world_frame': scenario.world_frame,

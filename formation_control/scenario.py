@@ -55,6 +55,7 @@ import operator
 
 import yaml
 
+from formation_control import limits
 from formation_control.controllers import CONTROLLERS, ParameterError
 from formation_control.trajectories import TRAJECTORIES
 
@@ -143,7 +144,8 @@ class RobotSpec:
         self.desired = None           # (l_d, psi_d) for followers
         self.controller = None
         self.gains = {}
-        self.limits = (math.inf, math.inf)
+        self.limits = (limits.DEFAULT_A_MAX, limits.DEFAULT_BETA_MAX)
+        self.body = limits.RobotLimits()   # the base's physical limits and body size
         self.disturbance = {'amplitude': (0.0, 0.0, 0.0), 'frequency': 0.0,
                             'offset': (0.0, 0.0, 0.0), 'phase': 0.0}
         self.fluctuation = None       # explicit (eps_a, eps_b) or None to draw from the seed
@@ -240,10 +242,33 @@ class _UniqueKeyLoader(yaml.SafeLoader):
 
 _TOP = {'name', 'description', 'duration', 'control_period', 'integration_step', 'time_mode',
         'seed', 'fluctuation_range', 'robot_radius', 'slip', 'world_frame', 'controllers',
-        'robots', 'record', 'hosts', 'network'}
+        'robots', 'record', 'hosts', 'network', 'body'}
 _ROBOT = {'leader', 'trajectory', 'tracking_gains', 'pose', 'initial', 'velocity', 'desired',
           'controller', 'gains', 'limits', 'disturbance', 'fluctuation', 'odom_timeout',
-          'respawn', 'schedule', 'transition_time', 'host'}
+          'respawn', 'schedule', 'transition_time', 'host', 'body'}
+_BODY = {'radius', 'v_max', 'omega_max', 'a_max', 'beta_max', 'accel_time'}
+
+
+def _ranged(value, key, name, inclusive_low=False, expression=False):
+    """Return ``value`` as a float within limits.RANGES[name] or raise ScenarioError."""
+    v = number(value, key, expression=expression)
+    problem = limits.range_problem(name, v, inclusive_low)
+    if problem:
+        raise ScenarioError(key, problem)
+    return v
+
+
+def _parse_body(d, key, default, robot_radius):
+    """Return the RobotLimits of a ``body`` mapping, missing keys from ``default`` (a dict)."""
+    body = dict(default)
+    given = _mapping(d, key) if d is not None else {}
+    _only(given, _BODY, key)
+    for k in ('radius', 'v_max', 'omega_max', 'accel_time', 'a_max', 'beta_max'):
+        if k in given:
+            body[k] = _ranged(given[k], f'{key}.{k}', 'body_radius' if k == 'radius' else k)
+    a_max, beta_max = limits.accel_limits(body['v_max'], body['accel_time'], robot_radius)
+    return limits.RobotLimits(body['v_max'], body['omega_max'], body.get('a_max', a_max),
+                              body.get('beta_max', beta_max), body['radius'])
 
 
 def load_scenario(path):
@@ -306,7 +331,25 @@ def parse_scenario(data):
                                   'fluctuation_range', 0.0, allow_equal=True)
     if sc.fluctuation_range >= 1.0:
         raise ScenarioError('fluctuation_range', 'must be < 1 (1 + ε must stay positive)')
-    sc.robot_radius = number(data.get('robot_radius', sc.robot_radius), 'robot_radius', 0.0)
+    sc.robot_radius = _ranged(data.get('robot_radius', sc.robot_radius), 'robot_radius',
+                              'robot_radius')
+    for key in ('duration', 'control_period', 'integration_step'):
+        problem = limits.range_problem(key, getattr(sc, key))
+        if problem:
+            raise ScenarioError(key, problem)
+    if sc.control_period / sc.integration_step > limits.MAX_SUBSTEPS * (1 + 1e-9):
+        raise ScenarioError('integration_step', f'at most {limits.MAX_SUBSTEPS} RK4 steps per '
+                                                f'control_period, got '
+                                                f'{sc.control_period / sc.integration_step:.4g}')
+    if not limits.SEED_RANGE[0] <= sc.seed <= limits.SEED_RANGE[1]:
+        raise ScenarioError('seed', f'must be a 64-bit signed integer, got {sc.seed}')
+    default_body = {'radius': limits.DEFAULT_BODY_RADIUS, 'v_max': limits.DEFAULT_V_MAX,
+                    'omega_max': limits.DEFAULT_OMEGA_MAX,
+                    'accel_time': limits.DEFAULT_ACCEL_TIME}
+    if data.get('body') is not None:     # defaults of every robot's body
+        _parse_body(data['body'], 'body', default_body, sc.robot_radius)   # checks it
+        default_body.update({k: float(v) for k, v in data['body'].items()})
+    sc.default_body = default_body
     slip = data.get('slip', True)
     if not isinstance(slip, bool):
         raise ScenarioError('slip', f'must be true or false, got {slip!r}')
@@ -476,6 +519,7 @@ def _parse_robot(sc, name, d):
     key = f'robots.{name}'
     _only(d, _ROBOT, key)
     spec = RobotSpec(name)
+    spec.body = _parse_body(d.get('body'), f'{key}.body', sc.default_body, sc.robot_radius)
     has_leader, has_traj = 'leader' in d, 'trajectory' in d
     if has_leader == has_traj:
         raise ScenarioError(key, 'give exactly one of leader (a follower) or trajectory '
@@ -587,7 +631,7 @@ def _parse_follower(sc, spec, d, key):
     for k in ('l', 'psi'):
         if k not in des:
             raise ScenarioError(f'{key}.desired.{k}', 'missing')
-    spec.desired = (number(des['l'], f'{key}.desired.l', 0.0),
+    spec.desired = (_ranged(des['l'], f'{key}.desired.l', 'desired_l'),
                     number(des['psi'], f'{key}.desired.psi', expression=True))
     spec.controller = d.get('controller', 'dit_smc_ndob')
     if spec.controller not in CONTROLLERS:
@@ -599,15 +643,18 @@ def _parse_follower(sc, spec, d, key):
                                                    **spec.gains))
     except ParameterError as exc:
         raise ScenarioError(f'{key}.gains.{exc.name}', exc.reason) from None
+    # the controller's limits: the body's unless given (finite by default, limits.py)
+    spec.limits = (spec.body.a_max, spec.body.beta_max)
     if 'limits' in d:
         lim = _mapping(d['limits'], f'{key}.limits')
         _only(lim, {'a_max', 'beta_max'}, f'{key}.limits')
-        spec.limits = tuple(_limit(lim.get(k, math.inf), f'{key}.limits.{k}')
-                            for k in ('a_max', 'beta_max'))
+        spec.limits = tuple(_limit(lim.get(k, default), f'{key}.limits.{k}')
+                            for k, default in zip(('a_max', 'beta_max'), spec.limits))
     if 'odom_timeout' in d:
-        spec.odom_timeout = number(d['odom_timeout'], f'{key}.odom_timeout', 0.0)
+        spec.odom_timeout = _ranged(d['odom_timeout'], f'{key}.odom_timeout', 'odom_timeout')
     if 'transition_time' in d:
-        spec.transition_time = number(d['transition_time'], f'{key}.transition_time', 0.0)
+        spec.transition_time = _ranged(d['transition_time'], f'{key}.transition_time',
+                                       'transition_time')
     for ekey, entry in _records(d.get('schedule'), f'{key}.schedule', ('t', 'l', 'psi')):
         spec.schedule.append((number(entry['t'], f'{ekey}.t', 0.0, allow_equal=True),
                               number(entry['l'], f'{ekey}.l', 0.0),

@@ -53,13 +53,18 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from std_msgs.msg import Float64
 from std_srvs.srv import Trigger
 
-from formation_control.conversions import flush_and_report, STATE_QOS
+from formation_control import limits
+from formation_control.conversions import flush_and_report, refuse_clock_change as \
+    limits_callback, STATE_QOS
+from sim_nodes.base_guard import BaseGuard
 from sim_nodes.unicycle import Disturbance, draw_fluctuation, odom_fields, UnicycleRobot
 
 NODE_NAME = 'unicycle_sim'
 MODES = ('lockstep', 'realtime')
 MODELS = ('dynamic', 'kinematic')
 NS_PER_S = 1_000_000_000
+# realtime: a stall longer than this (s) is not integrated (the time is lost, and said so)
+MAX_CATCH_UP = 1.0
 
 # Per-robot parameters ``<robot>.<field>``: (default, description). ``None`` = no default.
 ROBOT_FIELDS = {
@@ -76,7 +81,15 @@ ROBOT_FIELDS = {
     'controlled': (True, 'a controller answers this robot: lockstep waits for its commands'),
     'odom_subscribers': (0, 'subscriptions the odometry writer must have matched before the '
                             'run starts (0: one, if the robot is controlled)'),
+    'v_max': (limits.DEFAULT_V_MAX, 'top speed of the base (m/s)'),
+    'omega_max': (limits.DEFAULT_OMEGA_MAX, 'top yaw rate of the base (rad/s)'),
+    'a_max': (limits.DEFAULT_A_MAX, 'acceleration limit of the base (m/s^2): commands clip'),
+    'beta_max': (limits.DEFAULT_BETA_MAX, 'angular acceleration limit of the base (rad/s^2): '
+                                          'commands clip'),
+    'body_radius': (limits.DEFAULT_BODY_RADIUS, 'radius of the robot body (m)'),
 }
+# ROBOT_FIELDS with a physical range (formation_control.limits.RANGES)
+_RANGED_FIELDS = ('v_max', 'omega_max', 'a_max', 'beta_max', 'body_radius')
 ARRAY_LENGTHS = {'pose': 3, 'velocity': 2, 'disturbance_amplitude': 3, 'disturbance_offset': 3}
 
 _TYPE_NAMES = {ParameterType.PARAMETER_BOOL: 'a bool', ParameterType.PARAMETER_INTEGER:
@@ -168,7 +181,8 @@ class SimRobot:
     """One simulated robot: dynamics, held command, its odometry buffer and publisher."""
 
     __slots__ = ('name', 'robot', 'controlled', 'odom_subscribers', 'initial_cmd', 'cmd',
-                 'answered_ns', 'last_cmd_wall', 'odom', 'packers', 'pub', 'sub', 'published')
+                 'answered_ns', 'last_cmd_wall', 'odom', 'packers', 'pub', 'sub', 'published',
+                 'guard')
 
     def __init__(self, name, robot, controlled, odom_subscribers, initial_cmd, world_frame):
         self.name = name
@@ -346,6 +360,9 @@ class SimulatorNode(Node):
             raise ConfigError('control_period', 'must be at least 1 ns')
         self.period = self.period_ns / 1e9
         self.substeps = max(1, int(round(self.control_period / self.integration_step)))
+        if self.control_period / self.integration_step > limits.MAX_SUBSTEPS * (1 + 1e-9):
+            raise ConfigError('integration_step', f'at most {limits.MAX_SUBSTEPS} RK4 steps per '
+                                                  f'control_period, got {self.substeps}')
         self.total_steps = int(round(self.duration / self.control_period)) \
             if self.duration > 0.0 else None
         if self.mode == 'realtime' and self.get_parameter('use_sim_time').value:
@@ -354,6 +371,7 @@ class SimulatorNode(Node):
                                       'use_sim_time false')
         self.robot_params = {name: self._read_robot(name) for name in robots}
         self._check_unknown()
+        self.add_on_set_parameters_callback(limits_callback)
         self.add_post_set_parameters_callback(self._on_parameters_set)
 
     def _read_robot(self, name):
@@ -363,6 +381,9 @@ class SimulatorNode(Node):
             ptype = ParameterType.PARAMETER_DOUBLE_ARRAY if default is None else None
             ranges = {'fp_range': (0.0, 1e6)} if field == 'disturbance_frequency' else \
                 {'int_range': (0, 1_000_000)} if field == 'odom_subscribers' else {}
+            if field in _RANGED_FIELDS:
+                lo, hi, _ = limits.RANGES[field]
+                ranges = {'fp_range': (lo + 1e-9, hi)}
             value = self._declare(pname, default, f'{name}: {description}', ptype, **ranges)
             if field in ARRAY_LENGTHS:
                 if len(value) != ARRAY_LENGTHS[field]:
@@ -415,8 +436,11 @@ class SimulatorNode(Node):
             # Kinematic robots keep their initial velocity until commanded; dynamic ones coast.
             initial_cmd = (float(p['velocity'][0]), float(p['velocity'][1])) \
                 if self.model == 'kinematic' else (0.0, 0.0)
-            self.robots.append(SimRobot(name, robot, bool(p['controlled']),
-                                        p['odom_subscribers'], initial_cmd, self.world_frame))
+            sim = SimRobot(name, robot, bool(p['controlled']), p['odom_subscribers'],
+                           initial_cmd, self.world_frame)
+            sim.guard = BaseGuard(robot, limits.RobotLimits(
+                p['v_max'], p['omega_max'], p['a_max'], p['beta_max'], p['body_radius']))
+            self.robots.append(sim)
         self.controlled = [r for r in self.robots if r.controlled]
 
     def _setup_interfaces(self):
@@ -458,6 +482,8 @@ class SimulatorNode(Node):
         self.clock_published = 0
         self.min_distance_published = 0
         self.steps_done = 0
+        self.stalls = 0             # realtime: ticks more than 5 periods late
+        self.faults = []            # (robot, t, why): robots stopped for a non-finite state
         self.wall_start = None
         self.wall_end = None
         self.cpu_start = self.cpu_end = None
@@ -617,7 +643,7 @@ class SimulatorNode(Node):
         substeps = self.substeps
         for r in self.robots:
             if r.answered_ns != t_ns or not r.controlled:
-                r.robot.step(r.cmd, t0, period, substeps)
+                self._step(r, r.cmd, t0, period, substeps)
         self.n += 1
         self.steps_done += 1
         self.t_ns = self.n * self.period_ns
@@ -655,17 +681,28 @@ class SimulatorNode(Node):
         """Take robot r's command for the current step, step r, and complete the step."""
         r.answered_ns = self.t_ns
         if math.isfinite(u0) and math.isfinite(u1):
-            r.cmd = (u0, u1)
+            r.cmd = r.guard.command(u0, u1)
         else:
             self._reject(r, u0, u1)
-        r.robot.step(r.cmd, self.t0, self.period, self.substeps)
+        self._step(r, r.cmd, self.t0, self.period, self.substeps)
         self.pending -= 1
         if self.pending == 0:
             self._advance()
 
+    def _step(self, r, cmd, t0, duration, substeps):
+        problem = r.guard.step(cmd, t0, duration, substeps)
+        if problem is not None:
+            self._fault(r, problem)
+
+    def _fault(self, r, problem):
+        """Robot r's state went non-finite or absurd: it was stopped; say so, once."""
+        self.faults.append((r.name, r.guard.fault_time, problem))
+        self.get_logger().error(f'robot fault: {r.name} at t = {r.guard.fault_time:.3f} s: '
+                                f'{problem}; the robot is stopped for the rest of the run')
+
     def _accept_zoh(self, r, u0, u1):
         if math.isfinite(u0) and math.isfinite(u1):
-            r.cmd = (u0, u1)
+            r.cmd = r.guard.command(u0, u1)
             r.last_cmd_wall = time.monotonic()
         else:
             self._reject(r, u0, u1)
@@ -718,25 +755,25 @@ class SimulatorNode(Node):
         if dt <= 0.0:
             return
         self.last_tick = now
-        limit = 10.0 * self.period
-        if dt > limit:
-            self.get_logger().warning(f'the simulation fell {dt:.3f} s behind; integrating '
-                                      f'{limit:g} s only', throttle_duration_sec=5.0)
-            dt = limit
+        if dt > MAX_CATCH_UP:
+            self.get_logger().warning(f'the simulation stalled {dt:.3f} s; integrating '
+                                      f'{MAX_CATCH_UP:g} s only', throttle_duration_sec=5.0)
+            dt = MAX_CATCH_UP
+        elif dt > 5.0 * self.period:
+            self.stalls += 1
+            self.get_logger().warning(
+                f'the simulation fell {dt:.3f} s behind; catching up with each command held '
+                f'for at most cmd_timeout = {self.cmd_timeout:g} s after it arrived, then '
+                f'braking', throttle_duration_sec=5.0)
         if self.total_steps is not None:
             dt = min(dt, self.duration - self.sim_time)
-        substeps = max(1, int(round(dt / self.integration_step)))
-        kinematic = self.model == 'kinematic'
-        timeout = self.cmd_timeout
+        # what a real base does: a command is held until its timeout, then the base brakes
+        start = now - dt
         for r in self.robots:
-            cmd = r.cmd
-            if now - r.last_cmd_wall > timeout:
-                if kinematic:
-                    cmd = (0.0, 0.0)
-                else:       # brake: a = -2 v, beta = -2 omega
-                    x, y, th, vx, vy, w = r.robot.state
-                    cmd = (-2.0 * (vx * math.cos(th) + vy * math.sin(th)), -2.0 * w)
-            r.robot.step(cmd, self.sim_time, dt, substeps)
+            hold = r.last_cmd_wall + self.cmd_timeout - start
+            problem = r.guard.catch_up(r.cmd, self.sim_time, dt, hold, self.integration_step)
+            if problem is not None:
+                self._fault(r, problem)
         self.sim_time += dt
         self.steps_done += 1
         self._update_min_distance()
@@ -754,6 +791,7 @@ class SimulatorNode(Node):
     def _reset_service(self, request, response):
         for r in self.robots:
             r.robot.reset()
+            r.guard.reset()
             r.cmd = r.initial_cmd
         if self.mode == 'lockstep' and self.running:
             # Time keeps running: the reset state is published as a new step (not integrated),
@@ -810,6 +848,12 @@ class SimulatorNode(Node):
         if self.mode == 'lockstep':
             text += (f', {self.ignored_commands} commands with a stale stamp ignored, '
                      f'{self.rejected_commands} non-finite commands rejected')
+        clipped = sum(r.guard.clipped_commands for r in self.robots)
+        speed = sum(r.guard.speed_clips for r in self.robots)
+        text += (f', {clipped} commands clipped to the base limits, {speed} steps at top speed'
+                 f', {self.stalls} stalls, {len(self.faults)} robot faults')
+        for name, t, why in self.faults:
+            text += f' [{name} at t = {t:.3f} s: {why}]'
         if self.wall_start is not None:
             wall = (self.wall_end or time.monotonic()) - self.wall_start
             if wall > 0.0:

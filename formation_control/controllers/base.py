@@ -101,6 +101,7 @@ class FormationController(abc.ABC):
         self.params = self.validate(params or {})
         self._configure()
         self.saturation_count = 0
+        self.dt = self.period
         self.reset()
 
     @staticmethod
@@ -157,11 +158,15 @@ class FormationController(abc.ABC):
         return (fs.l - ref[0], wrap_angle(fs.psi - ref[1]),
                 fs.l_dot - ref[2], fs.psi_dot - ref[3])
 
-    def step(self, fs, ref):
+    def step(self, fs, ref, dt=None):
         """Return the saturated command u = (a, β) for formation state ``fs``.
 
-        ``ref`` = (l_d, ψ_d, l̇_d, ψ̇_d, l̈_d, ψ̈_d). Internals are updated as a side effect.
+        ``ref`` = (l_d, ψ_d, l̇_d, ψ̇_d, l̈_d, ψ̈_d). ``dt`` (s) is the time since the previous
+        step's measurement, which the discrete-time parts (integrals, observer) integrate
+        over; None means the nominal period (lockstep, offline). Internals are updated as a
+        side effect.
         """
+        self.dt = self.period if dt is None else dt
         v1, v2 = self._virtual_input(fs, ref)
         self.v = (v1, v2)
         a, b = fs.apply_inverse(v1, v2)

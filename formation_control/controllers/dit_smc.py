@@ -8,8 +8,8 @@ reversed, which diverges). Per channel K ∈ {l, ψ}, a1 = p1/q1 ∈ (1, 2), a2 
     φ = Γ ė0 + Λ sig^{a2}(e1),  A_K = max(|ė0_K|^{a1−1}, ε),
     v = ÿ_d − F_ff − d̂ − K sign(s) − η s − k_e ‖φ‖₂ D⁻¹ A⁻¹ s / ‖s‖₁,    u = G(l, γ)⁻¹ v,
 
-D = diag(a1). e_I is integrated with forward Euler over the control period. On s ≡ 0 the
-error reaches zero in finite time: stage 1 (e1 → 0) lasts t1 = |e1(0)|^{1−a2} / (λ(1 − a2)),
+D = diag(a1). e_I is integrated with forward Euler over the step's period (the measured one
+in realtime). On s ≡ 0 the error reaches zero in finite time: stage 1 (e1 → 0) lasts t1 = |e1(0)|^{1−a2} / (λ(1 − a2)),
 stage 2 |e0(t1)|^{1−1/a1} / (γ^{1/a1}(1 − 1/a1)) (corrected eq. (18)).
 
 ``dit_smc_ndob`` takes d̂ from the sampled NDOB (formation_control.observer); ``dit_smc`` uses
@@ -125,8 +125,9 @@ class DitSmc(FormationController):
         s2 = e12 + lam2 * ei2
         sg1 = copysign(abs(e11) ** a21, e11)
         sg2 = copysign(abs(e12) ** a22, e12)
-        # ė_I = sig^{a2}(e1), forward Euler over the control period; committed in _applied
-        self._e_integral_next = (ei1 + self.period * sg1, ei2 + self.period * sg2)
+        # ė_I = sig^{a2}(e1), forward Euler over the step's period; committed in _applied
+        dt = self.dt
+        self._e_integral_next = (ei1 + dt * sg1, ei2 + dt * sg2)
         phi1 = g1 * de1 + lam1 * sg1
         phi2 = g2 * de2 + lam2 * sg2
         # A_K = max(|ė0_K|^{a1−1}, ε) (paper (26))
@@ -167,7 +168,7 @@ class DitSmcNdob(DitSmc):
         self.observer.reset()
 
     def _disturbance_estimate(self, fs):
-        return self.observer.estimate(fs.l_dot, fs.psi_dot)
+        return self.observer.estimate(fs.l_dot, fs.psi_dot, self.dt)
 
     def _applied(self, fs, a, b, saturated):
         DitSmc._applied(self, fs, a, b, saturated)

@@ -65,7 +65,7 @@ class SmcNdob(Smc):
         self.observer.reset()
 
     def _disturbance_estimate(self, fs):
-        return self.observer.estimate(fs.l_dot, fs.psi_dot)
+        return self.observer.estimate(fs.l_dot, fs.psi_dot, self.dt)
 
     def _applied(self, fs, a, b, saturated):
         gu1, gu2 = fs.apply_decoupling(a, b)

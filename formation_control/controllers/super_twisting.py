@@ -7,7 +7,7 @@ Per channel, on the linear surface s = ė0 + c_s e0 (Levant's super-twisting alg
 so ṡ = d − k1 |s|^{1/2} sign(s) + w: s and ṡ reach zero in finite time when the disturbance's
 rate is bounded, |ḋ| < C, with k2 > C and k1 large enough (e.g. k1 = 1.5 √C, k2 = 1.1 C).
 The integral w absorbs d, so the command is continuous (no switching in v); w is integrated
-with forward Euler over the control period.
+with forward Euler over the step's period (the measured one in realtime).
 """
 
 import math
@@ -50,7 +50,8 @@ class SuperTwisting(FormationController):
         w1, w2 = self.w
         v1 = ref[4] - f1 - c1 * de1 - k11 * math.sqrt(abs(s1)) * sign(s1) + w1
         v2 = ref[5] - f2 - c2 * de2 - k12 * math.sqrt(abs(s2)) * sign(s2) + w2
-        self._w_next = (w1 - self.period * k21 * sign(s1), w2 - self.period * k22 * sign(s2))
+        dt = self.dt
+        self._w_next = (w1 - dt * k21 * sign(s1), w2 - dt * k22 * sign(s2))
         self.e = (e01, e02)
         self.s = (s1, s2)
         # −w estimates the lumped disturbance once s ≡ 0
