@@ -381,11 +381,9 @@ class FollowerNode(Node):
             problem = limits.measurement_problem(own, self._limits) or \
                 limits.measurement_problem(lead, self._limits)
             if problem is not None:
-                # brake from the latest velocity that can be trusted: this message's if it
-                # is plausible, else the last one a step was taken on
-                if self._limits.speed_problem(math.hypot(own.v, own.v_lat), own.omega):
-                    own = self._trusted
-                self._brake(stamp, own, problem)
+                # brake from the latest velocity that can be trusted: the measurement of the
+                # last step (an absurd message's velocity is no evidence)
+                self._brake(stamp, self._trusted, problem)
                 return
         a, b, problem = fol.command(self._lead_meas, self._own_meas, stamp / 1e9, dt)
         self._publish_command(stamp, a, b)

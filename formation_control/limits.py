@@ -11,8 +11,9 @@ Defaults, and how they follow from the robot's capabilities (doc/realtime_safety
 * the reference point sits ``r`` = robot_radius ahead of the axle, and its lateral
   acceleration is r β: the base that moves it as briskly sideways as forwards has
   β_max = a_max / r (400 rad/s² at r = 0.05 m);
-* ``body_radius`` = 0.04 m (a 75 mm round robot): two robots closer than the sum of their
-  body radii have collided. It is not ``robot_radius``, the reference-point offset.
+* ``body_radius`` = 0.03 m, a 60 mm round robot: the paper's tightest formation (l_d = 0.13 m
+  between reference points) keeps centres 0.08-0.1 m apart. Two robots closer than the sum
+  of their body radii have collided. It is not ``robot_radius``, the reference-point offset.
 
 The paper scenario's lockstep runs peak at |a| = 13 m/s² and |β| = 214 rad/s² (all six laws,
 ``formation_control.closed_loop``), inside these limits, so they run as before.
@@ -23,7 +24,7 @@ import math
 DEFAULT_V_MAX = 2.0          # m/s
 DEFAULT_OMEGA_MAX = 10.0     # rad/s
 DEFAULT_ACCEL_TIME = 0.1     # s from rest to v_max at full acceleration
-DEFAULT_BODY_RADIUS = 0.04   # m
+DEFAULT_BODY_RADIUS = 0.03   # m
 DEFAULT_ROBOT_RADIUS = 0.05  # m, the reference-point offset r
 # |x|, |y| beyond this (m) is no place a robot of a formation can be: an absurd measurement
 WORLD_BOUND = 1.0e4

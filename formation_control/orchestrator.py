@@ -53,12 +53,13 @@ import time
 
 import yaml
 
-from formation_control import hosts, node_params
+from formation_control import hosts, node_params, run_verdict
 from formation_control.controllers import CONTROLLERS
 from formation_control.scenario import load_scenario, parse_scenario, ScenarioError
 
 PROG = 'formation-run'
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+EXIT_UNSAFE = 3      # a robot fault or non-finite state, a collision, a braking follower
 DEFAULT_OUT = os.path.join('out', 'runs')
 DISCOVERY_RANGES = ('LOCALHOST', 'SUBNET', 'SYSTEM_DEFAULT', 'OFF')
 MAX_DOMAIN_ID = 232          # highest id whose Fast DDS ports stay below 65535
@@ -860,6 +861,7 @@ class Orchestrator:
         self.domain_id = None
         self.network = None        # formation_control.hosts.Placement of a multi-host run
         self.failed_node = None    # {'node', 'fqn', 'role', 'exit', 'phase', 't', ...}
+        self.unsafe = []           # why the run was unsafe (run_verdict): exit EXIT_UNSAFE
 
     # -- set-up ----------------------------------------------------------------------------
     def prepare(self):
@@ -1162,6 +1164,21 @@ def _json_value(value):
     return value
 
 
+def _read_log(path):
+    try:
+        return Path(path).read_text(encoding='utf-8', errors='replace')
+    except OSError:
+        return ''
+
+
+def _published(orch):
+    """Return {topic: n} the nodes' exit reports say they published."""
+    out = {}
+    for p in orch.procs:
+        out.update(run_verdict.published_counts(_read_log(p.log_path)))
+    return out
+
+
 def report(orch, summary_out=sys.stdout):
     """Analyse the run's bag, print the summary and write metrics.json; return problems."""
     from formation_control import run_analysis
@@ -1203,8 +1220,18 @@ def report(orch, summary_out=sys.stdout):
                          if p.spec.role == 'follower' and p.starts > 1}
             if None in restarted:       # the followers' shared process was restarted
                 restarted = set(sc.followers)
-            lost, gap_notes = lockstep_gaps(run, sc, restarted)
+            lost, gap_notes = lockstep_gaps(run, sc, restarted, _published(orch))
             problems.extend(lost)
+        elif orch.mode == 'realtime':
+            gap_notes = [f'messages lost between the nodes and the recorder on {topic}: '
+                         f'{n} published, {m} recorded'
+                         for topic, (n, m) in sorted(run_verdict.lost_messages(
+                             _published(orch), run.topic_counts).items())]
+        orch.unsafe = list(run.unsafe) + run_verdict.log_problems(
+            _read_log(sim_log), [_read_log(p.log_path) for p in orch.procs
+                                 if p.spec.role == 'follower'])
+        for line in orch.unsafe:
+            print(f'UNSAFE: {line}', file=summary_out)
         metrics = run.metrics()
         result.update({'metrics': metrics, 'min_distance': run.min_distance(),
                        'min_distance_sim': run.min_distance_sim,
@@ -1229,6 +1256,8 @@ def report(orch, summary_out=sys.stdout):
     hosts.report(orch, run, result, summary_out)
     print(f'bag: {orch.bag_dir}', file=summary_out)
     result['problems'] = problems
+    result['unsafe'] = list(getattr(orch, 'unsafe', []))
+    problems = problems + [p for p in result['unsafe'] if p not in problems]
     write_metrics_json(orch, result)
     summary_out.flush()
     return problems
@@ -1237,7 +1266,7 @@ def report(orch, summary_out=sys.stdout):
 SERIES_KEYS = ('e_l', 'e_psi', 'l', 'psi', 's_l', 's_psi', 'dhat_l', 'dhat_psi', 'a', 'beta')
 
 
-def lockstep_gaps(run, sc, restarted=()):
+def lockstep_gaps(run, sc, restarted=(), published=None):
     """Return (problems, notes): a line per follower whose control steps are not all in the bag.
 
     In lockstep every step's command and formation topics exist (the simulator waited for
@@ -1257,7 +1286,15 @@ def lockstep_gaps(run, sc, restarted=()):
         missing = sc.steps - len(series.t) + int(partial.sum())
         if not missing:
             continue
-        if name in restarted:
+        held = {t: n for t, n in run.topic_counts.items() if t.startswith(f'/{name}/')}
+        sent = {t: n for t, n in (published or {}).items() if t.startswith(f'/{name}/')}
+        if sent and not run_verdict.lost_messages(sent, held):
+            # every message its node published is in the bag: the steps did not run
+            # (the run was interrupted, the follower braked, or the simulator stalled)
+            notes.append(f'{name}: {missing} of the {sc.steps} control steps did not run '
+                         '(interrupted, braked or stalled); every message published is in '
+                         'the bag')
+        elif name in restarted:
             notes.append(f'{name}: {missing} of the {sc.steps} control steps lack data in the '
                          'bag, around its restart (the killed process\'s last step; what the '
                          'new process published before the recorder matched its writers)')
@@ -1327,7 +1364,7 @@ def main(argv=None):
         for line in problems:
             progress.say(line)
             if code == EXIT_OK:
-                code = EXIT_FAILED
+                code = EXIT_UNSAFE if line in getattr(orch, 'unsafe', ()) else EXIT_FAILED
         return code
     finally:
         kill_all(orch.procs)

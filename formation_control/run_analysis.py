@@ -407,6 +407,9 @@ def load_run(bag_path, scenario=None):
             run.problems.append(f"topic '{topic}': {sink.bad} messages could not be decoded "
                                 f'({sink.first_error})')
     _build(run, sinks, robots, followers)
+    from formation_control.run_verdict import bag_problems as unsafe
+    run.unsafe = unsafe(run)       # a diverged or colliding run (run_verdict)
+    run.problems.extend(run.unsafe)
     return run
 
 

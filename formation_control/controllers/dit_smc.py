@@ -9,8 +9,9 @@ reversed, which diverges). Per channel K ∈ {l, ψ}, a1 = p1/q1 ∈ (1, 2), a2 
     v = ÿ_d − F_ff − d̂ − K sign(s) − η s − k_e ‖φ‖₂ D⁻¹ A⁻¹ s / ‖s‖₁,    u = G(l, γ)⁻¹ v,
 
 D = diag(a1). e_I is integrated with forward Euler over the step's period (the measured one
-in realtime). On s ≡ 0 the error reaches zero in finite time: stage 1 (e1 → 0) lasts t1 = |e1(0)|^{1−a2} / (λ(1 − a2)),
-stage 2 |e0(t1)|^{1−1/a1} / (γ^{1/a1}(1 − 1/a1)) (corrected eq. (18)).
+in realtime). On s ≡ 0 the error reaches zero in finite time: stage 1 (e1 → 0) lasts
+t1 = |e1(0)|^{1−a2} / (λ(1 − a2)), stage 2 |e0(t1)|^{1−1/a1} / (γ^{1/a1}(1 − 1/a1))
+(corrected eq. (18)).
 
 ``dit_smc_ndob`` takes d̂ from the sampled NDOB (formation_control.observer); ``dit_smc`` uses
 d̂ = 0 and needs K above the disturbance bound.

@@ -1,0 +1,117 @@
+"""Whether a run was safe: what its bag and its nodes' exit reports say (pure, no rclpy).
+
+A run is unsafe (``formation-run`` and ``formation-analyze`` exit 3, doc/exit_codes.md) when
+
+* a robot's recorded state is non-finite or absurd (limits.RobotLimits.state_problem on the
+  odometry: position beyond ±WORLD_BOUND, speed beyond SPEED_FACTOR × v_max), or the simulator
+  reported a robot fault (it stopped that robot);
+* two robots came closer than their bodies allow: centre distance < r_i + r_j, the scenario's
+  ``body.radius`` (not ``robot_radius``, the reference-point offset);
+* a follower braked for more than BRAKE_SHARE of its commands.
+
+``lost_messages`` compares what the nodes say they published with what the bag holds:
+messages are lost only when published > recorded.
+"""
+
+import math
+import re
+
+import numpy as np
+
+from formation_control import limits
+
+BRAKE_SHARE = 0.2    # a follower braking for more than this share of its commands failed
+_PUBLISHED = re.compile(r'published: (.*)$', re.M)
+_FAULT = re.compile(r'robot fault: (\S+) at t = ([-0-9.e+]+) s: (.*?); the robot is stopped')
+_STEPS = re.compile(r'\[([^\].]+)\.follower_controller\]: exiting: (\d+) controller steps, '
+                    r'(\d+) braking commands')
+
+
+def _body(scenario, name):
+    spec = scenario.robots.get(name) if scenario is not None else None
+    return getattr(spec, 'body', None) or limits.RobotLimits()
+
+
+def bag_problems(run):
+    """Return the lines saying why a loaded run (run_analysis.RunData) was unsafe, or []."""
+    problems = []
+    scenario = run.scenario
+    for name, series in run.robots.items():
+        if not len(series.t):
+            continue
+        body = _body(scenario, name)
+        x, y = np.asarray(series.x, float), np.asarray(series.y, float)
+        speed = np.hypot(np.asarray(series.v, float), np.asarray(series.v_lat, float))
+        omega = np.asarray(series.omega, float)
+        bad = ~(np.isfinite(x) & np.isfinite(y) & np.isfinite(speed) & np.isfinite(omega))
+        bad |= (np.abs(x) > limits.WORLD_BOUND) | (np.abs(y) > limits.WORLD_BOUND)
+        bad |= speed > limits.SPEED_FACTOR * body.v_max
+        bad |= np.abs(omega) > limits.SPEED_FACTOR * body.omega_max
+        if bad.any():
+            k = int(np.argmax(bad))
+            problems.append(f'{name}: state went non-finite or absurd at t = {series.t[k]:.3f} s '
+                            f'({int(bad.sum())} of {len(bad)} odometry samples; x = '
+                            f'{x[k]:.4g} m, speed = {speed[k]:.4g} m/s, omega = '
+                            f'{omega[k]:.4g} rad/s)')
+    names = list(run.robots)
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            ra, rb = run.robots[a], run.robots[b]
+            common, ia, ib = np.intersect1d(ra.stamps_ns, rb.stamps_ns, assume_unique=True,
+                                            return_indices=True)
+            if not len(common):
+                continue
+            d = np.hypot(np.asarray(ra.x)[ia] - np.asarray(rb.x)[ib],
+                         np.asarray(ra.y)[ia] - np.asarray(rb.y)[ib])
+            allowed = _body(scenario, a).body_radius + _body(scenario, b).body_radius
+            finite = np.isfinite(d)
+            if finite.any() and float(np.min(d[finite])) < allowed:
+                k = int(np.argmin(np.where(finite, d, np.inf)))
+                problems.append(f'{a} and {b} collided: {float(d[k]):.4f} m apart at t = '
+                                f'{ra.t[ia[k]]:.3f} s, closer than their bodies allow '
+                                f'({allowed:.4f} m)')
+    return problems
+
+
+def published_counts(log_text):
+    """Return {topic: n} of a node's exit report (``published: /t 12, /u 3``)."""
+    out = {}
+    for found in _PUBLISHED.findall(log_text):
+        for item in found.split(', '):
+            topic, _, n = item.rpartition(' ')
+            if topic.startswith('/') and n.isdigit():
+                out[topic] = int(n)
+    return out
+
+
+def lost_messages(published, recorded):
+    """Return {topic: (published, recorded)} for the topics with fewer messages in the bag."""
+    return {t: (n, recorded.get(t, 0)) for t, n in published.items() if n > recorded.get(t, 0)}
+
+
+def log_problems(sim_log, follower_logs):
+    """Return unsafe-run lines from the simulator's and the followers' logs (texts).
+
+    ``follower_logs``: the log texts of the follower processes (one may host several). A
+    robot fault of the simulator, a follower that braked for more than BRAKE_SHARE of its
+    commands.
+    """
+    problems = []
+    for name, t, why in _FAULT.findall(sim_log or ''):
+        problems.append(f'{name}: robot fault at t = {float(t):.3f} s: {why} (the simulator '
+                        'stopped it)')
+    last = {}
+    for text in follower_logs:
+        for name, steps, brakes in _STEPS.findall(text or ''):
+            last[name] = (int(steps), int(brakes))
+    for name, (steps, brakes) in last.items():
+        total = steps + brakes
+        if total and brakes > BRAKE_SHARE * total:
+            problems.append(f'{name}: the follower braked for {brakes} of its {total} commands '
+                            f'({100.0 * brakes / total:.0f} % > {100 * BRAKE_SHARE:.0f} %)')
+    return problems
+
+
+def finite_or_none(value):
+    """Return value if it is a finite number, else None (a report cell, not 170 digits)."""
+    return value if isinstance(value, (int, float)) and math.isfinite(value) else None
