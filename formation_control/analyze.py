@@ -563,7 +563,11 @@ def _controller_of(run):
 
 
 def run_labels(runs, labels=None):
-    """Return a unique label per run: the followers' controller, else the bag's name."""
+    """Return a unique label per run: the followers' controller, else the bag's name.
+
+    Several runs of one controller are labelled with their run directory's name too
+    (``<scenario>-<mode>-<date>-<time>``), not ``#2``.
+    """
     if labels:
         if len(labels) != len(runs):
             raise UsageError(f'--labels: {len(labels)} labels for {len(runs)} bags')
@@ -571,9 +575,12 @@ def run_labels(runs, labels=None):
             raise UsageError('--labels must be different from each other')
         return list(labels)
     out = []
-    for run in runs:
-        ctrl = _controller_of(run)
+    ctrls = [_controller_of(run) for run in runs]
+    for run, ctrl in zip(runs, ctrls):
         base = ctrl or _bag_name(run.bag_path)
+        if ctrl and ctrls.count(ctrl) > 1:
+            # runs of one law: tell them apart by their run (scenario-mode-date-time)
+            base = f'{ctrl} · {_bag_name(run.bag_path)}'
         label, n = base, 2
         while label in out:
             label = f'{base} #{n}'
@@ -873,6 +880,7 @@ def report(bags, out_file, labels=None, scenario=None):
         parts.append(_html_table(['metric'] + [c for c, _ in columns], _metrics_rows(columns)))
         for fig_name, png in render(compare_specs(views)).items():
             parts.append(_img(fig_name, png))
+    from formation_control.run_verdict import is_unsafe_line
     for name, run in zip(names, runs):
         d = data[name]
         parts.append(f'<h2>{html.escape(name)}</h2>')
@@ -881,7 +889,8 @@ def report(bags, out_file, labels=None, scenario=None):
                      f"{d['messages']} messages; {d['duration'] or 0:.2f} s of control "
                      'samples.</p>')
         for problem in d['problems']:
-            parts.append(f'<p class="problem">not analysed: {html.escape(problem)}</p>')
+            what = 'unsafe run' if is_unsafe_line(problem) else 'not analysed'
+            parts.append(f'<p class="problem">{what}: {html.escape(problem)}</p>')
         parts.append(_html_table(['metric'] + list(d['metrics']),
                                  _metrics_rows(list(d['metrics'].items()))))
         parts.append(_html_table(
@@ -1243,8 +1252,11 @@ def build_parser():
 
 
 def _problems(lines, stream=sys.stderr):
+    from formation_control.run_verdict import is_unsafe_line
     for line in lines:
-        print(f'{PROG}: not analysed: {line}', file=stream)
+        # an unsafe run (run_verdict) is analysed; what it says is that the run was unsafe
+        what = 'unsafe run' if is_unsafe_line(line) else 'not analysed'
+        print(f'{PROG}: {what}: {line}', file=stream)
 
 
 def _run_problems(runs):

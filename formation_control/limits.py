@@ -4,13 +4,14 @@ One place for the follower, the leader and the simulator (pure Python, no rclpy)
 
 Defaults, and how they follow from the robot's capabilities (doc/realtime_safety.md):
 
-* top speed ``v_max`` = 2 m/s and yaw rate ``omega_max`` = 10 rad/s: a small fast
-  differential-drive robot (the paper's runs peak at 0.92 m/s and 5.5 rad/s);
+* top speed ``v_max`` = 2 m/s, a small fast robot (the paper's runs peak at 0.92 m/s);
 * ``accel_time`` = 0.1 s, the time the base takes to reach ``v_max`` from rest, gives the
   acceleration limit a_max = v_max / accel_time = 20 m/s²;
-* the reference point sits ``r`` = robot_radius ahead of the axle, and its lateral
-  acceleration is r β: the base that moves it as briskly sideways as forwards has
-  β_max = a_max / r (400 rad/s² at r = 0.05 m);
+* the reference point sits ``r`` = robot_radius ahead of the axle; its lateral speed is r ω
+  and its lateral acceleration r β. A base that moves it as briskly sideways as forwards has
+  ω_max = v_max / r (40 rad/s at r = 0.05 m; the paper's lockstep runs peak at 5.5 rad/s,
+  realtime re-convergence after a restart at 10-15 rad/s) and β_max = a_max / r
+  (400 rad/s²);
 * ``body_radius`` = 0.03 m, a 60 mm round robot: the paper's tightest formation (l_d = 0.13 m
   between reference points) keeps centres 0.08-0.1 m apart. Two robots closer than the sum
   of their body radii have collided. It is not ``robot_radius``, the reference-point offset.
@@ -22,10 +23,10 @@ The paper scenario's lockstep runs peak at |a| = 13 m/s² and |β| = 214 rad/s²
 import math
 
 DEFAULT_V_MAX = 2.0          # m/s
-DEFAULT_OMEGA_MAX = 10.0     # rad/s
 DEFAULT_ACCEL_TIME = 0.1     # s from rest to v_max at full acceleration
 DEFAULT_BODY_RADIUS = 0.03   # m
 DEFAULT_ROBOT_RADIUS = 0.05  # m, the reference-point offset r
+DEFAULT_OMEGA_MAX = DEFAULT_V_MAX / DEFAULT_ROBOT_RADIUS     # rad/s
 # |x|, |y| beyond this (m) is no place a robot of a formation can be: an absurd measurement
 WORLD_BOUND = 1.0e4
 # a measured speed beyond this multiple of the top speed is absurd (disturbances and slip may
@@ -171,7 +172,7 @@ RANGES = {
     'robot_radius': (0.0, 1.0, 'm'),
     'body_radius': (0.0, 5.0, 'm'),
     'v_max': (0.0, 100.0, 'm/s'),
-    'omega_max': (0.0, 100.0, 'rad/s'),
+    'omega_max': (0.0, 1000.0, 'rad/s'),
     'a_max': (0.0, 1000.0, 'm/s^2'),
     'beta_max': (0.0, 1e5, 'rad/s^2'),
     'accel_time': (1e-3, 60.0, 's'),

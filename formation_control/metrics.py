@@ -64,7 +64,10 @@ def follower_metrics(t, e_l, e_psi, a, beta, ed_l=None, ed_psi=None):
 
 
 def format_metric(value, scale=1.0, none='—'):
-    """Format a metric for a table: 3 significant digits in plain notation, ``none`` for None."""
+    """Format a metric for a table: 3 significant digits in plain notation, ``none`` for None.
+
+    Beyond 10⁶ (a diverged run) it is written as 1.23e+256, not in 257 digits.
+    """
     if value is None:
         return none
     v = value * scale
@@ -72,6 +75,10 @@ def format_metric(value, scale=1.0, none='—'):
         return 'nan'
     if v == 0:
         return '0'
+    if math.isinf(v):
+        return 'inf' if v > 0 else '-inf'
+    if abs(v) >= 1e6:       # a diverged run: not a 170-digit cell
+        return f'{v:.2e}'
     if abs(v) >= 1000:
         return f'{v:.0f}'
     if abs(v) < 1e-3:

@@ -73,6 +73,15 @@ def bag_problems(run):
     return problems
 
 
+def is_unsafe_line(line):
+    """Return True if ``line`` (of run.problems) says the run was unsafe (this module's)."""
+    return any(mark in line for mark in _MARKS)
+
+
+_MARKS = ('state went non-finite or absurd', 'closer than their bodies allow', 'robot fault',
+          'the follower braked for')
+
+
 def published_counts(log_text):
     """Return {topic: n} of a node's exit report (``published: /t 12, /u 3``)."""
     out = {}

@@ -267,7 +267,8 @@ def _parse_body(d, key, default, robot_radius):
         if k in given:
             body[k] = _ranged(given[k], f'{key}.{k}', 'body_radius' if k == 'radius' else k)
     a_max, beta_max = limits.accel_limits(body['v_max'], body['accel_time'], robot_radius)
-    return limits.RobotLimits(body['v_max'], body['omega_max'], body.get('a_max', a_max),
+    omega_max = body.get('omega_max', body['v_max'] / robot_radius)
+    return limits.RobotLimits(body['v_max'], omega_max, body.get('a_max', a_max),
                               body.get('beta_max', beta_max), body['radius'])
 
 
@@ -344,7 +345,6 @@ def parse_scenario(data):
     if not limits.SEED_RANGE[0] <= sc.seed <= limits.SEED_RANGE[1]:
         raise ScenarioError('seed', f'must be a 64-bit signed integer, got {sc.seed}')
     default_body = {'radius': limits.DEFAULT_BODY_RADIUS, 'v_max': limits.DEFAULT_V_MAX,
-                    'omega_max': limits.DEFAULT_OMEGA_MAX,
                     'accel_time': limits.DEFAULT_ACCEL_TIME}
     if data.get('body') is not None:     # defaults of every robot's body
         _parse_body(data['body'], 'body', default_body, sc.robot_radius)   # checks it

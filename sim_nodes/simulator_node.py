@@ -82,7 +82,8 @@ ROBOT_FIELDS = {
     'odom_subscribers': (0, 'subscriptions the odometry writer must have matched before the '
                             'run starts (0: one, if the robot is controlled)'),
     'v_max': (limits.DEFAULT_V_MAX, 'top speed of the base (m/s)'),
-    'omega_max': (limits.DEFAULT_OMEGA_MAX, 'top yaw rate of the base (rad/s)'),
+    'omega_max': (limits.DEFAULT_OMEGA_MAX, 'top yaw rate of the base (rad/s; default '
+                                            'v_max / robot_radius)'),
     'a_max': (limits.DEFAULT_A_MAX, 'acceleration limit of the base (m/s^2): commands clip'),
     'beta_max': (limits.DEFAULT_BETA_MAX, 'angular acceleration limit of the base (rad/s^2): '
                                           'commands clip'),

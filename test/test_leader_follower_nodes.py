@@ -57,9 +57,6 @@ FOLLOWER = {
     'use_sim_time': True, 'mode': 'lockstep', 'leader': 'robot1', 'desired_l': 0.26,
     'desired_psi': math.pi / 2, 'controller': 'dit_smc_ndob', 'control_period': 0.01,
     'robot_radius': 0.05, 'a_max': 8.0, 'beta_max': math.inf, 'transition_time': 0.05,
-    # the 0.05 s formation changes with unlimited beta spin the robot up to 37 rad/s: a robot
-    # that can (the default 10 rad/s would make 30 rad/s of odometry implausible)
-    'omega_max': 100.0,
     **{f'gains.{k}': v for k, v in GAINS.items()},
 }
 LEADER = {

@@ -121,8 +121,9 @@ def test_default_limits_follow_from_the_robot_and_the_paper_peaks_fit():
     sc = parse_scenario(_paper_data())
     for name in sc.robots:
         spec = sc.robots[name]
-        # a_max = v_max / accel_time, beta_max = a_max / robot_radius (limits.py)
+        # a_max = v_max / accel_time, beta_max = a_max / r, omega_max = v_max / r (limits.py)
         assert spec.body.a_max == 2.0 / 0.1 and spec.body.beta_max == 20.0 / 0.05
+        assert spec.body.omega_max == 2.0 / 0.05
     # the paper's lockstep peaks (closed_loop; all laws) stay inside the defaults
     from formation_control.closed_loop import simulate
     from formation_control.controllers import CONTROLLERS
@@ -131,6 +132,9 @@ def test_default_limits_follow_from_the_robot_and_the_paper_peaks_fit():
         for name, u in run.commands.items():
             assert np.abs(u[:, 0]).max() < limits.DEFAULT_A_MAX, (kind, name)
             assert np.abs(u[:, 1]).max() < limits.DEFAULT_BETA_MAX, (kind, name)
+            st = run.states[name]
+            assert np.hypot(st[:, 3], st[:, 4]).max() < limits.DEFAULT_V_MAX, (kind, name)
+            assert np.abs(st[:, 5]).max() < limits.DEFAULT_OMEGA_MAX, (kind, name)
 
 
 # --- DDS: a live follower under attack ----------------------------------------------------------
