@@ -1288,7 +1288,7 @@ def lockstep_gaps(run, sc, restarted=(), published=None):
             continue
         held = {t: n for t, n in run.topic_counts.items() if t.startswith(f'/{name}/')}
         sent = {t: n for t, n in (published or {}).items() if t.startswith(f'/{name}/')}
-        if sent and not run_verdict.lost_messages(sent, held):
+        if name not in restarted and sent and not run_verdict.lost_messages(sent, held):
             # every message its node published is in the bag: the steps did not run
             # (the run was interrupted, the follower braked, or the simulator stalled)
             notes.append(f'{name}: {missing} of the {sc.steps} control steps did not run '

@@ -7,9 +7,12 @@ controller sends:
   |β| ≤ β_max; kinematic: |v| ≤ v_max, |ω| ≤ ω_max);
 * the motors cannot exceed their top speeds: after each step the planar speed is at most
   v_max and |ω| at most ω_max;
-* a command is held for at most ``cmd_timeout`` after it arrived; past that the base brakes,
-  a = −k v, β = −k ω (k = ``brake_gain``) recomputed every integration step, so a long
-  catch-up after a stall decelerates the robot instead of integrating a held command;
+* an acceleration command is a setpoint for the next control period or so: it is held for
+  ``cmd_hold`` after it arrived (a few periods), then the base coasts (zero acceleration:
+  it keeps its velocity) until ``cmd_timeout``, then it brakes, a = −k v, β = −k ω
+  (k = ``brake_gain``) recomputed every integration step. A catch-up after a stall thus never
+  integrates one sample of a chattering law (±150 rad/s² at 100 Hz) for the whole stall:
+  held for 0.19 s it turned the robot by 1 rad (measured, doc/realtime_safety.md);
 * a state that is non-finite or absurd (``RobotLimits.state_problem``) is a fault of that
   robot: it is stopped where it last was sane and stays stopped for the rest of the run.
 
@@ -69,21 +72,27 @@ class BaseGuard:
         self.robot.step(cmd, t0, duration, substeps)
         return self._check(t0 + duration)
 
-    def catch_up(self, cmd, t0, duration, hold, step):
-        """Integrate ``duration`` s: ``cmd`` for the first ``hold`` s, then the base's brake.
+    def catch_up(self, cmd, t0, duration, hold, step, coast=None):
+        """Integrate ``duration`` s: ``cmd`` for ``hold`` s, coasting until ``coast`` s, braking.
 
-        ``step`` (s) is the RK4 step; braking is recomputed at each one. Returns the fault
-        it caused or None.
+        ``hold`` and ``coast`` count from t0 (coast None: no coasting, brake after ``hold``);
+        ``step`` (s) is the RK4 step; braking is recomputed at each one. Kinematic robots
+        keep their velocity command while coasting. Returns the fault it caused or None.
         """
         if self.fault is not None:
             return None
         hold = max(0.0, min(duration, hold))
+        coast = hold if coast is None else max(hold, min(duration, coast))
         t = t0
-        if hold > 0.0:
-            problem = self.step(cmd, t, hold, max(1, int(round(hold / step))))
-            if problem is not None:
-                return problem
-            t += hold
+        coasting = cmd if self.kinematic else (0.0, 0.0)
+        for command, until in ((cmd, hold), (coasting, coast)):
+            span = until - (t - t0)
+            if span > 0.0:
+                problem = self.step(command, t, span, max(1, int(round(span / step))))
+                if problem is not None:
+                    return problem
+                t = t0 + until
+        hold = coast
         rest = duration - hold
         while rest > 1e-12:
             h = min(step, rest)

@@ -351,6 +351,10 @@ class SimulatorNode(Node):
                              read_only=False, int_range=(0, 1_000_000))
         self.cmd_timeout = d('cmd_timeout', 0.5, 'realtime: a robot without commands for this '
                              'long (s) brakes', read_only=False, fp_range=(1e-3, 1e6))
+        self.cmd_hold = d('cmd_hold', 0.0, 'realtime: an acceleration command is applied for '
+                          'this long (s) after it arrived, then the robot coasts until '
+                          'cmd_timeout; 0 = three control periods', read_only=False,
+                          fp_range=(0.0, 1e6))
         self.clock_subscribers = d('clock_subscribers', 0, 'lockstep: subscriptions the /clock '
                                    'writer must have matched before the run starts',
                                    int_range=(0, 1_000_000))
@@ -414,7 +418,7 @@ class SimulatorNode(Node):
 
     def _on_parameters_set(self, params):
         for p in params:
-            if p.name in ('step_timeout', 'max_resends', 'cmd_timeout'):
+            if p.name in ('step_timeout', 'max_resends', 'cmd_timeout', 'cmd_hold'):
                 setattr(self, p.name, p.value)
 
     # --- construction -----------------------------------------------------------------------
@@ -764,15 +768,18 @@ class SimulatorNode(Node):
             self.stalls += 1
             self.get_logger().warning(
                 f'the simulation fell {dt:.3f} s behind; catching up with each command held '
-                f'for at most cmd_timeout = {self.cmd_timeout:g} s after it arrived, then '
-                f'braking', throttle_duration_sec=5.0)
+                f'for {self._hold():g} s after it arrived, coasting until cmd_timeout = '
+                f'{self.cmd_timeout:g} s, then braking', throttle_duration_sec=5.0)
         if self.total_steps is not None:
             dt = min(dt, self.duration - self.sim_time)
         # what a real base does: a command is held until its timeout, then the base brakes
         start = now - dt
+        held = self._hold()
         for r in self.robots:
-            hold = r.last_cmd_wall + self.cmd_timeout - start
-            problem = r.guard.catch_up(r.cmd, self.sim_time, dt, hold, self.integration_step)
+            hold = r.last_cmd_wall + held - start
+            coast = r.last_cmd_wall + self.cmd_timeout - start
+            problem = r.guard.catch_up(r.cmd, self.sim_time, dt, hold, self.integration_step,
+                                       coast)
             if problem is not None:
                 self._fault(r, problem)
         self.sim_time += dt
@@ -781,6 +788,10 @@ class SimulatorNode(Node):
         self._publish_realtime()
         if self.total_steps is not None and self.sim_time >= self.duration - 1e-12:
             self._finish()
+
+    def _hold(self):
+        """Return how long (s) a command is applied after it arrived (cmd_hold, or 3 T)."""
+        return min(self.cmd_hold or 3.0 * self.period, self.cmd_timeout)
 
     def _publish_realtime(self):
         sec, nanosec = divmod(self.get_clock().now().nanoseconds, NS_PER_S)

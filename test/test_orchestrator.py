@@ -594,6 +594,9 @@ def test_ctrl_c_stops_the_run_cleanly(launcher):
     code, out, err = orch.wait(timeout=60)
     assert code == 130, f'{out}\n{err}'
     assert 'interrupted' in err
+    # the steps after Ctrl-C did not run; every message published is in the bag: no loss
+    assert 'messages lost' not in out + err, out + err
+    assert 'did not run (interrupted, braked or stalled)' in out, out
     assert_nothing_left(orch.out_dir)
     run_dir = orch.run_dir()
     with open_bag(run_dir / 'bag') as bag:

@@ -456,7 +456,13 @@ def test_realtime_robot_brakes_after_cmd_timeout(tmp_path, sims, ros_factory):
     ros.spin_until(at_rest, 0.5 + 5.0, 'the robot to brake to a stop', sim)  # ... then silent
     assert time.monotonic() - stopped > 0.5
     after = [f[4] for _, f, _ in odom.log['robot1'][n_at_stop:]]
-    assert max(after) > f[4]               # zero-order hold of a = 1 until cmd_timeout
+    assert max(after) >= f[4]              # zero-order hold of a = 1 for cmd_hold (30 ms) ...
+    # ... then it coasts (a = 0: the speed stays) until cmd_timeout, then it brakes: holding
+    # one sample of a chattering law through a stall is what kicked robots off the formation
+    last_ns = stamp_ns(m.header.stamp)
+    coasting = [f[4] for t, f, _ in odom.log['robot1'][n_at_stop:]
+                if last_ns + 0.1 * 1e9 < t < last_ns + 0.35 * 1e9]
+    assert len(coasting) > 5 and max(coasting) - min(coasting) < 1e-9, coasting
     assert sim.stop() == 0
 
 
