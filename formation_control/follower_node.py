@@ -138,17 +138,17 @@ class FollowerNode(Node):
         radius = d(self, 'robot_radius', 0.05, 'reference-point offset r (m)',
                    read_only=True, lo=0.0, hi=conv.INF,
                    check=lambda v: conv.finite('robot_radius', v, 0.0))
-        a_max = d(self, 'a_max', limits.DEFAULT_A_MAX, 'acceleration limit (m/s^2, > 0; '
-                  'default v_max / accel_time, doc/realtime_safety.md)',
+        a_max = d(self, 'a_max', limits.DEFAULT_CONTROLLER_LIMITS[0], 'the law\'s acceleration '
+                  'limit (m/s^2, > 0; default 4 x the base\'s, doc/realtime_safety.md)',
                   lo=0.0, hi=conv.INF, check=lambda v: conv.limit('a_max', v))
-        beta_max = d(self, 'beta_max', limits.DEFAULT_BETA_MAX, 'angular acceleration limit '
-                     '(rad/s^2, > 0; default a_max / robot_radius)', lo=0.0, hi=conv.INF,
-                     check=lambda v: conv.limit('beta_max', v))
+        beta_max = d(self, 'beta_max', limits.DEFAULT_CONTROLLER_LIMITS[1], 'the law\'s angular '
+                     'acceleration limit (rad/s^2, > 0; default 4 x the base\'s)', lo=0.0,
+                     hi=conv.INF, check=lambda v: conv.limit('beta_max', v))
         v_max = d(self, 'v_max', limits.DEFAULT_V_MAX, 'top speed of the robot (m/s): odometry '
                   f'beyond {limits.SPEED_FACTOR:g} x is absurd (brake)', lo=0.0, hi=conv.INF)
         omega_max = d(self, 'omega_max', limits.DEFAULT_OMEGA_MAX, 'top yaw rate (rad/s)',
                       lo=0.0, hi=conv.INF)
-        self._limits = limits.RobotLimits(v_max, omega_max, a_max, beta_max)
+        self._limits = limits.RobotLimits(v_max, omega_max)
         odom_timeout = d(self, 'odom_timeout', 0.5, 'odometry older than this (s) is stale '
                          '(realtime: brake)', lo=0.0, hi=conv.INF,
                          check=lambda v: conv.finite('odom_timeout', v, 0.0))
@@ -636,9 +636,9 @@ class FollowerNode(Node):
             fol.set_desired(changes.get('desired_l', fol.desired[0]),
                             changes.get('desired_psi', fol.desired[1]))
         if 'a_max' in changes:
-            ctrl.a_max = self._limits.a_max = changes['a_max']
+            ctrl.a_max = changes['a_max']
         if 'beta_max' in changes:
-            ctrl.beta_max = self._limits.beta_max = changes['beta_max']
+            ctrl.beta_max = changes['beta_max']
         if 'odom_timeout' in changes:
             self._odom_timeout_ns = int(changes['odom_timeout'] * 1e9)
         if 'l_min' in changes:

@@ -55,6 +55,14 @@ def accel_limits(v_max=DEFAULT_V_MAX, accel_time=DEFAULT_ACCEL_TIME,
 
 
 DEFAULT_A_MAX, DEFAULT_BETA_MAX = accel_limits()
+# A law's own limits default to this multiple of the base's: finite (a diverging law is cut
+# off), but above what the base can do, which clips at 1x. At 1x the law's anti-wind-up
+# (the DIT surface restarts on every clipped step) engaged during stalls and, with the
+# simulator frozen 0.15 s every second, kicked robot2 to 0.64 m / 2.6 rad; with the law's
+# limit above the base's, 62 mm / 0.11 rad (doc/realtime_safety.md).
+CONTROLLER_LIMIT_FACTOR = 4.0
+DEFAULT_CONTROLLER_LIMITS = (CONTROLLER_LIMIT_FACTOR * DEFAULT_A_MAX,
+                             CONTROLLER_LIMIT_FACTOR * DEFAULT_BETA_MAX)
 
 
 class RobotLimits:

@@ -144,7 +144,7 @@ class RobotSpec:
         self.desired = None           # (l_d, psi_d) for followers
         self.controller = None
         self.gains = {}
-        self.limits = (limits.DEFAULT_A_MAX, limits.DEFAULT_BETA_MAX)
+        self.limits = limits.DEFAULT_CONTROLLER_LIMITS
         self.body = limits.RobotLimits()   # the base's physical limits and body size
         self.disturbance = {'amplitude': (0.0, 0.0, 0.0), 'frequency': 0.0,
                             'offset': (0.0, 0.0, 0.0), 'phase': 0.0}
@@ -643,8 +643,9 @@ def _parse_follower(sc, spec, d, key):
                                                    **spec.gains))
     except ParameterError as exc:
         raise ScenarioError(f'{key}.gains.{exc.name}', exc.reason) from None
-    # the controller's limits: the body's unless given (finite by default, limits.py)
-    spec.limits = (spec.body.a_max, spec.body.beta_max)
+    # the controller's limits: a multiple of the body's unless given (finite, limits.py)
+    k = limits.CONTROLLER_LIMIT_FACTOR
+    spec.limits = (k * spec.body.a_max, k * spec.body.beta_max)
     if 'limits' in d:
         lim = _mapping(d['limits'], f'{key}.limits')
         _only(lim, {'a_max', 'beta_max'}, f'{key}.limits')

@@ -90,8 +90,9 @@ def test_followers_get_the_exact_gains_and_period(scenario):
         assert p['desired_psi'] == math.pi / 2
         assert _same(scenario.control_period, p['control_period'])
         assert _same(scenario.robot_radius, p['robot_radius'])
-        # finite physical defaults: a_max = v_max / accel_time = 2 / 0.1, beta_max = a_max / r
-        assert p['a_max'] == 20.0 and p['beta_max'] == 20.0 / scenario.robot_radius
+        # finite defaults: 4 x the base's a_max = v_max / accel_time = 2 / 0.1 and
+        # beta_max = a_max / r
+        assert p['a_max'] == 4 * 20.0 and p['beta_max'] == 4 * 20.0 / scenario.robot_radius
         cls = CONTROLLERS[spec.controller]
         gains = cls.validate(scenario.gains_for(name))
         assert {k for k in p if k.startswith('gains.')} == {f'gains.{k}' for k in cls.spec}

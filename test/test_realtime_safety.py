@@ -17,8 +17,10 @@ import json
 import math
 import os
 import random
+import re
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -274,6 +276,58 @@ def _loaded_realtime_run(launcher, tmp_path, duration, domain, scenario=PAPER):
               f'max |e_l| {np.abs(e_l).max() * 1e3:.1f} mm over the run')
         assert med_l < 5e-3 and med_psi < 0.05, name
     return run
+
+
+def test_realtime_run_survives_repeated_stalls_of_the_simulator_and_a_follower(launcher):
+    # every 1 s the run's own simulator and robot2's follower are stopped for 0.15 s (16
+    # times, from 3 s on): the catch-up, the coast after cmd_hold and the measured period
+    # keep it bounded
+    import signal
+    from test_faults import TopicWatch, UDP
+    from test_orchestrator import _pid_of
+    orch = launcher([PAPER, '--mode', 'realtime', '--duration', 25, '--domain-id', 136,
+                     '--quiet'], env=_env(**UDP))
+    watch = TopicWatch(136, '/robot2/formation/error')
+    try:
+        watch.wait_seconds(3.0, timeout=90, proc=orch.proc)
+    finally:
+        watch.close()
+    pids = [_pid_of(orch.out_dir, 'unicycle_sim'),
+            _pid_of(orch.out_dir, 'robot2_follower_controller')]
+    for _ in range(16):
+        for pid in pids:
+            os.kill(pid, signal.SIGSTOP)
+        time.sleep(0.15)
+        for pid in pids:
+            os.kill(pid, signal.SIGCONT)
+        time.sleep(0.85)
+    code, out, err = orch.wait(180)
+    # bounded, never diverged: no robot fault, nothing non-finite. Bodies may touch (centres
+    # closer than 0.06 m: with l_d = 0.13 m between reference points a 15 % frozen simulator
+    # does that, measured 0.02-0.04 m), and the run then says so and exits 3
+    unsafe = [line for line in out.splitlines() if line.startswith('UNSAFE: ')]
+    assert code in (0, 3) and (code == 3) == bool(unsafe), (code, out, err)
+    assert all('closer than their bodies allow' in line for line in unsafe), unsafe
+    run_dir = orch.run_dir()
+    sim_log = (run_dir / 'logs' / 'unicycle_sim.log').read_text()
+    assert '0 robot faults' in sim_log
+    stalls = int(re.search(r'(\d+) stalls', sim_log).group(1))
+    assert stalls >= 8, sim_log          # the stalls happened (some may merge with load)
+    from formation_control import run_analysis
+    run = run_analysis.load_run(run_dir / 'bag')
+    for name, series in run.followers.items():
+        t = np.asarray(series.t)
+        e_l, e_psi = np.abs(np.asarray(series.e_l)), np.abs(np.asarray(series.e_psi))
+        late = t > 5.0                       # after the initial convergence (3.5 s)
+        print(f'{name}: {stalls} stalls, max |e_l| {e_l[late].max() * 1e3:.1f} mm, '
+              f'max |e_psi| {e_psi[late].max() * 1e3:.1f} mrad after 5 s; {unsafe}')
+        assert np.all(np.isfinite(e_l)) and np.all(np.isfinite(e_psi)), name
+        # the formation never inverts (|e_l| below robot2's l_d = 0.13 m, |e_psi| below
+        # 1 rad; measured 28-53 mm, 0.12-0.15 rad; with the law's limits at the base's, 1.35 m
+        # and 2.7 rad) and it re-converges once the stalls stop (at about 20 s)
+        assert e_l[late].max() < 0.13 and e_psi[late].max() < 1.0, name
+        end = t > t[-1] - 3.0
+        assert e_l[end].max() < 5e-3 and e_psi[end].max() < 0.05, name
 
 
 def test_realtime_paper_run_with_both_cores_loaded_stays_bounded(launcher, tmp_path):
