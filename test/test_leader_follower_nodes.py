@@ -57,6 +57,9 @@ FOLLOWER = {
     'use_sim_time': True, 'mode': 'lockstep', 'leader': 'robot1', 'desired_l': 0.26,
     'desired_psi': math.pi / 2, 'controller': 'dit_smc_ndob', 'control_period': 0.01,
     'robot_radius': 0.05, 'a_max': 8.0, 'beta_max': math.inf, 'transition_time': 0.05,
+    # this test robot (unlimited beta, 0.05 s formation changes) spins up to 370 rad/s: give
+    # it a top yaw rate it has, or its odometry is implausible (limits.SPEED_FACTOR x 40 rad/s)
+    'omega_max': 1000.0,
     **{f'gains.{k}': v for k, v in GAINS.items()},
 }
 LEADER = {
