@@ -8,7 +8,9 @@ Each control step n (t_n = n T, T the control period) does what the nodes do ove
    (e.g. the heading after its quaternion round trip);
 2. leaders compute their command from their trajectory, followers from their leader's and
    their own measurement;
-3. every robot is integrated over [t_n, t_n + T] with RK4, its command held.
+3. every robot is integrated over [t_n, t_n + T] with RK4, its command held, through its
+   base (``sim_nodes.base_guard``: the command clipped to the body's limits, the top speeds),
+   as the simulator node does.
 
 Times are computed from integer nanoseconds, t_n = n·T_ns / 1e9, as the nodes do from stamps.
 """
@@ -23,6 +25,7 @@ from formation_control.follower import Follower
 from formation_control.geometry import RobotMeasurement
 from formation_control.metrics import follower_metrics
 from formation_control.trajectories import LeaderController, TRAJECTORIES
+from sim_nodes.base_guard import BaseGuard
 from sim_nodes.unicycle import Disturbance, draw_fluctuation, UnicycleRobot
 
 
@@ -173,7 +176,10 @@ def simulate(scenario, steps=None):
             if fol.controller.uses_observer else None
         follower_list.append((index[name], index[lead_of[name]], fol, fol.controller, appends,
                               observed))
-    steppers = [(robot, states[name].append, commands[name].append)
+    # each robot's base, as the simulator node has it (limits.py; the paper's runs never
+    # reach its limits, so there it changes nothing)
+    steppers = [(BaseGuard(robot, getattr(scenario.robots[name], 'body', None)),
+                 states[name].append, commands[name].append)
                 for robot, name in zip(robot_list, names)]
     nan = math.nan
     for n in range(steps):
@@ -203,9 +209,9 @@ def simulate(scenario, steps=None):
                                         robot_list[lead], t)
             observed[0](d1 - ctrl.dhat[0])
             observed[1](d2 - ctrl.dhat[1])
-        for (robot, add_state, add_command), command in zip(steppers, u):
-            robot.step(command, t, period, substeps)
-            add_state(robot.state)
+        for (guard, add_state, add_command), command in zip(steppers, u):
+            guard.step(guard.command(*command), t, period, substeps)
+            add_state(guard.robot.state)
             add_command(command)
         t_log.append(t)
     fol_arrays = {}
