@@ -71,9 +71,9 @@ class MujocoSimNode(SimulatorNode):
                                                        p['disturbance_offset']),
                                timestep=self.physics_step)
             initial_cmd = (float(p['velocity'][0]), float(p['velocity'][1]))
-            self.robots.append(SimRobot(name, robot, bool(p['controlled']),
-                                        p['odom_subscribers'], initial_cmd, self.world_frame,
-                                        interface))
+            self.robots.append(self._guarded(
+                SimRobot(name, robot, bool(p['controlled']), p['odom_subscribers'], initial_cmd,
+                         self.world_frame, interface), p))
         self.controlled = [r for r in self.robots if r.controlled]
 
     def _log_configuration(self):

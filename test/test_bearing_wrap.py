@@ -99,6 +99,11 @@ def _follower_case(data, kind, l0, e0, duration):
     spec = d['robots']['robot2']
     spec['controller'] = kind
     spec['initial'] = {'l': l0, 'psi': PSI_D + e0, 'theta': 0.0}
+    # the paper's model has no top speed: from behind at l0 = 1 m the laws ask for up to
+    # 3.5 m/s; the default base (2 m/s, doc/realtime_safety.md) caps it, and super-twisting
+    # then does not converge within 30 s (its integral winds up against a speed limit it does
+    # not see: doc/bearing_wrap.md). This test is about the bearing, so the base is fast.
+    spec['body'] = {'v_max': 10.0, 'omega_max': 200.0}
     return parse_scenario(d)
 
 

@@ -110,7 +110,11 @@ def _controller_of(run):
 
 
 def run_labels(runs: Sequence[RunData], labels: Optional[Sequence[str]] = None) -> List[str]:
-    """Return a unique label per run: the followers' controller, else the bag's name."""
+    """Return a unique label per run: the followers' controller, else the bag's name.
+
+    Several runs of one controller are labelled with their run directory's name too
+    (``<scenario>-<mode>-<date>-<time>``), not ``#2``.
+    """
     if labels:
         if len(labels) != len(runs):
             raise UsageError(f'--labels: {len(labels)} labels for {len(runs)} bags')
@@ -118,9 +122,12 @@ def run_labels(runs: Sequence[RunData], labels: Optional[Sequence[str]] = None) 
             raise UsageError('--labels must be different from each other')
         return list(labels)
     out = []
-    for run in runs:
-        ctrl = _controller_of(run)
+    ctrls = [_controller_of(run) for run in runs]
+    for run, ctrl in zip(runs, ctrls):
         base = ctrl or bag_name(run.bag_path)
+        if ctrl and ctrls.count(ctrl) > 1:
+            # runs of one law: tell them apart by their run (scenario-mode-date-time)
+            base = f'{ctrl} · {bag_name(run.bag_path)}'
         label, n = base, 2
         while label in out:
             label = f'{base} #{n}'

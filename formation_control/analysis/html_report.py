@@ -88,6 +88,7 @@ def report(bags, out_file: Union[str, Path], labels: Optional[Sequence[str]] = N
         parts.append(_html_table(['metric'] + [c for c, _ in columns], _metrics_rows(columns)))
         for fig_name, png in render(compare_specs(views)).items():
             parts.append(_img(fig_name, png))
+    from formation_control.analysis.verdict import is_unsafe_line
     for name, run in zip(names, runs):
         d = data[name]
         parts.append(f'<h2>{html.escape(name)}</h2>')
@@ -96,7 +97,8 @@ def report(bags, out_file: Union[str, Path], labels: Optional[Sequence[str]] = N
                      f"{d['messages']} messages; {d['duration'] or 0:.2f} s of control "
                      'samples.</p>')
         for problem in d['problems']:
-            parts.append(f'<p class="problem">not analysed: {html.escape(problem)}</p>')
+            what = 'unsafe run' if is_unsafe_line(problem) else 'not analysed'
+            parts.append(f'<p class="problem">{what}: {html.escape(problem)}</p>')
         parts.append(_html_table(['metric'] + list(d['metrics']),
                                  _metrics_rows(list(d['metrics'].items()))))
         parts.append(_html_table(

@@ -87,8 +87,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _problems(lines, stream=sys.stderr):
+    from formation_control.analysis.verdict import is_unsafe_line
     for line in lines:
-        print(f'{PROG}: not analysed: {line}', file=stream)
+        # an unsafe run (run_verdict) is analysed; what it says is that the run was unsafe
+        what = 'unsafe run' if is_unsafe_line(line) else 'not analysed'
+        print(f'{PROG}: {what}: {line}', file=stream)
 
 
 def _run_problems(runs):

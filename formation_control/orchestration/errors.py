@@ -4,6 +4,7 @@
 PROG = 'formation-run'   # the command's name in its messages
 # its exit codes (doc/formation_run.md)
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+EXIT_UNSAFE = 3      # a robot fault or non-finite state, a collision, a braking follower
 
 
 class UsageError(Exception):

@@ -59,7 +59,7 @@ from formation_control.orchestration import staged_stop
 from formation_control.orchestration import stop_signals
 from formation_control.controllers import CONTROLLERS
 from formation_control.orchestration.errors import (
-    EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, PROG, RunError, UsageError)
+    EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_UNSAFE, EXIT_USAGE, PROG, RunError, UsageError)
 from formation_control.orchestration.run_setup import (
     effective_scenario, make_run_dir, scenario_file_text)
 from formation_control.orchestration.processes import (
@@ -240,6 +240,7 @@ class Orchestrator:
         self.graph_watch = None    # graph_watch.GraphWatch, from the monitor's start
         self.network = None        # orchestration.hosts.Placement of a multi-host run
         self.failed_node = None    # {'node', 'fqn', 'role', 'exit', 'phase', 't', ...}
+        self.unsafe = []           # why the run was unsafe (analysis.verdict): exit EXIT_UNSAFE
 
     # -- set-up ----------------------------------------------------------------------------
     def prepare(self):
@@ -629,7 +630,7 @@ def main(argv=None):
         for line in orch.shutdown_problems():
             progress.say(line)
             if code == EXIT_OK:
-                code = EXIT_FAILED
+                code = EXIT_UNSAFE if line in orch.unsafe else EXIT_FAILED
         try:
             if orch.stepping is not None:
                 problems = report(orch)

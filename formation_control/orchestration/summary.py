@@ -6,6 +6,7 @@ import os
 import sys
 
 from formation_control.ros import exit_report
+from formation_control.analysis import verdict
 from formation_control.orchestration import host_report
 from formation_control.orchestration.processes import log_tail
 
@@ -62,6 +63,8 @@ def report(orch, summary_out=sys.stdout):
     if orch.stepping and orch.stepping[1] is not None:
         wall = orch.stepping[1] - orch.stepping[0]
     sim = sim_report(orch.run_dir / 'logs')
+    reports = exit_report.read(orch.run_dir / 'logs')
+    published = exit_report.published_counts(reports)     # what the nodes say they sent
     result = {'scenario': sc.name, 'source': str(orch.args.scenario), 'mode': orch.mode,
               'overrides': orch.overrides, 'run_dir': str(orch.run_dir),
               'bag': str(orch.bag_dir), 'domain_id': orch.domain_id,
@@ -94,8 +97,16 @@ def report(orch, summary_out=sys.stdout):
                          if p.spec.role == 'follower' and p.starts > 1}
             if None in restarted:       # the followers' shared process was restarted
                 restarted = set(sc.followers)
-            lost, gap_notes = lockstep_gaps(run, sc, restarted)
+            lost, gap_notes = lockstep_gaps(run, sc, restarted, published)
             problems.extend(lost)
+        elif orch.mode == 'realtime':
+            gap_notes = [f'messages lost between the nodes and the recorder on {topic}: '
+                         f'{n} published, {m} recorded'
+                         for topic, (n, m) in sorted(verdict.lost_messages(
+                             published, run.topic_counts).items())]
+        orch.unsafe = list(run.unsafe) + verdict.report_problems(reports)
+        for line in orch.unsafe:
+            print(f'UNSAFE: {line}', file=summary_out)
         metrics = run.metrics()
         result.update({'metrics': metrics, 'min_distance': run.min_distance(),
                        'min_distance_sim': run.min_distance_sim,
@@ -120,6 +131,8 @@ def report(orch, summary_out=sys.stdout):
     host_report.report(orch, run, result, summary_out)
     print(f'bag: {orch.bag_dir}', file=summary_out)
     result['problems'] = problems
+    result['unsafe'] = list(orch.unsafe)
+    problems = problems + [p for p in result['unsafe'] if p not in problems]
     try:
         write_metrics_json(orch, result)
     except OSError as exc:          # a full disk
@@ -131,7 +144,7 @@ def report(orch, summary_out=sys.stdout):
 SERIES_KEYS = ('e_l', 'e_psi', 'l', 'psi', 's_l', 's_psi', 'dhat_l', 'dhat_psi', 'a', 'beta')
 
 
-def lockstep_gaps(run, sc, restarted=()):
+def lockstep_gaps(run, sc, restarted=(), published=None):
     """Return (problems, notes): a line per follower whose control steps are not all in the bag.
 
     In lockstep every step's command and formation topics exist (the simulator waited for
@@ -140,7 +153,9 @@ def lockstep_gaps(run, sc, restarted=()):
     have answered a step without publishing all of it, and the recorder matches the new
     process's writers one by one while the run goes on (measured: up to about 800 steps of its
     formation topics missing, its cmd_accel complete, in 5 of 9 runs of
-    test_respawn_keeps_the_run_going).
+    test_respawn_keeps_the_run_going). A follower whose node's exit report (``published``:
+    {topic: messages}) says every message it published is in the bag lost nothing: its steps
+    did not run (the run was interrupted, the follower braked, the simulator stalled), a note.
     """
     import numpy as np
     problems, notes = [], []
@@ -151,7 +166,13 @@ def lockstep_gaps(run, sc, restarted=()):
         missing = sc.steps - len(series.t) + int(partial.sum())
         if not missing:
             continue
-        if name in restarted:
+        held = {t: n for t, n in run.topic_counts.items() if t.startswith(f'/{name}/')}
+        sent = {t: n for t, n in (published or {}).items() if t.startswith(f'/{name}/')}
+        if name not in restarted and sent and not verdict.lost_messages(sent, held):
+            notes.append(f'{name}: {missing} of the {sc.steps} control steps did not run '
+                         '(interrupted, braked or stalled); every message published is in '
+                         'the bag')
+        elif name in restarted:
             notes.append(f'{name}: {missing} of the {sc.steps} control steps lack data in the '
                          'bag, around its restart (the killed process\'s last step; what the '
                          'new process published before the recorder matched its writers)')
