@@ -630,7 +630,7 @@ def main(argv=None):
         for line in orch.shutdown_problems():
             progress.say(line)
             if code == EXIT_OK:
-                code = EXIT_UNSAFE if line in orch.unsafe else EXIT_FAILED
+                code = EXIT_FAILED
         try:
             if orch.stepping is not None:
                 problems = report(orch)
@@ -646,7 +646,7 @@ def main(argv=None):
         for line in problems:
             progress.say(line)
             if code == EXIT_OK:
-                code = EXIT_FAILED
+                code = EXIT_UNSAFE if line in orch.unsafe else EXIT_FAILED
         return code
     finally:
         kill_all(orch.procs)
