@@ -13,7 +13,7 @@ import sys
 
 import pytest
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 KEYS = {'row', 'value', 'unit', 'baseline', 'baseline_value', 'ratio', 'target',
         'higher_is_better', 'detail'}
 

@@ -5,7 +5,7 @@ import pathlib
 
 from formation_control.bench import page as bench_page
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 
 ROWS = [
     {'row': 'controller step: dit_smc_ndob', 'value': 2.47, 'unit': 'µs',

@@ -19,13 +19,9 @@ records, computed by closed_loop.simulate), in formation-run's directory layout.
 import base64
 import csv
 import json
-import os
 from pathlib import Path
 import re
 import shutil
-import signal
-import subprocess
-import sys
 
 from mcap.reader import make_reader
 import numpy as np
@@ -35,30 +31,15 @@ from formation_control.core import closed_loop
 from formation_control.analysis import export, offline_bag
 from formation_control.bag import BagWriter, message_definition, open_bag
 from formation_control.bench import analysis as bench_analysis
-from formation_control.core.metrics import METRIC_KEYS
 from formation_control.orchestration.orchestrator import effective_scenario
 
-ROOT = Path(__file__).resolve().parents[1]
+from support.metrics import assert_metrics_equal
+from support.analyze import cli, LOCKSTEP_DURATION
+
+ROOT = Path(__file__).resolve().parents[2]
 PAPER = ROOT / 'config' / 'scenarios' / 'paper_circle.yaml'
-LOCKSTEP_DURATION = 12.0
 OFFLINE_DURATION = 3.0
 PNG = b'\x89PNG\r\n\x1a\n'
-
-
-def _env():
-    env = dict(os.environ, PYTHONUNBUFFERED='1', ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
-    env['PYTHONPATH'] = os.pathsep.join(
-        [str(ROOT)] + [p for p in env.get('PYTHONPATH', '').split(os.pathsep) if p])
-    return env
-
-
-def cli(*args, timeout=180):
-    """Run formation-analyze; return (exit code, stdout, stderr); never a traceback."""
-    proc = subprocess.run([sys.executable, '-m', 'formation_control.cli.analyze',
-                           *[str(a) for a in args]], cwd=ROOT, env=_env(), text=True,
-                          capture_output=True, timeout=timeout)
-    assert 'Traceback' not in proc.stderr, proc.stderr
-    return proc.returncode, proc.stdout, proc.stderr
 
 
 def problems(stderr):
@@ -66,42 +47,7 @@ def problems(stderr):
             if line.startswith('formation-analyze: not analysed: ')]
 
 
-def assert_metrics_equal(got, want, tol=1e-9):
-    """Every metric of every follower within ``tol`` (None only where the offline is None)."""
-    worst = 0.0
-    assert set(got) == set(want)
-    for f, ref in want.items():
-        for key in METRIC_KEYS:
-            a, b = got[f][key], ref[key]
-            if b is None:
-                assert a is None, (f, key, a)
-                continue
-            assert a is not None, (f, key)
-            worst = max(worst, abs(a - b))
-            assert abs(a - b) <= tol, f'{f}.{key}: {a!r} vs offline {b!r}'
-    return worst
-
-
 # --- fixtures -------------------------------------------------------------------------------
-
-@pytest.fixture(scope='module')
-def lockstep_run(tmp_path_factory):
-    """Run the paper scenario with formation-run in lockstep over DDS, 12 s, recorded."""
-    out = tmp_path_factory.mktemp('lockstep') / 'runs'
-    proc = subprocess.Popen(
-        [sys.executable, '-m', 'formation_control.cli.run', str(PAPER), '--mode',
-         'lockstep', '--duration', str(LOCKSTEP_DURATION), '--domain-id', '110', '--quiet',
-         '--out', str(out)], cwd=ROOT, env=_env(), text=True, stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE, start_new_session=True)
-    try:
-        stdout, stderr = proc.communicate(timeout=300)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-        stdout, stderr = proc.communicate()
-        pytest.fail(f'formation-run did not finish in 300 s:\n{stdout}\n{stderr}')
-    assert proc.returncode == 0, f'{stdout}\n{stderr}'
-    (run_dir,) = [p for p in out.iterdir() if p.is_dir()]
-    return run_dir
 
 
 @pytest.fixture(scope='module')

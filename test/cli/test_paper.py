@@ -23,7 +23,7 @@ from formation_control.controllers import CONTROLLERS
 from formation_control.core.metrics import METRIC_KEYS
 from formation_control.core.scenario import load_scenario
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SOURCE_SCENARIO = ROOT / 'config' / 'scenarios' / 'paper_circle.yaml'
 FOLLOWERS = ('robot2', 'robot3')
 PERIODS = ('10', '20')

@@ -22,7 +22,6 @@ import os
 from pathlib import Path
 import signal
 import subprocess
-import sys
 import threading
 import time
 
@@ -30,76 +29,14 @@ import numpy as np
 import pytest
 
 from formation_control.analysis import offline_bag
-from formation_control.bag import BagWriter, open_bag
+from formation_control.bag import BagWriter
+
+from support.replay import messages, record_replay, replay_cmd, replay_env, RT
 
 pytest.importorskip('rclpy', reason='the replay tests need rclpy')
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PAPER = ROOT / 'config' / 'scenarios' / 'paper_circle.yaml'
-OWN_TOPICS = {'/rosout', '/parameter_events'}   # the nodes' own, not the bag's
-RT_PRIORITY = 10
-
-
-def _rt_allowed():
-    try:
-        current = os.sched_getscheduler(0), os.sched_getparam(0)
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(RT_PRIORITY))
-        os.sched_setscheduler(0, current[0], current[1])
-        return True
-    except (OSError, AttributeError):
-        return False
-
-
-RT = _rt_allowed()
-
-
-def _env(domain):
-    env = dict(os.environ, PYTHONUNBUFFERED='1', ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
-               ROS_DOMAIN_ID=str(domain))
-    env['PYTHONPATH'] = os.pathsep.join(
-        [str(ROOT)] + [p for p in env.get('PYTHONPATH', '').split(os.pathsep) if p])
-    return env
-
-
-def _fifo():
-    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(RT_PRIORITY))
-
-
-def replay_cmd(*args):
-    return [sys.executable, '-m', 'formation_control.cli.replay', *[str(a) for a in args]]
-
-
-def messages(bag):
-    with open_bag(bag) as reader:
-        return [(m.topic, m.log_time_ns, bytes(m.data)) for m in reader.messages()]
-
-
-def record_replay(bag, out, domain, *replay_args):
-    """Start the recorder, replay ``bag`` into it, stop it; return (replay result, messages)."""
-    env = _env(domain)
-    recorder = subprocess.Popen(
-        [sys.executable, '-m', 'formation_control.nodes.recorder', '--ros-args', '-p',
-         f'output:={out}', '-p', 'discovery_period:=0.1', '-p', 'compression:=none', '-p',
-         'flush_period:=60.0'], cwd=ROOT, env=env, text=True, stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=_fifo if RT else None)
-    try:
-        args = ['--wait-for-subscribers', 30, '--delay', 0.5] + list(replay_args)
-        if RT:
-            args += ['--rt-priority', RT_PRIORITY]
-        result = subprocess.run(replay_cmd(bag, *args), cwd=ROOT, env=env, text=True,
-                                capture_output=True, timeout=120)
-        time.sleep(0.3)
-        os.killpg(recorder.pid, signal.SIGINT)
-        log, _ = recorder.communicate(timeout=30)
-    finally:
-        if recorder.poll() is None:
-            os.killpg(recorder.pid, signal.SIGKILL)
-            recorder.communicate()
-    assert recorder.returncode == 0, log
-    assert 'Traceback' not in result.stderr, result.stderr
-    assert result.returncode == 0, result.stderr
-    assert 'no subscriber after' not in result.stderr, result.stderr
-    return result, [m for m in messages(out) if m[0] not in OWN_TOPICS]
 
 
 @pytest.fixture(scope='module')
@@ -179,7 +116,7 @@ def test_clock_topics_and_rate(source, tmp_path):
 
 def test_loop_until_sigint(source, tmp_path):
     proc = subprocess.Popen(replay_cmd(source, '--rate', 4, '--loop', '--topics',
-                                       '/robot1/odom'), cwd=ROOT, env=_env(113), text=True,
+                                       '/robot1/odom'), cwd=ROOT, env=replay_env(113), text=True,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             start_new_session=True)
     watchdog = threading.Timer(60.0, os.killpg, (proc.pid, signal.SIGKILL))
@@ -211,7 +148,7 @@ def test_damaged_bag_replays_what_it_can(source, tmp_path):
             if topic == '/robot1/odom':
                 writer.write(topic, data, log_ns)
                 writer.write('/robot2/widget', b'\x00\x01\x00\x00', log_ns)
-    proc = subprocess.run(replay_cmd(bag, '--rate', 10), cwd=ROOT, env=_env(114), text=True,
+    proc = subprocess.run(replay_cmd(bag, '--rate', 10), cwd=ROOT, env=replay_env(114), text=True,
                           capture_output=True, timeout=60)
     assert proc.returncode == 3 and 'Traceback' not in proc.stderr
     assert ("formation-replay: not replayed: topic '/robot2/widget': unknown message type "
@@ -231,14 +168,14 @@ def test_damaged_bag_replays_what_it_can(source, tmp_path):
     (['--rt-priority', '100'], '--rt-priority must be 1-99, not 100'),
 ])
 def test_bad_arguments_exit_2(source, args, words):
-    proc = subprocess.run(replay_cmd(source, *args), cwd=ROOT, env=_env(114), text=True,
+    proc = subprocess.run(replay_cmd(source, *args), cwd=ROOT, env=replay_env(114), text=True,
                           capture_output=True, timeout=60)
     assert proc.returncode == 2, proc.stderr
     assert words in proc.stderr and 'Traceback' not in proc.stderr
 
 
 def test_no_bag_exits_2(tmp_path):
-    proc = subprocess.run(replay_cmd(tmp_path / 'missing'), cwd=ROOT, env=_env(114), text=True,
-                          capture_output=True, timeout=60)
+    proc = subprocess.run(replay_cmd(tmp_path / 'missing'), cwd=ROOT, env=replay_env(114),
+                          text=True, capture_output=True, timeout=60)
     assert proc.returncode == 2
     assert proc.stderr.strip() == f"formation-replay: error: no bag at '{tmp_path / 'missing'}'"

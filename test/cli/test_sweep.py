@@ -29,7 +29,7 @@ from formation_control.cli import sweep
 from formation_control.core.closed_loop import simulate
 from formation_control.core.scenario import parse_scenario
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PAPER = ROOT / 'config' / 'scenarios' / 'paper_circle.yaml'
 DURATION = '1.0'
 VARY = ['--vary', 'robots.robot2.initial.psi=-3.1:3.1:3', '--vary',

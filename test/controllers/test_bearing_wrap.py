@@ -20,7 +20,7 @@ from formation_control.core.geometry import FormationState, place_follower, Robo
     wrap_angle
 from formation_control.core.scenario import parse_scenario
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PAPER = ROOT / 'config' / 'scenarios' / 'paper_circle.yaml'
 R = 0.05
 PSI_D = math.pi / 2

@@ -24,7 +24,7 @@ PAPER = 'config/scenarios/paper_circle.yaml'
 @pytest.fixture(scope='module')
 def paper():
     import os
-    return load_scenario(os.path.join(os.path.dirname(__file__), '..', PAPER))
+    return load_scenario(os.path.join(os.path.dirname(__file__), '..', '..', PAPER))
 
 
 def test_signed_powers_of_negative_numbers():

@@ -14,7 +14,7 @@ import pytest
 from formation_control.core.closed_loop import min_distance, simulate
 from formation_control.core.scenario import load_scenario
 
-SCENARIOS = os.path.join(os.path.dirname(__file__), '..', 'config', 'scenarios')
+SCENARIOS = os.path.join(os.path.dirname(__file__), '..', '..', 'config', 'scenarios')
 DIAMETER = 0.1
 
 

@@ -22,7 +22,7 @@ from formation_control.core import input_limits
 from formation_control.bag import BagWriter
 from formation_control.core.scenario import load_scenario, ScenarioError
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PAPER = ROOT / 'config' / 'scenarios' / 'paper_circle.yaml'
 HANG_GUARD = 60     # s; the alias bomb hung for minutes, /dev/zero filled memory
 

@@ -17,7 +17,7 @@ from formation_control.controllers import CONTROLLERS
 from formation_control.core.scenario import load_scenario, parse_scenario
 from formation_control.core.trajectories import LeaderController
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PAPER = ROOT / 'config' / 'scenarios' / 'paper_circle.yaml'
 
 

@@ -22,10 +22,11 @@ import yaml
 
 from formation_control import bag
 
-pytest.importorskip('rclpy')
-from test_orchestrator import UDP_ONLY  # noqa: E402
+from support.runs import UDP_ONLY
 
-ROOT = Path(__file__).resolve().parents[1]
+pytest.importorskip('rclpy')
+
+ROOT = Path(__file__).resolve().parents[2]
 N = 300
 TYPES = {'/rec/odom': 'nav_msgs/msg/Odometry', '/rec/cmd_accel': 'geometry_msgs/msg/AccelStamped',
          '/clock': 'rosgraph_msgs/msg/Clock'}
@@ -81,7 +82,7 @@ PUBLISHER = textwrap.dedent('''
 ''')
 
 
-def _env(domain):
+def run_env(domain):
     env = dict(os.environ)
     env.update(UDP_ONLY, ROS_DOMAIN_ID=str(domain),   # nothing left in /dev/shm if killed
                PYTHONUNBUFFERED='1')
@@ -121,7 +122,7 @@ def _recorder_args(output, *params):
 
 def _run(tmp_path, processes, domain, stop_signal, *params):
     """Record one publisher run; return (recorder exit code, its output, the bag path)."""
-    env = _env(domain)
+    env = run_env(domain)
     script = tmp_path / 'publisher.py'
     script.write_text(PUBLISHER)
     output = tmp_path / 'bag'
@@ -212,7 +213,7 @@ def test_refuses_to_overwrite_an_existing_bag(tmp_path, processes):
     output = tmp_path / 'old_bag'
     output.mkdir()
     (output / 'metadata.yaml').write_text('precious')
-    recorder = processes(_recorder_args(output), _env(62))
+    recorder = processes(_recorder_args(output), run_env(62))
     out, _ = recorder.communicate(timeout=60)
     assert recorder.returncode == 1, out
     assert 'refusing to overwrite' in out, out
@@ -221,7 +222,7 @@ def test_refuses_to_overwrite_an_existing_bag(tmp_path, processes):
 
 
 def test_output_is_required(processes):
-    recorder = processes([sys.executable, '-m', 'formation_control.nodes.recorder'], _env(63))
+    recorder = processes([sys.executable, '-m', 'formation_control.nodes.recorder'], run_env(63))
     out, _ = recorder.communicate(timeout=60)
     assert recorder.returncode == 1, out
     assert "parameter 'output' is required" in out, out

@@ -19,15 +19,16 @@ from formation_control.core.geometry import FormationState, RobotMeasurement
 
 rclpy = pytest.importorskip('rclpy')
 
+from geometry_msgs.msg import Vector3Stamped  # noqa: E402
 from nav_msgs.msg import Odometry  # noqa: E402
 from rcl_interfaces.srv import GetParameters, ListParameters  # noqa: E402
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
 
-import test_leader_follower_nodes as lf  # noqa: E402
 from sim_nodes.unicycle import odom_fields  # noqa: E402
 
-nodes = lf.nodes                # the fixtures
-ros_factory = lf.ros_factory
+from support.nodes import (FOLLOWER, FOLLOWER_MODULE, LEADER, LEADER_MODULE, measure,  # noqa: E402
+                           odom_msg, QOS, start_pair)
+
 BEST_EFFORT = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                          reliability=ReliabilityPolicy.BEST_EFFORT)
 
@@ -54,20 +55,20 @@ def test_follower_steps_on_best_effort_odometry_in_its_own_odom_frame(nodes, ros
     domain = 88
     ros = ros_factory(domain)
     frame = (1.0, -0.5, 0.7)
-    params = dict(lf.FOLLOWER, use_sim_time=False, mode='realtime', odom_timeout=0.5,
+    params = dict(FOLLOWER, use_sim_time=False, mode='realtime', odom_timeout=0.5,
                   odom_frames=['robot2/odom'], odom_frame_offsets=list(frame),
                   odom_reliability='best_effort')
-    proc = nodes.start(lf.FOLLOWER_MODULE, '/robot2', params, domain, 'f')
+    proc = nodes.start(FOLLOWER_MODULE, '/robot2', params, domain, 'f')
     ros.watch.append(proc)
     lead_pub = ros.node.create_publisher(Odometry, '/robot1/odom', BEST_EFFORT)
     own_pub = ros.node.create_publisher(Odometry, '/robot2/odom', BEST_EFFORT)
     measured = []
-    ros.node.create_subscription(lf.Vector3Stamped, '/robot2/formation/measured',
-                                 measured.append, lf.QOS)
+    ros.node.create_subscription(Vector3Stamped, '/robot2/formation/measured',
+                                 measured.append, QOS)
     # a best-effort writer matches only a best-effort reader: this is the QoS check
     ros.spin_until(lambda: lead_pub.get_subscription_count() > 0
                    and own_pub.get_subscription_count() > 0, 30.0, 'best-effort matching')
-    leader, follower, _ = lf.start_pair()
+    leader, follower, _ = start_pair()
     x, y, th = follower.state[:3]           # the follower's world pose, in robot2/odom:
     local = (complex(x, y) - complex(*frame[:2])) * complex(math.cos(-frame[2]),
                                                             math.sin(-frame[2]))
@@ -78,11 +79,11 @@ def test_follower_steps_on_best_effort_odometry_in_its_own_odom_frame(nodes, ros
 
     def tick():
         now = clock.now().nanoseconds
-        lead_pub.publish(lf.odom_msg('robot1', now, leader.state))
-        own_pub.publish(lf.odom_msg('robot2', now, fields=own, frame='robot2/odom'))
+        lead_pub.publish(odom_msg('robot1', now, leader.state))
+        own_pub.publish(odom_msg('robot2', now, fields=own, frame='robot2/odom'))
         return len(measured) >= 3
     ros.spin_until(tick, 20.0, 'formation/measured from the follower')
-    want = FormationState(lf.measure(leader.state), lf.measure(follower.state), 0.05)
+    want = FormationState(measure(leader.state), measure(follower.state), 0.05)
     got = measured[-1].vector
     assert (got.x, got.y) == pytest.approx((want.l, want.psi), abs=1e-9)
     assert proc.stop() == 0
@@ -92,8 +93,8 @@ def test_follower_steps_on_best_effort_odometry_in_its_own_odom_frame(nodes, ros
 def test_reliable_follower_names_the_fix_for_a_best_effort_publisher(nodes, ros_factory):
     domain = 90
     ros = ros_factory(domain)
-    params = dict(lf.FOLLOWER, use_sim_time=False, mode='realtime')
-    proc = nodes.start(lf.FOLLOWER_MODULE, '/robot2', params, domain, 'f')
+    params = dict(FOLLOWER, use_sim_time=False, mode='realtime')
+    proc = nodes.start(FOLLOWER_MODULE, '/robot2', params, domain, 'f')
     ros.watch.append(proc)
     ros.node.create_publisher(Odometry, '/robot2/odom', BEST_EFFORT)
     ros.spin_until(lambda: 'odom_reliability:=best_effort' in proc.output(), 30.0,
@@ -115,10 +116,10 @@ def test_get_parameters_answers_every_parameter_of_every_node(nodes, ros_factory
     domain = 89
     ros = ros_factory(domain)
     started = [
-        ('/robot2/follower_controller', nodes.start(lf.FOLLOWER_MODULE,
-                                                    '/robot2', lf.FOLLOWER, domain, 'f')),
-        ('/robot1/leader_trajectory', nodes.start(lf.LEADER_MODULE, '/robot1',
-                                                  lf.LEADER, domain, 'l')),
+        ('/robot2/follower_controller', nodes.start(FOLLOWER_MODULE,
+                                                    '/robot2', FOLLOWER, domain, 'f')),
+        ('/robot1/leader_trajectory', nodes.start(LEADER_MODULE, '/robot1',
+                                                  LEADER, domain, 'l')),
         ('/unicycle_sim', nodes.start('sim_nodes.simulator_node', None,
                                       {'/**': {'robots': ['robot1']}}, domain, 'u')),
         ('/mujoco_sim', nodes.start('sim_nodes.mujoco_node', None,

@@ -23,12 +23,10 @@ import pytest
 from formation_control.orchestration import domains
 from formation_control.orchestration import graph_watch
 
+from support.paths import PAPER
+from support.runs import assert_nothing_left, Orchestrator, run_env
+
 rclpy = pytest.importorskip('rclpy', reason='the DDS tests need rclpy')
-
-import test_orchestrator as run_tests  # noqa: E402
-from test_orchestrator import _env, assert_nothing_left, PAPER  # noqa: E402
-
-launcher = run_tests.launcher
 
 
 class Intruder:
@@ -152,8 +150,8 @@ def test_a_domain_with_a_publisher_is_refused(launcher):
 
 
 def test_two_runs_started_together_on_one_domain(tmp_path):
-    runs = [run_tests.Orchestrator([PAPER, '--duration', 1.0, '--domain-id', 47, '--quiet'],
-                                   tmp_path / f'runs{i}') for i in range(2)]
+    runs = [Orchestrator([PAPER, '--duration', 1.0, '--domain-id', 47, '--quiet'],
+                         tmp_path / f'runs{i}') for i in range(2)]
     try:
         results = sorted(r.wait(120)[0] for r in runs)
     finally:
@@ -186,7 +184,7 @@ def test_the_automatic_pick_gives_distinct_ids_to_simultaneous_runs():
 
 
 def test_an_exported_ros_domain_id_is_the_default(launcher):
-    orch = launcher([PAPER, '--duration', 1.0], env=_env(ROS_DOMAIN_ID='48'))
+    orch = launcher([PAPER, '--duration', 1.0], env=run_env(ROS_DOMAIN_ID='48'))
     code, out, err = orch.wait(120)
     assert code == 0, err
     assert 'ROS_DOMAIN_ID=48' in err
@@ -194,7 +192,7 @@ def test_an_exported_ros_domain_id_is_the_default(launcher):
 
 
 def test_a_bad_exported_ros_domain_id_is_refused(launcher):
-    orch = launcher([PAPER, '--duration', 1.0], env=_env(ROS_DOMAIN_ID='500'))
+    orch = launcher([PAPER, '--duration', 1.0], env=run_env(ROS_DOMAIN_ID='500'))
     code, out, err = orch.wait(60)
     assert code == 2
     assert err.strip() == 'formation-run: error: ROS_DOMAIN_ID=500 is not in 0..232'

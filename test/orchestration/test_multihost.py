@@ -40,10 +40,11 @@ from formation_control.core import closed_loop
 from formation_control.orchestration import host_plan, hosts
 from formation_control.core.scenario import load_scenario, parse_scenario, ScenarioError
 
-from test_analyze import assert_metrics_equal
-from test_orchestrator import _env, Orchestrator
+from support.metrics import assert_metrics_equal
+from support.runs import Orchestrator, run_env
 
-ROOT = Path(__file__).resolve().parents[1]
+
+ROOT = Path(__file__).resolve().parents[2]
 PAPER = ROOT / 'config' / 'scenarios' / 'paper_circle.yaml'
 HOSTS = ROOT / 'config' / 'scenarios' / 'paper_circle_hosts.yaml'
 REALTIME_DURATION = 10.0
@@ -147,7 +148,7 @@ def test_formation_run_refuses_a_bad_hosts_file(tmp_path):
                                              'pc3: {address: 10.9.0.3}'))
     done = subprocess.run([sys.executable, '-m', 'formation_control.cli.run', str(bad),
                            '--out', str(tmp_path / 'runs'), '--domain-id', '169'],
-                          cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=60)
+                          cwd=ROOT, env=run_env(), capture_output=True, text=True, timeout=60)
     assert done.returncode == 2, done.stderr
     assert 'hosts.pc3.address' in done.stderr and 'Traceback' not in done.stderr
     assert not (tmp_path / 'runs').exists()          # nothing started, no run directory
@@ -310,7 +311,7 @@ class Run(Orchestrator):
     """formation-run as a child process; killed (with its namespaces) when a test fails."""
 
     def __init__(self, args, out_dir, wrapper=None):
-        super().__init__(args, out_dir, env=_env(), wrapper=wrapper)
+        super().__init__(args, out_dir, env=run_env(), wrapper=wrapper)
         self.started = time.monotonic()
 
     def wait(self, timeout):

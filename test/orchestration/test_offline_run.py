@@ -1,6 +1,6 @@
 """``formation-run SCENARIO --offline`` against a lockstep run over DDS (same fixture).
 
-* Its metrics.json metrics equal the lockstep run's (paper scenario, 12 s: test_analyze's
+* Its metrics.json metrics equal the lockstep run's (paper scenario, 12 s: test/conftest.py's
   ``lockstep_run``) within 1e-9, and so does the minimum distance.
 * Its bag has the lockstep bag's topic/type set and message counts; ``formation-analyze
   metrics`` reads it with the numbers of metrics.json; formation-replay plays it into the
@@ -25,7 +25,11 @@ from formation_control.bag import open_bag
 from formation_control.orchestration.orchestrator import recorder_topics
 from formation_control.core.scenario import load_scenario, parse_scenario
 
-ROOT = Path(__file__).resolve().parents[1]
+from support.metrics import assert_metrics_equal
+from support.analyze import cli, LOCKSTEP_DURATION
+from support.replay import messages, OWN_TOPICS, record_replay
+
+ROOT = Path(__file__).resolve().parents[2]
 PAPER = ROOT / 'config' / 'scenarios' / 'paper_circle.yaml'
 
 
@@ -90,9 +94,6 @@ def test_bad_mode_with_offline_exits_2(tmp_path):
 # --- against a lockstep run over DDS ------------------------------------------------------------
 
 # the helpers and the lockstep fixture of the bag-analysis and replay tests, not copies
-from test_analyze import assert_metrics_equal, cli, LOCKSTEP_DURATION  # noqa: E402
-from test_analyze import lockstep_run  # noqa: E402,F401 - a fixture
-from test_replay import messages, OWN_TOPICS, record_replay  # noqa: E402
 
 
 @pytest.fixture(scope='module')

@@ -22,7 +22,7 @@ import sys
 import pytest
 
 PACKAGE = 'formation_control'
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 NODES = ('unicycle_sim', 'mujoco_sim', 'leader_trajectory', 'follower_controller', 'recorder')
 CONSOLE_SCRIPTS = NODES + ('formation-run', 'formation-paper', 'formation-analyze',
                            'formation-replay', 'formation-bench', 'formation-sweep')

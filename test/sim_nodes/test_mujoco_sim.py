@@ -99,18 +99,17 @@ rclpy = pytest.importorskip('rclpy')
 
 from geometry_msgs.msg import TwistStamped  # noqa: E402
 
-from test_simulator_node import (OdomLog, QOS, ROOT, Sim,  # noqa: E402
-                                 wait_matched)
-import test_simulator_node  # noqa: E402
 
-ros_factory = test_simulator_node.ros_factory    # the fixture
 from sim_nodes.unicycle import odom_fields  # noqa: E402
+
+from support.paths import ROOT  # noqa: E402
+from support.sim import OdomLog, QOS, Sim, wait_matched  # noqa: E402
 
 NS = 1_000_000_000
 
 
 class MujocoSim(Sim):
-    """mujoco_sim as a child process (test_simulator_node.Sim with another module)."""
+    """mujoco_sim as a child process (Sim with another module)."""
 
     def __init__(self, tmp_path, params, domain, name='mujoco_sim'):
         import yaml

@@ -21,8 +21,8 @@ recorded (the MCAP bag), logged and returned:
 9. load: 10 followers in realtime at 100 Hz for 60 s with recording, nothing lost (and in
    lockstep over UDP, about 10,000 messages/s).
 
-Helpers are shared with test_orchestrator.py (formation-run as a child process) and
-test_leader_follower_nodes.py (single nodes against a test-side simulator). ROS_DOMAIN_IDs
+Helpers come from support.runs (formation-run as a child process) and support.nodes
+(single nodes against a test-side simulator). ROS_DOMAIN_IDs
 120-149; tests that kill processes run over UDP only, so nothing is left in /dev/shm.
 """
 
@@ -40,16 +40,10 @@ import pytest
 
 rclpy = pytest.importorskip('rclpy', reason='the DDS tests need rclpy')
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import test_leader_follower_nodes as node_tests  # noqa: E402
-from test_leader_follower_nodes import FOLLOWER, get_params, QOS, Robot  # noqa: E402
-from test_leader_follower_nodes import set_params, start_pair, wait_matched  # noqa: E402
 
 from geometry_msgs.msg import AccelStamped, Vector3Stamped  # noqa: E402
 from rcl_interfaces.srv import GetParameters, SetParameters  # noqa: E402
 
-import test_orchestrator as run_tests  # noqa: E402
-from test_orchestrator import _env, _pid_of, assert_nothing_left, PAPER  # noqa: E402
 
 from formation_control.bench import load_test  # noqa: E402
 from formation_control.analysis import runs as run_analysis  # noqa: E402
@@ -57,10 +51,13 @@ from formation_control.bag import open_bag  # noqa: E402
 from formation_control.core.scenario import load_scenario  # noqa: E402
 from sim_nodes.unicycle import odom_fields  # noqa: E402
 
-# the fixtures of the other modules: formation-run as a child process, single nodes
-launcher = run_tests.launcher
-nodes, ros_factory = node_tests.nodes, node_tests.ros_factory
-UDP = run_tests.UDP_ONLY
+from support.paths import PAPER  # noqa: E402
+from support.runs import assert_nothing_left, Orchestrator, pid_of, run_env, UDP_ONLY  # noqa: E402
+from support.scenarios import DELETE, MALFORMED, mutate  # noqa: E402
+from support.nodes import (FOLLOWER, FOLLOWER_MODULE, get_params, LEADER,  # noqa: E402
+                           LEADER_MODULE, QOS, Robot, set_params, start_pair, wait_matched)
+
+UDP = UDP_ONLY
 NS = 1_000_000_000
 
 
@@ -118,14 +115,14 @@ def realtime_scenario(tmp_path, name='fault', replace=()):
 def start_and_kill(launcher, scenario, domain, label, after, duration, sig=signal.SIGKILL):
     """Start a realtime run, kill ``label``'s process ``after`` s into it; return (orch, t)."""
     orch = launcher([scenario, '--mode', 'realtime', '--duration', duration,
-                     '--domain-id', domain, '--quiet'], env=_env(**UDP))
+                     '--domain-id', domain, '--quiet'], env=run_env(**UDP))
     watch = TopicWatch(domain, '/robot2/formation/error')
     try:
         watch.wait_seconds(after, timeout=90, proc=orch.proc)
     finally:
         watch.close()
     killed_at = time.time()
-    os.kill(_pid_of(orch.out_dir, label), sig)
+    os.kill(pid_of(orch.out_dir, label), sig)
     return orch, killed_at
 
 
@@ -183,7 +180,7 @@ def respawn_run(tmp_path_factory):
     started = []
 
     def start(args, **kwargs):
-        started.append(run_tests.Orchestrator(args, tmp_path / 'runs', **kwargs))
+        started.append(Orchestrator(args, tmp_path / 'runs', **kwargs))
         return started[-1]
     scenario = realtime_scenario(tmp_path, 'respawn',
                                  [('  robot3:\n', '  robot3:\n    respawn: true\n')])
@@ -259,7 +256,7 @@ def test_a_killed_follower_leaves_the_others_unaffected(respawn_run):
           + ', '.join(f'{k} {b:.4f} / {a:.4f}' for k, (b, a) in worst.items())
           + f'; largest stamp gap of its commands {stamp_gaps(run.commands["robot2"], end):.3f} s')
     # No other process paused as a SIGKILLed peer's shared-memory ports made the simulator, the
-    # leader or robot2 pause, for 0.33-1 s (test_orchestrator.UDP_ONLY). Over UDP the longest
+    # leader or robot2 pause, for 0.33-1 s (support.runs.UDP_ONLY). Over UDP the longest
     # pauses seen were 77 ms (the machine's own scheduling; the paper's sign law turns it into
     # up to 40 mm of e_l, so the error during the run is printed, not bounded) and, once in
     # clean-clone CI, 0.21 s of the simulator 0.39 s after the kill (cause open; robot2's
@@ -475,7 +472,7 @@ def test_follower_rejects_bad_input_and_bad_parameters(nodes, ros_factory):
     domain = 124
     ros = ros_factory(domain)
     params = REALTIME_FOLLOWER
-    proc = nodes.start(node_tests.FOLLOWER_MODULE, '/robot2', params, domain, 'f')
+    proc = nodes.start(FOLLOWER_MODULE, '/robot2', params, domain, 'f')
     ros.watch.append(proc)
     lead, fol = Robot(ros, 'robot1'), Robot(ros, 'robot2', formation=True)
     seen = Recorder(ros)
@@ -569,8 +566,8 @@ def test_leader_rejects_bad_input_and_absorbs_a_flood(nodes, ros_factory):
     """
     domain = 126
     ros = ros_factory(domain)
-    params = dict(node_tests.LEADER, use_sim_time=False, mode='realtime', odom_timeout=0.3)
-    proc = nodes.start(node_tests.LEADER_MODULE, '/robot1', params, domain, 'l')
+    params = dict(LEADER, use_sim_time=False, mode='realtime', odom_timeout=0.3)
+    proc = nodes.start(LEADER_MODULE, '/robot1', params, domain, 'l')
     ros.watch.append(proc)
     lead = Robot(ros, 'robot1')
     seen = Recorder(ros, 'robot1')
@@ -626,10 +623,10 @@ def test_leader_rejects_bad_input_and_absorbs_a_flood(nodes, ros_factory):
 
 
 def test_bad_start_parameters_beyond_the_node_tests(nodes):
-    """The cases test_leader_follower_nodes' BAD_START table does not have."""
+    """The cases nodes/test_controller_nodes' BAD_START table does not have."""
     procs = []
     for i, (change, name) in enumerate(BAD_START_MORE):
-        procs.append((nodes.start(node_tests.FOLLOWER_MODULE, '/robot2',
+        procs.append((nodes.start(FOLLOWER_MODULE, '/robot2',
                                   dict(FOLLOWER, **change), 125, f'bad{i}'), name))
     for proc, name in procs:
         code = proc.wait(timeout=60)
@@ -656,9 +653,8 @@ sys.exit(orchestrator.main(sys.argv[1:]))
 
 
 def malformed_files(tmp_path):
-    """Return [(path, key)]: test_scenario's table written to files, plus broken files."""
+    """Return [(path, key)]: support.scenarios' table written to files, plus broken files."""
     import yaml
-    from test_scenario import DELETE, MALFORMED, mutate
     data = yaml.safe_load(PAPER.read_text())
     files = []
     for i, (path, value, key) in enumerate(MALFORMED):
@@ -699,7 +695,7 @@ def test_malformed_scenarios_exit_2_naming_the_key_and_start_nothing(tmp_path):
     assert len(files) >= 20
     out_dir = tmp_path / 'runs'
     marker = tmp_path / 'started.txt'
-    env = _env(FAULT_MARKER=str(marker))
+    env = run_env(FAULT_MARKER=str(marker))
     procs = [(subprocess.Popen([sys.executable, '-c', _NO_PROCESS, str(path), '--out',
                                 str(out_dir), '--domain-id', '126'], env=env, text=True,
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE), path, key)

@@ -9,8 +9,6 @@
   (doc/bearing_wrap.md), as the offline loop's.
 """
 
-import copy
-import json
 import math
 from pathlib import Path
 
@@ -18,40 +16,22 @@ import numpy as np
 import pytest
 import yaml
 
-from formation_control.core import closed_loop
 from formation_control.core.scenario import load_scenario
+
+from support.runs import run_and_offline
 
 pytest.importorskip('rclpy', reason='the DDS tests need rclpy')
 
-from test_analyze import assert_metrics_equal  # noqa: E402
-from test_orchestrator import assert_nothing_left, Orchestrator  # noqa: E402
 
-SCENARIOS = Path(__file__).resolve().parents[1] / 'config' / 'scenarios'
+SCENARIOS = Path(__file__).resolve().parents[2] / 'config' / 'scenarios'
 WEDGE = SCENARIOS / 'wedge5.yaml'
 PAPER = SCENARIOS / 'paper_circle.yaml'
 DURATION = 14.0   # the change at 10 s and its 3 s transition
 
 
-def _run_and_offline(args, scenario, duration, out_dir):
-    """Run formation-run with ``args``; return (its metrics.json metrics, the offline Run)."""
-    orch = Orchestrator(args + ['--duration', duration, '--quiet'], out_dir)
-    try:
-        code, out, err = orch.wait(timeout=400)
-    finally:
-        orch.kill()
-    assert code == 0, f'{out}\n{err}'
-    dds = json.loads((orch.run_dir() / 'metrics.json').read_text())['metrics']
-    sc = copy.deepcopy(scenario)
-    sc.duration = duration
-    offline = closed_loop.simulate(sc)
-    assert_metrics_equal(dds, offline.metrics())
-    assert_nothing_left(out_dir)
-    return dds, offline
-
-
 def test_wedge_formation_change_through_dds_equals_offline(tmp_path):
-    dds, offline = _run_and_offline([WEDGE, '--domain-id', 108], load_scenario(WEDGE), 14.0,
-                                    tmp_path / 'runs')   # 14 s: the change at 10 s, 3 s long
+    dds, offline = run_and_offline([WEDGE, '--domain-id', 108], load_scenario(WEDGE), 14.0,
+                                   tmp_path / 'runs')   # 14 s: the change at 10 s, 3 s long
     assert set(dds) == {'robot2', 'robot3', 'robot4', 'robot5'}
     # the change really happened: robot3 ends at its wedge place, not its column place
     assert offline.followers['robot3']['l'][-1] == pytest.approx(0.5, abs=5e-3)
@@ -59,8 +39,8 @@ def test_wedge_formation_change_through_dds_equals_offline(tmp_path):
 
 def test_smooth_controller_through_dds_equals_offline(tmp_path):
     scenario = load_scenario(PAPER).with_controller('smooth_dit_smc_ndob')
-    dds, _ = _run_and_offline([PAPER, '--controller', 'smooth_dit_smc_ndob', '--domain-id', 109],
-                              scenario, 9.0, tmp_path / 'runs')
+    dds, _ = run_and_offline([PAPER, '--controller', 'smooth_dit_smc_ndob', '--domain-id', 109],
+                             scenario, 9.0, tmp_path / 'runs')
     for follower in ('robot2', 'robot3'):    # it settles (doc/derivation.md §5: about 3.5 s)
         assert 3.0 < dds[follower]['settling_time_2pct'] < 4.0, dds[follower]
 
@@ -70,8 +50,8 @@ def test_a_start_at_the_pi_cut_through_dds_equals_offline(tmp_path):
     data['robots']['robot2']['initial'].update(l=1.0, psi=-math.pi / 2 + 1e-6)
     path = tmp_path / 'paper_at_the_cut.yaml'
     path.write_text(yaml.safe_dump(data), encoding='utf-8')
-    dds, offline = _run_and_offline([path, '--domain-id', 107], load_scenario(path), 6.0,
-                                    tmp_path / 'runs')
+    dds, offline = run_and_offline([path, '--domain-id', 107], load_scenario(path), 6.0,
+                                   tmp_path / 'runs')
     e_psi = offline.followers['robot2']['e_psi']
     assert np.min(e_psi) < -math.pi          # it crossed (the wrapped error would be > 0 there)
     assert not offline.followers['robot2']['braking'].any()

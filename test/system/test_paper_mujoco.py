@@ -20,12 +20,13 @@ import yaml
 from formation_control.core import closed_loop
 from formation_control.core.scenario import load_scenario
 
+from support.runs import run_and_offline
+
 pytest.importorskip('mujoco')
 pytest.importorskip('rclpy', reason='the DDS tests need rclpy')
 
-from test_formation_dds import _run_and_offline  # noqa: E402
 
-SCENARIO = Path(__file__).resolve().parents[1] / 'config' / 'scenarios' / \
+SCENARIO = Path(__file__).resolve().parents[2] / 'config' / 'scenarios' / \
     'paper_circle_mujoco.yaml'
 
 
@@ -42,8 +43,8 @@ def test_followers_inside_5_percent_from_10_s_on():
 
 def test_formation_run_on_mujoco_bases(tmp_path):
     scenario = load_scenario(SCENARIO)
-    dds, _ = _run_and_offline([SCENARIO, '--domain-id', 113], scenario, 12.0,
-                              tmp_path / 'runs')
+    dds, _ = run_and_offline([SCENARIO, '--domain-id', 113], scenario, 12.0,
+                             tmp_path / 'runs')
     for name in ('robot2', 'robot3'):
         assert dds[name]['settling_time_5pct'] < 10.0, dds[name]
     run_dir = next(p for p in (tmp_path / 'runs').iterdir() if p.is_dir())

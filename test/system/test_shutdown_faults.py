@@ -23,12 +23,10 @@ import pytest
 
 from formation_control.bag import BagWriter, BagWriteError, open_bag
 
+from support.paths import PAPER
+from support.runs import assert_nothing_left, ClockWatch, Orchestrator
+
 rclpy = pytest.importorskip('rclpy', reason='the DDS tests need rclpy')
-
-import test_orchestrator as run_tests  # noqa: E402
-from test_orchestrator import assert_nothing_left, ClockWatch, PAPER  # noqa: E402
-
-launcher = run_tests.launcher
 
 
 @pytest.fixture
@@ -94,8 +92,8 @@ def test_a_third_signal_kills_at_once(launcher):
 
 
 def test_a_full_disk_during_a_run(small_disk):
-    orch = run_tests.Orchestrator([PAPER, '--duration', 20.0, '--domain-id', 53, '--quiet'],
-                                  small_disk)
+    orch = Orchestrator([PAPER, '--duration', 20.0, '--domain-id', 53, '--quiet'],
+                        small_disk)
     try:
         code, out, err = orch.wait(120)
     finally:

@@ -1,6 +1,6 @@
 """Velocity commands through DDS in lockstep: the offline loop's run, within 1e-9.
 
-TwistStamped on cmd_vel to unicycle_sim's kinematic bases (test_analyze's comparison of every
+TwistStamped on cmd_vel to unicycle_sim's kinematic bases (support.metrics' comparison of every
 metric).
 """
 
@@ -12,11 +12,12 @@ import yaml
 
 from formation_control.core.scenario import load_scenario
 
+from support.runs import run_and_offline
+
 pytest.importorskip('rclpy', reason='the DDS tests need rclpy')
 
-from test_formation_dds import _run_and_offline  # noqa: E402
 
-PAPER = Path(__file__).resolve().parents[1] / 'config' / 'scenarios' / 'paper_circle.yaml'
+PAPER = Path(__file__).resolve().parents[2] / 'config' / 'scenarios' / 'paper_circle.yaml'
 
 
 def velocity_scenario(tmp_path, interface='twist_stamped', lag=0.05, limits=None):
@@ -37,8 +38,8 @@ def test_twist_stamped_lockstep_equals_offline(tmp_path):
     # that the lagged model and the clamp are both on the compared path
     path = velocity_scenario(tmp_path, lag=0.05, limits={'v_max': 0.6, 'omega_max': 3.0})
     scenario = load_scenario(path)
-    dds, offline = _run_and_offline([path, '--domain-id', 112], scenario, 4.0,
-                                    tmp_path / 'runs')
+    dds, offline = run_and_offline([path, '--domain-id', 112], scenario, 4.0,
+                                   tmp_path / 'runs')
     assert set(dds) == {'robot2', 'robot3'}
     # the runs are the velocity runs: the commanded speed hit its limit
     v = [math.hypot(s[3], s[4]) for s in offline.states['robot3']]
@@ -48,6 +49,6 @@ def test_twist_stamped_lockstep_equals_offline(tmp_path):
 def test_plain_twist_lockstep_equals_offline(tmp_path):
     # a Twist has no stamp: the simulator takes the first one after each step's odometry
     path = velocity_scenario(tmp_path, interface='twist', lag=0.0)
-    dds, _ = _run_and_offline([path, '--domain-id', 114], load_scenario(path), 3.0,
-                              tmp_path / 'runs')
+    dds, _ = run_and_offline([path, '--domain-id', 114], load_scenario(path), 3.0,
+                             tmp_path / 'runs')
     assert set(dds) == {'robot2', 'robot3'}

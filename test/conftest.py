@@ -1,0 +1,87 @@
+"""Fixtures shared by the test layers: child processes of runs and nodes, ROS contexts.
+
+The helpers behind them are in ``support/`` (importable through setup.cfg's ``pythonpath =
+test``); each fixture imports its helper when it is used, so that a module without rclpy
+is skipped by the helper's importorskip rather than failing the whole session.
+"""
+
+import os
+import signal
+import subprocess
+import sys
+
+import pytest
+
+
+@pytest.fixture
+def launcher(tmp_path):
+    from support.runs import Orchestrator
+    started = []
+
+    def start(args, **kwargs):
+        orch = Orchestrator(args, tmp_path / 'runs', **kwargs)
+        started.append(orch)
+        return orch
+
+    yield start
+    for orch in started:
+        orch.kill()
+
+
+@pytest.fixture
+def nodes(tmp_path):
+    """Start node processes with nodes.start(...); all are stopped at teardown."""
+    from support.nodes import NodeProcess
+    started = []
+
+    class Factory:
+        def start(self, module, namespace, params, domain, name=None, extra=()):
+            proc = NodeProcess(tmp_path, module, namespace, params, domain,
+                               name or f'n{len(started)}', extra)
+            started.append(proc)
+            return proc
+
+    yield Factory()
+    for proc in started:
+        try:
+            proc.stop()
+        except Exception:   # already killed; nothing must be left behind
+            pass
+
+
+@pytest.fixture
+def ros_factory(monkeypatch):
+    from support.nodes import Ros
+    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    monkeypatch.setenv('FASTDDS_BUILTIN_TRANSPORTS', 'UDPv4')
+    made = []
+
+    def make(domain):
+        ros = Ros(domain)
+        made.append(ros)
+        return ros
+    yield make
+    for ros in made:
+        ros.close()
+
+
+@pytest.fixture(scope='module')
+def lockstep_run(tmp_path_factory):
+    """Run the paper scenario with formation-run in lockstep over DDS, 12 s, recorded."""
+    from support.analyze import analyze_env, LOCKSTEP_DURATION
+    from support.paths import PAPER, ROOT
+    out = tmp_path_factory.mktemp('lockstep') / 'runs'
+    proc = subprocess.Popen(
+        [sys.executable, '-m', 'formation_control.cli.run', str(PAPER), '--mode',
+         'lockstep', '--duration', str(LOCKSTEP_DURATION), '--domain-id', '110', '--quiet',
+         '--out', str(out)], cwd=ROOT, env=analyze_env(), text=True, stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        stdout, stderr = proc.communicate(timeout=300)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        stdout, stderr = proc.communicate()
+        pytest.fail(f'formation-run did not finish in 300 s:\n{stdout}\n{stderr}')
+    assert proc.returncode == 0, f'{stdout}\n{stderr}'
+    (run_dir,) = [p for p in out.iterdir() if p.is_dir()]
+    return run_dir

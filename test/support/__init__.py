@@ -1,0 +1,1 @@
+"""Helpers shared by the test modules (importable through pytest's ``pythonpath = test``)."""
