@@ -5,6 +5,7 @@ test``); each fixture imports its helper when it is used, so that a module witho
 is skipped by the helper's importorskip rather than failing the whole session.
 """
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -66,14 +67,19 @@ def ros_factory(monkeypatch):
 
 
 @pytest.fixture(scope='module')
-def lockstep_run(tmp_path_factory):
+def lockstep_run(tmp_path_factory, domain_pool):
     """Run the paper scenario with formation-run in lockstep over DDS, 12 s, recorded."""
+    out = tmp_path_factory.mktemp('lockstep') / 'runs'
+    with domain_pool.lease() as domain:
+        return _lockstep_run(out, domain)
+
+
+def _lockstep_run(out, domain):
     from support.analyze import analyze_env, LOCKSTEP_DURATION
     from support.paths import PAPER, ROOT
-    out = tmp_path_factory.mktemp('lockstep') / 'runs'
     proc = subprocess.Popen(
         [sys.executable, '-m', 'formation_control.cli.run', str(PAPER), '--mode',
-         'lockstep', '--duration', str(LOCKSTEP_DURATION), '--domain-id', '110', '--quiet',
+         'lockstep', '--duration', str(LOCKSTEP_DURATION), '--domain-id', str(domain), '--quiet',
          '--out', str(out)], cwd=ROOT, env=analyze_env(), text=True, stdout=subprocess.PIPE,
         stderr=subprocess.PIPE, start_new_session=True)
     try:
@@ -85,3 +91,26 @@ def lockstep_run(tmp_path_factory):
     assert proc.returncode == 0, f'{stdout}\n{stderr}'
     (run_dir,) = [p for p in out.iterdir() if p.is_dir()]
     return run_dir
+
+
+# --- ROS_DOMAIN_IDs: support.domains --------------------------------------------------------
+
+@pytest.fixture(scope='session')
+def domain_pool():
+    """Return the session's DomainPool (module-scoped fixtures hold an id with ``.lease()``)."""
+    from support.domains import DomainPool
+    return DomainPool()
+
+
+@pytest.fixture
+def domain_id(domain_pool):
+    """Yield a ROS_DOMAIN_ID that no other test session uses, reserved for this test."""
+    with domain_pool.lease() as domain:
+        yield domain
+
+
+@pytest.fixture
+def domain_ids(domain_pool):
+    """Call it for each further ROS_DOMAIN_ID the test needs; all are reserved until its end."""
+    with contextlib.ExitStack() as stack:
+        yield lambda: stack.enter_context(domain_pool.lease())

@@ -105,9 +105,17 @@ class DomainLease:
         self._fd = fd
 
     @classmethod
-    def try_take(cls, domain_id, source):
-        """Return a lease of ``domain_id``, or None when another process holds its lock."""
-        path = lock_dir() / f'domain-{domain_id}.lock'
+    def try_take(cls, domain_id, source, kind='domain'):
+        """Return a lease of ``domain_id``, or None when another process holds its lock.
+
+        Args:
+            domain_id: the ROS_DOMAIN_ID.
+            source: what chose the id, for messages.
+            kind: the lock file's prefix: 'domain' for a run; another prefix is another
+                lock on the same id (the test suite reserves ids under 'test-domain',
+                so that the formation-run it starts on one can still take the run's lock).
+        """
+        path = lock_dir() / f'{kind}-{domain_id}.lock'
         cloexec = getattr(os, 'O_CLOEXEC', 0)
         writable = True
         try:

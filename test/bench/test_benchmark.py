@@ -18,14 +18,14 @@ KEYS = {'row', 'value', 'unit', 'baseline', 'baseline_value', 'ratio', 'target',
         'higher_is_better', 'detail'}
 
 
-def bench(tmp_path, *args, timeout=240):
+def bench(tmp_path, domain, *args, timeout=240):
     return subprocess.run([sys.executable, '-m', 'formation_control.bench.benchmark',
-                           '--json', str(tmp_path / 'bench.json'), '--domain-id', '190',
+                           '--json', str(tmp_path / 'bench.json'), '--domain-id', str(domain),
                            *args], capture_output=True, text=True, timeout=timeout, cwd=ROOT)
 
 
-def test_bench_tiny_run_emits_every_row_with_its_baseline(tmp_path):
-    proc = bench(tmp_path, '--repeat', '1', '--number', '200', '--steps', '50',
+def test_bench_tiny_run_emits_every_row_with_its_baseline(tmp_path, domain_id):
+    proc = bench(tmp_path, domain_id, '--repeat', '1', '--number', '200', '--steps', '50',
                  '--analysis-steps', '100', '--followers', '2', '--one-process',
                  '--lockstep-duration', '1', '--realtime-duration', '2')
     assert proc.returncode == 0, proc.stderr[-2000:]
@@ -49,8 +49,8 @@ def test_bench_tiny_run_emits_every_row_with_its_baseline(tmp_path):
     assert 'no loss' in recorder['row'], recorder
 
 
-def test_bench_bad_option_is_a_clear_error(tmp_path):
-    proc = bench(tmp_path, '--rows', 'controller', '--repeat', '0', timeout=60)
+def test_bench_bad_option_is_a_clear_error(tmp_path, domain_id):
+    proc = bench(tmp_path, domain_id, '--rows', 'controller', '--repeat', '0', timeout=60)
     assert proc.returncode == 2
     assert '--repeat: must be >= 1' in proc.stderr
     assert 'Traceback' not in proc.stderr

@@ -15,7 +15,7 @@
 * ``--loop`` plays again until SIGINT, then exits 0; a damaged bag replays what it can (exit 3);
   bad arguments exit 2 with one line naming the argument.
 
-Domains 111-114.
+ROS_DOMAIN_IDs from the domain_id fixture (test/conftest.py).
 """
 
 import os
@@ -54,9 +54,9 @@ def _by_topic(msgs):
     return out
 
 
-def test_replay_at_rate_1_is_recorded_as_the_original(source, tmp_path):
+def test_replay_at_rate_1_is_recorded_as_the_original(source, tmp_path, domain_id):
     original = messages(source)
-    result, recorded = record_replay(source, tmp_path / 'again', 111)
+    result, recorded = record_replay(source, tmp_path / 'again', domain_id)
     # the same messages, byte for byte, in the same order on every topic
     assert len(recorded) == len(original)
     assert _by_topic(recorded) == _by_topic(original)
@@ -77,10 +77,10 @@ def test_replay_at_rate_1_is_recorded_as_the_original(source, tmp_path):
     assert deviation.max() <= 100.0
 
 
-def test_clock_topics_and_rate(source, tmp_path):
+def test_clock_topics_and_rate(source, tmp_path, domain_id):
     rate = 2.0
     topics = ['/robot2/odom', '/robot3/cmd_accel']
-    result, recorded = record_replay(source, tmp_path / 'again', 112, '--rate', rate,
+    result, recorded = record_replay(source, tmp_path / 'again', domain_id, '--rate', rate,
                                      '--clock', 200, '--topics', *topics, '/clock')
     assert {t for t, _, _ in recorded} == set(topics) | {'/clock'}
     original = [m for m in messages(source) if m[0] in topics]
@@ -114,10 +114,10 @@ def test_clock_topics_and_rate(source, tmp_path):
     assert residual.max() <= 0.2
 
 
-def test_loop_until_sigint(source, tmp_path):
+def test_loop_until_sigint(source, tmp_path, domain_id):
     proc = subprocess.Popen(replay_cmd(source, '--rate', 4, '--loop', '--topics',
-                                       '/robot1/odom'), cwd=ROOT, env=replay_env(113), text=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                       '/robot1/odom'), cwd=ROOT, env=replay_env(domain_id),
+                            text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             start_new_session=True)
     watchdog = threading.Timer(60.0, os.killpg, (proc.pid, signal.SIGKILL))
     watchdog.start()                           # bounds the readline below
@@ -139,7 +139,7 @@ def test_loop_until_sigint(source, tmp_path):
     assert passes >= 2 and published >= 201 * passes, err
 
 
-def test_damaged_bag_replays_what_it_can(source, tmp_path):
+def test_damaged_bag_replays_what_it_can(source, tmp_path, domain_id):
     bag = tmp_path / 'odd'
     with BagWriter(bag) as writer:
         writer.add_topic('/robot1/odom', 'nav_msgs/msg/Odometry')
@@ -148,8 +148,8 @@ def test_damaged_bag_replays_what_it_can(source, tmp_path):
             if topic == '/robot1/odom':
                 writer.write(topic, data, log_ns)
                 writer.write('/robot2/widget', b'\x00\x01\x00\x00', log_ns)
-    proc = subprocess.run(replay_cmd(bag, '--rate', 10), cwd=ROOT, env=replay_env(114), text=True,
-                          capture_output=True, timeout=60)
+    proc = subprocess.run(replay_cmd(bag, '--rate', 10), cwd=ROOT, env=replay_env(domain_id),
+                          text=True, capture_output=True, timeout=60)
     assert proc.returncode == 3 and 'Traceback' not in proc.stderr
     assert ("formation-replay: not replayed: topic '/robot2/widget': unknown message type "
             "'acme_msgs/msg/Widget' (not installed here): its 201 messages are not replayed"
@@ -167,15 +167,15 @@ def test_damaged_bag_replays_what_it_can(source, tmp_path):
     (['--delay', '-1'], '--delay must be a finite number >= 0, not -1'),
     (['--rt-priority', '100'], '--rt-priority must be 1-99, not 100'),
 ])
-def test_bad_arguments_exit_2(source, args, words):
-    proc = subprocess.run(replay_cmd(source, *args), cwd=ROOT, env=replay_env(114), text=True,
-                          capture_output=True, timeout=60)
+def test_bad_arguments_exit_2(source, args, words, domain_id):
+    proc = subprocess.run(replay_cmd(source, *args), cwd=ROOT, env=replay_env(domain_id),
+                          text=True, capture_output=True, timeout=60)
     assert proc.returncode == 2, proc.stderr
     assert words in proc.stderr and 'Traceback' not in proc.stderr
 
 
-def test_no_bag_exits_2(tmp_path):
-    proc = subprocess.run(replay_cmd(tmp_path / 'missing'), cwd=ROOT, env=replay_env(114),
+def test_no_bag_exits_2(tmp_path, domain_id):
+    proc = subprocess.run(replay_cmd(tmp_path / 'missing'), cwd=ROOT, env=replay_env(domain_id),
                           text=True, capture_output=True, timeout=60)
     assert proc.returncode == 2
     assert proc.stderr.strip() == f"formation-replay: error: no bag at '{tmp_path / 'missing'}'"

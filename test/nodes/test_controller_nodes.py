@@ -6,8 +6,8 @@ killed if it hangs) and the test plays the simulator: a test-side rclpy node pub
 odometry, built with ``odom_fields`` from known states and stamped t, and checks the commands
 and formation topics against what the pure core (Follower, LeaderController) computes offline
 for the same measurements — with exact float equality. Every test has its own ROS_DOMAIN_ID
-(80-87) and UDP transport only (support.runs.UDP_ONLY: a killed process leaves no shared
-memory behind); every wait polls matched counts or messages and is bounded.
+(the domain_id fixture) and UDP transport only (support.runs.UDP_ONLY: a killed process
+leaves no shared memory behind); every wait polls matched counts or messages and is bounded.
 """
 
 import math
@@ -80,8 +80,8 @@ def test_writers_produce_what_rclpy_serializes():
 
 
 # --- follower ------------------------------------------------------------------------------------
-def test_follower_commands_equal_the_offline_follower(nodes, ros_factory):
-    domain = 80
+def test_follower_commands_equal_the_offline_follower(nodes, ros_factory, domain_id):
+    domain = domain_id
     ros = ros_factory(domain)
     proc = nodes.start(FOLLOWER_MODULE, '/robot2', FOLLOWER, domain, 'f')
     ros.watch.append(proc)
@@ -124,8 +124,8 @@ def test_follower_commands_equal_the_offline_follower(nodes, ros_factory):
     assert proc.stop() == 0
 
 
-def test_follower_runtime_parameters(nodes, ros_factory):
-    domain = 81
+def test_follower_runtime_parameters(nodes, ros_factory, domain_id):
+    domain = domain_id
     ros = ros_factory(domain)
     params = dict(FOLLOWER, clock_from_odom=True)
     proc = nodes.start(FOLLOWER_MODULE, '/robot2', params, domain, 'f')
@@ -194,8 +194,8 @@ def test_follower_runtime_parameters(nodes, ros_factory):
     assert proc.stop() == 0
 
 
-def test_follower_brakes_on_bad_odometry(nodes, ros_factory):
-    domain = 82
+def test_follower_brakes_on_bad_odometry(nodes, ros_factory, domain_id):
+    domain = domain_id
     ros = ros_factory(domain)
     proc = nodes.start(FOLLOWER_MODULE, '/robot2', FOLLOWER, domain, 'f')
     ros.watch.append(proc)
@@ -237,8 +237,8 @@ def test_follower_brakes_on_bad_odometry(nodes, ros_factory):
     assert proc.stop() == 0
 
 
-def test_follower_realtime_brakes_on_stale_and_invalid_odometry(nodes, ros_factory):
-    domain = 83
+def test_follower_realtime_brakes_on_stale_and_invalid_odometry(nodes, ros_factory, domain_id):
+    domain = domain_id
     ros = ros_factory(domain)
     params = dict(FOLLOWER, use_sim_time=False, mode='realtime', odom_timeout=0.3)
     proc = nodes.start(FOLLOWER_MODULE, '/robot2', params, domain, 'f')
@@ -280,8 +280,8 @@ def test_follower_realtime_brakes_on_stale_and_invalid_odometry(nodes, ros_facto
     assert proc.stop() == 0
 
 
-def test_follower_namespace_placement(nodes, ros_factory):
-    domain = 84
+def test_follower_namespace_placement(nodes, ros_factory, domain_id):
+    domain = domain_id
     ros = ros_factory(domain)
     proc = nodes.start(FOLLOWER_MODULE, '/robot3', FOLLOWER, domain, 'f')
     ros.watch.append(proc)
@@ -314,8 +314,8 @@ def test_follower_namespace_placement(nodes, ros_factory):
     assert proc.stop() == 0
 
 
-def test_one_process_hosts_several_followers(nodes, ros_factory):
-    domain = 87
+def test_one_process_hosts_several_followers(nodes, ros_factory, domain_id):
+    domain = domain_id
     ros = ros_factory(domain)
     params = {'/robot2/follower_controller': FOLLOWER,
               '/robot3/follower_controller': dict(FOLLOWER, desired_l=0.4, desired_psi=2.0)}
@@ -362,8 +362,8 @@ BAD_START = [
 ]
 
 
-def test_bad_start_parameters_exit_2_naming_the_parameter(nodes):
-    domain = 85
+def test_bad_start_parameters_exit_2_naming_the_parameter(nodes, domain_id):
+    domain = domain_id
     procs = []
     for i, (change, name) in enumerate(BAD_START):
         params = dict(FOLLOWER)
@@ -402,14 +402,14 @@ rclpy.spin(node)
 """
 
 
-def test_flush_names_the_publishers_a_stopped_reader_has_not_acknowledged(ros_factory):
+def test_flush_names_the_publishers_a_stopped_reader_has_not_acknowledged(ros_factory, domain_id):
     """A reader in a SIGSTOPped process acknowledges nothing: the flush says which topic."""
     from std_msgs.msg import Float64
-    ros = ros_factory(89)
+    ros = ros_factory(domain_id)
     reliable = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
     pub = ros.node.create_publisher(Float64, '/acked', reliable)
     quiet = ros.node.create_publisher(Float64, '/unread', reliable)   # no reader: nothing owed
-    env = dict(os.environ, ROS_DOMAIN_ID='89')
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id))
     proc = subprocess.Popen([sys.executable, '-c', ACK_READER], env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
@@ -452,9 +452,9 @@ sys.exit(conversions.run([HungTeardown], [], 'hung_teardown', teardown_timeout=0
 """
 
 
-def test_a_hung_teardown_is_ended_by_sigalrm_after_the_exit_log(tmp_path):
+def test_a_hung_teardown_is_ended_by_sigalrm_after_the_exit_log(tmp_path, domain_id):
     """The node logs and flushes, then its teardown hangs: SIGALRM ends it, with its stack."""
-    env = dict(os.environ, ROS_DOMAIN_ID='88', **UDP_ONLY,
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id), **UDP_ONLY,
                PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get('PYTHONPATH', '')]))
     err_path = tmp_path / 'err.log'
     with open(err_path, 'w', encoding='utf-8') as err:
@@ -477,8 +477,8 @@ def test_a_hung_teardown_is_ended_by_sigalrm_after_the_exit_log(tmp_path):
 
 
 # --- leader --------------------------------------------------------------------------------------
-def test_leader_command_equals_the_leader_law(nodes, ros_factory):
-    domain = 86
+def test_leader_command_equals_the_leader_law(nodes, ros_factory, domain_id):
+    domain = domain_id
     ros = ros_factory(domain)
     proc = nodes.start(LEADER_MODULE, '/robot1', LEADER, domain, 'l')
     ros.watch.append(proc)

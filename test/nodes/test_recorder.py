@@ -253,7 +253,7 @@ def test_subscription_qos_follows_the_offers():
     assert set(entry) == set(bag.qos_profile())
 
 
-def test_drain_records_what_the_executor_has_not_handed_over(tmp_path, monkeypatch):
+def test_drain_records_what_the_executor_has_not_handed_over(tmp_path, monkeypatch, domain_id):
     """Messages that arrived but were never dispatched are taken and recorded by close()."""
     import rclpy
     from rclpy.duration import Duration
@@ -263,7 +263,7 @@ def test_drain_records_what_the_executor_has_not_handed_over(tmp_path, monkeypat
     monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     monkeypatch.setenv('FASTDDS_BUILTIN_TRANSPORTS', 'UDPv4')
     context = rclpy.Context()
-    rclpy.init(context=context, domain_id=64, args=[
+    rclpy.init(context=context, domain_id=domain_id, args=[
         '--ros-args', '-p', f'output:={tmp_path / "drained"}', '-p', 'topics:=[/clock]'])
     try:
         recorder = Recorder(context=context)
@@ -292,7 +292,7 @@ def test_drain_records_what_the_executor_has_not_handed_over(tmp_path, monkeypat
     assert secs == list(range(200))
 
 
-def test_warns_about_a_later_publisher_it_cannot_match(tmp_path, monkeypatch, capfd):
+def test_warns_about_a_later_publisher_it_cannot_match(tmp_path, monkeypatch, capfd, domain_id):
     import rclpy
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from rosgraph_msgs.msg import Clock
@@ -300,7 +300,7 @@ def test_warns_about_a_later_publisher_it_cannot_match(tmp_path, monkeypatch, ca
     monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     monkeypatch.setenv('FASTDDS_BUILTIN_TRANSPORTS', 'UDPv4')
     context = rclpy.Context()
-    rclpy.init(context=context, domain_id=65,
+    rclpy.init(context=context, domain_id=domain_id,
                args=['--ros-args', '-p', f'output:={tmp_path / "mixed"}'])
     try:
         recorder = Recorder(context=context)

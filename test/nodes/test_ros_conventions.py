@@ -51,8 +51,9 @@ def test_odom_frame_transform_composes_poses():
         OdomFrames(['world'], [0.0, 0.0, 0.0])
 
 
-def test_follower_steps_on_best_effort_odometry_in_its_own_odom_frame(nodes, ros_factory):
-    domain = 88
+def test_follower_steps_on_best_effort_odometry_in_its_own_odom_frame(nodes, ros_factory,
+                                                                      domain_id):
+    domain = domain_id
     ros = ros_factory(domain)
     frame = (1.0, -0.5, 0.7)
     params = dict(FOLLOWER, use_sim_time=False, mode='realtime', odom_timeout=0.5,
@@ -90,8 +91,9 @@ def test_follower_steps_on_best_effort_odometry_in_its_own_odom_frame(nodes, ros
     assert ' 0 braking commands' in proc.output() and 'braking:' not in proc.output()
 
 
-def test_reliable_follower_names_the_fix_for_a_best_effort_publisher(nodes, ros_factory):
-    domain = 90
+def test_reliable_follower_names_the_fix_for_a_best_effort_publisher(nodes, ros_factory,
+                                                                     domain_id):
+    domain = domain_id
     ros = ros_factory(domain)
     params = dict(FOLLOWER, use_sim_time=False, mode='realtime')
     proc = nodes.start(FOLLOWER_MODULE, '/robot2', params, domain, 'f')
@@ -112,8 +114,8 @@ def _all_parameters_answered(ros, fqn):
     return names, values
 
 
-def test_get_parameters_answers_every_parameter_of_every_node(nodes, ros_factory):
-    domain = 89
+def test_get_parameters_answers_every_parameter_of_every_node(nodes, ros_factory, domain_id):
+    domain = domain_id
     ros = ros_factory(domain)
     started = [
         ('/robot2/follower_controller', nodes.start(FOLLOWER_MODULE,

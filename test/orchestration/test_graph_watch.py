@@ -8,7 +8,7 @@
 * The automatic pick hands distinct ids to processes that start together; an exported
   ROS_DOMAIN_ID is the run's domain.
 
-ROS_DOMAIN_IDs 40-49.
+ROS_DOMAIN_IDs from the domain_id fixture (test/conftest.py).
 """
 
 import json
@@ -77,24 +77,26 @@ def _types():
     return {'AccelStamped': AccelStamped, 'Twist': Twist, 'Odometry': Odometry}
 
 
-@pytest.mark.parametrize('domain, name, namespace, topic, kind, reason', [
-    (40, 'rogue', '/', '/robot2/cmd_accel', 'AccelStamped',
+@pytest.mark.parametrize('name, namespace, topic, kind, reason', [
+    ('rogue', '/', '/robot2/cmd_accel', 'AccelStamped',
      r'an unexpected publisher on /robot2/cmd_accel: /rogue \(only '
      r'/robot2/follower_controller may command robot2\)'),
-    (41, 'rogue', '/robot3', '/robot3/cmd_vel', 'Twist',
+    ('rogue', '/robot3', '/robot3/cmd_vel', 'Twist',
      'an unexpected publisher on /robot3/cmd_vel: /robot3/rogue'),
     # a second node with the controller's name: its endpoint was seen without its node's
     # name for over a second in one of two tries, then it is reported as unknown
-    (42, 'follower_controller', '/robot2', '/robot2/cmd_accel', 'AccelStamped',
+    ('follower_controller', '/robot2', '/robot2/cmd_accel', 'AccelStamped',
      r'(2 publishers named /robot2/follower_controller on|an unexpected publisher on '
      r'/robot2/cmd_accel: a node whose name is not known)'),
-    (43, 'unicycle_sim', '/', '/robot1/odom', 'Odometry',
-     r'2 nodes named /unicycle_sim on ROS_DOMAIN_ID=43 \(another run on this domain\)'),
-    (44, 'plotter', '/', '/robot1/odom', 'Odometry',
+    ('unicycle_sim', '/', '/robot1/odom', 'Odometry',
+     r'2 nodes named /unicycle_sim on ROS_DOMAIN_ID={domain} \(another run on this domain\)'),
+    ('plotter', '/', '/robot1/odom', 'Odometry',
      "an unexpected node /plotter publishes on the run's topic /robot1/odom"),
 ])
-def test_an_intruder_during_the_run_fails_it(launcher, domain, name, namespace, topic, kind,
-                                             reason):
+def test_an_intruder_during_the_run_fails_it(launcher, name, namespace, topic, kind, reason,
+                                             domain_id):
+    domain = domain_id
+    reason = reason.replace('{domain}', str(domain))
     duration = 30.0
     orch = launcher([PAPER, '--duration', duration, '--domain-id', domain, '--quiet'])
     watch = Intruder(domain, 'test_watch')      # subscribes only: allowed
@@ -119,38 +121,39 @@ def test_an_intruder_during_the_run_fails_it(launcher, domain, name, namespace, 
     assert_nothing_left(orch.out_dir)
 
 
-def test_a_domain_held_by_another_run_is_refused(launcher):
-    lease = domains.acquire(45)
+def test_a_domain_held_by_another_run_is_refused(launcher, domain_id):
+    lease = domains.acquire(domain_id)
     try:
-        orch = launcher([PAPER, '--duration', 1.0, '--domain-id', 45, '--quiet'])
+        orch = launcher([PAPER, '--duration', 1.0, '--domain-id', domain_id, '--quiet'])
         code, out, err = orch.wait(60)
     finally:
         lease.release()
     assert code == 2, err
-    assert err.strip() == (f'formation-run: error: --domain-id 45 is in use by another '
+    assert err.strip() == (f'formation-run: error: --domain-id {domain_id} is in use by another '
                            f'formation-run (pid {os.getpid()}); choose another id or leave it '
                            'out for a free one')
     assert not orch.out_dir.exists()
 
 
-def test_a_domain_with_a_publisher_is_refused(launcher):
+def test_a_domain_with_a_publisher_is_refused(launcher, domain_id):
     from std_msgs.msg import String
-    talker = Intruder(46, 'talker')
+    talker = Intruder(domain_id, 'talker')
     publisher = talker.node.create_publisher(String, '/chatter', 10)
     publisher.publish(String(data='hello'))
     try:
-        orch = launcher([PAPER, '--duration', 1.0, '--domain-id', 46, '--quiet'])
+        orch = launcher([PAPER, '--duration', 1.0, '--domain-id', domain_id, '--quiet'])
         code, out, err = orch.wait(60)
     finally:
         talker.close()
     assert code == 2, err
     lines = err.strip().splitlines()
-    assert len(lines) == 1 and '--domain-id 46 is in use: /talker publishes /chatter' in lines[0]
+    assert len(lines) == 1
+    assert f'--domain-id {domain_id} is in use: /talker publishes /chatter' in lines[0]
     assert not orch.out_dir.exists()
 
 
-def test_two_runs_started_together_on_one_domain(tmp_path):
-    runs = [Orchestrator([PAPER, '--duration', 1.0, '--domain-id', 47, '--quiet'],
+def test_two_runs_started_together_on_one_domain(tmp_path, domain_id):
+    runs = [Orchestrator([PAPER, '--duration', 1.0, '--domain-id', domain_id, '--quiet'],
                          tmp_path / f'runs{i}') for i in range(2)]
     try:
         results = sorted(r.wait(120)[0] for r in runs)
@@ -183,11 +186,11 @@ def test_the_automatic_pick_gives_distinct_ids_to_simultaneous_runs():
     assert all(i in domains.AUTO_DOMAIN_IDS for i in ids)
 
 
-def test_an_exported_ros_domain_id_is_the_default(launcher):
-    orch = launcher([PAPER, '--duration', 1.0], env=run_env(ROS_DOMAIN_ID='48'))
+def test_an_exported_ros_domain_id_is_the_default(launcher, domain_id):
+    orch = launcher([PAPER, '--duration', 1.0], env=run_env(ROS_DOMAIN_ID=str(domain_id)))
     code, out, err = orch.wait(120)
     assert code == 0, err
-    assert 'ROS_DOMAIN_ID=48' in err
+    assert f'ROS_DOMAIN_ID={domain_id}' in err
     assert json.loads((orch.run_dir() / 'metrics.json').read_text())['domain_id'] == 48
 
 

@@ -19,8 +19,8 @@
   link is back and the formation re-converges; the orchestrator's summary reports all that.
 * No namespace and no process is left, also when a node fails or formation-run is SIGKILLed.
 
-The DDS tests need root (``ip netns``); each has its own ROS_DOMAIN_ID (150-169) and is
-bounded in time.
+The DDS tests need root (``ip netns``); each has its own ROS_DOMAIN_ID (the domain_id
+fixture) and is bounded in time.
 """
 
 import json
@@ -142,12 +142,12 @@ def test_bad_hosts_keys_name_the_key(hosts_data, change, key, words):
     assert words in info.value.reason, str(info.value)
 
 
-def test_formation_run_refuses_a_bad_hosts_file(tmp_path):
+def test_formation_run_refuses_a_bad_hosts_file(tmp_path, domain_id):
     bad = tmp_path / 'bad.yaml'
     bad.write_text(HOSTS.read_text().replace('pc3: {address: 10.201.0.3}',
                                              'pc3: {address: 10.9.0.3}'))
     done = subprocess.run([sys.executable, '-m', 'formation_control.cli.run', str(bad),
-                           '--out', str(tmp_path / 'runs'), '--domain-id', '169'],
+                           '--out', str(tmp_path / 'runs'), '--domain-id', str(domain_id)],
                           cwd=ROOT, env=run_env(), capture_output=True, text=True, timeout=60)
     assert done.returncode == 2, done.stderr
     assert 'hosts.pc3.address' in done.stderr and 'Traceback' not in done.stderr
@@ -357,9 +357,9 @@ def offline():
 
 
 @needs_netns
-@pytest.mark.parametrize('discovery, domain', [('local', 157), ('multicast', 150),
-                                               ('server', 151)])
-def test_lockstep_on_hosts_reproduces_the_offline_loop(launcher, offline, discovery, domain):
+@pytest.mark.parametrize('discovery', ['local', 'multicast', 'server'])
+def test_lockstep_on_hosts_reproduces_the_offline_loop(launcher, offline, discovery, domain_id):
+    domain = domain_id
     """One host (the reference), three hosts with multicast, three with the discovery server."""
     from formation_control.analysis import runs as run_analysis
     args = [PAPER if discovery == 'local' else HOSTS, '--mode', 'lockstep', '--domain-id',
@@ -460,14 +460,14 @@ def test_realtime_one_host_against_three_hosts(launcher, offline):
 
 
 @needs_netns
-def test_partition_brakes_rejoins_and_reconverges(launcher, tmp_path):
+def test_partition_brakes_rejoins_and_reconverges(launcher, tmp_path, domain_id):
     from formation_control.analysis import runs as run_analysis
     cut_at, cut_for = 5.0, 2.0
     scenario = tmp_path / 'partition.yaml'
     scenario.write_text(HOSTS.read_text().replace('name: paper_circle_hosts',
                                                   'name: paper_circle_partition')
                         + f'  partitions: [{{host: pc2, at: {cut_at}, duration: {cut_for}}}]\n')
-    run = launcher([scenario, '--mode', 'realtime', '--duration', 16.0, '--domain-id', 154,
+    run = launcher([scenario, '--mode', 'realtime', '--duration', 16.0, '--domain-id', domain_id,
                     '--quiet'])
     run_dir, out, result = _finish(run, timeout=120)
     print(out)
@@ -545,8 +545,8 @@ sys.exit(orchestrator.main(sys.argv[1:]))
 
 
 @needs_netns
-def test_failing_node_leaves_no_namespace(launcher):
-    run = launcher([HOSTS, '--domain-id', 155, '--quiet', '--discovery-server'],
+def test_failing_node_leaves_no_namespace(launcher, domain_id):
+    run = launcher([HOSTS, '--domain-id', domain_id, '--quiet', '--discovery-server'],
                    wrapper=_WRAPPER)
     code, out, err = run.wait(timeout=90)
     assert code == 1, f'{out}\n{err}'
@@ -555,9 +555,9 @@ def test_failing_node_leaves_no_namespace(launcher):
 
 
 @needs_netns
-def test_killed_orchestrator_leaves_no_namespace(launcher):
+def test_killed_orchestrator_leaves_no_namespace(launcher, domain_id):
     """SIGKILL on formation-run: PDEATHSIG stops the nodes, the reaper deletes the hosts."""
-    run = launcher([HOSTS, '--domain-id', 156, '--quiet', '--discovery-server'])
+    run = launcher([HOSTS, '--domain-id', domain_id, '--quiet', '--discovery-server'])
     prefix = f'{hosts.PREFIX}{run.proc.pid}-'
     deadline = time.monotonic() + 90
     sim_log = None
@@ -575,9 +575,9 @@ def test_killed_orchestrator_leaves_no_namespace(launcher):
     assert_nothing_left(run.out_dir, run.proc.pid, timeout=hosts.REAPER_GRACE + 15.0)
 
 
-def test_discovery_server_on_one_host(launcher):
+def test_discovery_server_on_one_host(launcher, domain_id):
     """``--discovery-server`` without hosts: the server on 127.0.0.1, every node its client."""
-    run = launcher([PAPER, '--duration', 2.0, '--discovery-server', '--domain-id', 158,
+    run = launcher([PAPER, '--duration', 2.0, '--discovery-server', '--domain-id', domain_id,
                     '--quiet'])
     run_dir, out, result = _finish(run, timeout=120)
     port = host_plan.LOCAL_SERVER_PORT_BASE + 158
@@ -598,12 +598,12 @@ def test_discovery_server_on_one_host(launcher):
 
 
 @needs_netns
-def test_static_peers_without_multicast(launcher, tmp_path):
+def test_static_peers_without_multicast(launcher, tmp_path, domain_id):
     """``discovery: peers``: ROS_STATIC_PEERS finds the hosts; the bridge passes no multicast."""
     scenario = tmp_path / 'peers.yaml'
     scenario.write_text(HOSTS.read_text().replace('  discovery: multicast',
                                                   '  discovery: peers'))
-    run = launcher([scenario, '--duration', 3.0, '--domain-id', 159, '--quiet'])
+    run = launcher([scenario, '--duration', 3.0, '--domain-id', domain_id, '--quiet'])
     run_dir, out, result = _finish(run, timeout=120)
     assert result['missed_steps'] == 0 and result['problems'] == []
     assert result['samples'] == {'robot2': 300, 'robot3': 300}
@@ -625,8 +625,8 @@ sys.exit(orchestrator.main(sys.argv[1:]))
 """
 
 
-def test_hosts_that_cannot_be_made_fail_cleanly(launcher):
-    run = launcher([HOSTS, '--domain-id', 160, '--quiet'], wrapper=_NO_IP)
+def test_hosts_that_cannot_be_made_fail_cleanly(launcher, domain_id):
+    run = launcher([HOSTS, '--domain-id', domain_id, '--quiet'], wrapper=_NO_IP)
     code, out, err = run.wait(timeout=60)
     assert code == 1, f'{out}\n{err}'
     assert err.startswith('formation-run: error: cannot set up the hosts: /bin/false netns add')

@@ -8,7 +8,7 @@
 * Without DDS: the run directory's layout, and the bag's saturation messages on a scenario
   with input limits against the controller's own count of clipped steps.
 
-Domain 115 (replay).
+ROS_DOMAIN_IDs from the domain_id fixture (test/conftest.py).
 """
 
 import json
@@ -137,11 +137,11 @@ def test_formation_analyze_reads_the_offline_bag(offline_dir):
     assert_metrics_equal(got, want, 0.0)
 
 
-def test_formation_replay_plays_the_offline_bag(tmp_path):
+def test_formation_replay_plays_the_offline_bag(tmp_path, domain_id):
     code, run_dir, err = run_offline(tmp_path, '--duration', 1.0)
     assert code == 0, err
     source = [m for m in messages(run_dir / 'bag') if m[0] not in OWN_TOPICS]
     # the nodes' own /rosout and /parameter_events are not replayed (as for a lockstep bag)
     topics = sorted(set(bag_types(run_dir / 'bag')) - OWN_TOPICS)
-    _, again = record_replay(run_dir / 'bag', tmp_path / 'again', 115, '--topics', *topics)
+    _, again = record_replay(run_dir / 'bag', tmp_path / 'again', domain_id, '--topics', *topics)
     assert sorted((t, d) for t, _, d in again) == sorted((t, d) for t, _, d in source)

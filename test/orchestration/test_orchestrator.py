@@ -10,9 +10,9 @@
 * Failures: a bad scenario (exit 2, nothing started), a node refusing to start, a missing
   executable, a node dying mid-run (with and without ``respawn: true``) and Ctrl-C.
 
-Each test has its own ROS_DOMAIN_ID (90-109), is bounded in time and checks afterwards that
-no process of the run is alive. Tests that kill a node use UDP only (UDP_ONLY), so nothing is
-left in /dev/shm.
+Each test has its own ROS_DOMAIN_ID (the domain_id fixture), is bounded in time and checks
+afterwards that no process of the run is alive. Tests that kill a node use UDP only
+(UDP_ONLY), so nothing is left in /dev/shm.
 """
 
 import json
@@ -105,7 +105,7 @@ def test_overrides_are_validated_and_written(tmp_path):
         orchestrator.effective_scenario(PAPER, controller='pid')
 
 
-def test_params_files_read_back_exactly_through_rcl(tmp_path):
+def test_params_files_read_back_exactly_through_rcl(tmp_path, domain_id):
     """Check that rcl's parser (the nodes' one) reads the exact doubles of the files."""
     from formation_control.core import node_params
     sc = load_scenario(PAPER)
@@ -119,7 +119,7 @@ def test_params_files_read_back_exactly_through_rcl(tmp_path):
         if spec.namespace:
             args += ['-r', f'__ns:={spec.namespace}']
         ctx = rclpy.Context()
-        rclpy.init(context=ctx, args=args, domain_id=99)
+        rclpy.init(context=ctx, args=args, domain_id=domain_id)
         try:
             node = rclpy.create_node(spec.node_name, context=ctx,
                                      automatically_declare_parameters_from_overrides=True)
@@ -136,10 +136,15 @@ def test_params_files_read_back_exactly_through_rcl(tmp_path):
 # --- the lockstep paper run ---------------------------------------------------------------------
 
 @pytest.fixture(scope='module')
-def paper_run(tmp_path_factory):
+def paper_run(tmp_path_factory, domain_pool):
     """Run the paper scenario in lockstep (30 s of simulated time), once for the module."""
     out_dir = tmp_path_factory.mktemp('paper') / 'runs'
-    orch = Orchestrator([PAPER, '--mode', 'lockstep', '--domain-id', 90, '--quiet'], out_dir)
+    with domain_pool.lease() as domain:
+        return _paper_run(out_dir, domain)
+
+
+def _paper_run(out_dir, domain):
+    orch = Orchestrator([PAPER, '--mode', 'lockstep', '--domain-id', domain, '--quiet'], out_dir)
     try:
         started = time.monotonic()
         code, out, err = orch.wait(timeout=400)
@@ -331,11 +336,11 @@ def _baseline_periods(stop, out, period=0.01):
         last = now
 
 
-def test_realtime_run_holds_its_period_and_converges(launcher, tmp_path):
+def test_realtime_run_holds_its_period_and_converges(launcher, tmp_path, domain_id):
     from formation_control.analysis import runs as run_analysis
     from formation_control.bag import open_bag
     duration = 8.0
-    orch = launcher([PAPER, '--mode', 'realtime', '--duration', duration, '--domain-id', 91,
+    orch = launcher([PAPER, '--mode', 'realtime', '--duration', duration, '--domain-id', domain_id,
                      '--quiet'])
     stop, baseline = threading.Event(), []
     thread = threading.Thread(target=_baseline_periods, args=(stop, baseline), daemon=True)
@@ -379,12 +384,12 @@ def test_realtime_run_holds_its_period_and_converges(launcher, tmp_path):
     (('control_period: 0.01', 'control_period: 0.01\ncontrol_perod: 0.02'), 'control_perod'),
     (('trajectory: {type: circle', 'trajectory: {type: spiral'), 'robots.robot1.trajectory.type'),
 ])
-def test_bad_scenario_exits_2_before_anything_starts(launcher, tmp_path, change, key):
+def test_bad_scenario_exits_2_before_anything_starts(launcher, tmp_path, change, key, domain_id):
     bad = tmp_path / 'bad.yaml'
     text = PAPER.read_text()
     assert change[0] in text
     bad.write_text(text.replace(change[0], change[1], 1))
-    orch = launcher([bad, '--domain-id', 100])
+    orch = launcher([bad, '--domain-id', domain_id])
     code, out, err = orch.wait(timeout=60)
     assert code == 2, err
     lines = err.strip().splitlines()
@@ -394,8 +399,8 @@ def test_bad_scenario_exits_2_before_anything_starts(launcher, tmp_path, change,
     assert run_processes(orch.out_dir) == []
 
 
-def test_bad_override_exits_2(launcher):
-    orch = launcher([PAPER, '--duration', '0.001', '--domain-id', 100])
+def test_bad_override_exits_2(launcher, domain_id):
+    orch = launcher([PAPER, '--duration', '0.001', '--domain-id', domain_id])
     code, _, err = orch.wait(timeout=60)
     assert code == 2 and 'duration' in err and '--duration' in err and 'Traceback' not in err
     orch = launcher([PAPER, '--controller', 'pid'])
@@ -424,11 +429,12 @@ node_params.follower_params = follower_params
 _MISSING = "node_params.MODULES['leader'] = 'formation_control.no_such_node'"
 
 
-@pytest.mark.parametrize('patch, domain, label, words', [
-    (_BAD_GAIN, 92, 'robot2_follower_controller', ('exit code 2', 'gains.K')),
-    (_MISSING, 93, 'robot1_leader_trajectory', ('exit code 1', 'No module named')),
+@pytest.mark.parametrize('patch, label, words', [
+    (_BAD_GAIN, 'robot2_follower_controller', ('exit code 2', 'gains.K')),
+    (_MISSING, 'robot1_leader_trajectory', ('exit code 1', 'No module named')),
 ])
-def test_node_failing_at_start(launcher, patch, domain, label, words):
+def test_node_failing_at_start(launcher, patch, label, words, domain_id):
+    domain = domain_id
     orch = launcher([PAPER, '--domain-id', domain, '--quiet'],
                     wrapper=_WRAPPER.format(patch=patch))
     started = time.monotonic()
@@ -444,10 +450,10 @@ def test_node_failing_at_start(launcher, patch, domain, label, words):
     assert result['completed'] is False and label in result['failure']
 
 
-def test_ctrl_c_stops_the_run_cleanly(launcher):
+def test_ctrl_c_stops_the_run_cleanly(launcher, domain_id):
     from formation_control.bag import open_bag
-    orch = launcher([PAPER, '--domain-id', 94, '--quiet'])
-    watch = ClockWatch(94)
+    orch = launcher([PAPER, '--domain-id', domain_id, '--quiet'])
+    watch = ClockWatch(domain_id)
     try:
         watch.wait_for(2.0, timeout=90, proc=orch.proc)
     finally:
@@ -484,9 +490,9 @@ def _kill_follower_mid_run(launcher, tmp_path, domain, respawn):
     return orch
 
 
-def test_node_dying_mid_run_ends_the_run(launcher, tmp_path):
+def test_node_dying_mid_run_ends_the_run(launcher, tmp_path, domain_id):
     from formation_control.bag import open_bag
-    orch = _kill_follower_mid_run(launcher, tmp_path, 95, respawn=False)
+    orch = _kill_follower_mid_run(launcher, tmp_path, domain_id, respawn=False)
     code, out, err = orch.wait(timeout=90)
     assert code == 1, f'{out}\n{err}'
     assert 'node robot3_follower_controller' in err and 'killed by SIGKILL' in err, err
@@ -497,8 +503,8 @@ def test_node_dying_mid_run_ends_the_run(launcher, tmp_path):
         assert {t.name for t in bag.topics()} >= {'/robot3/odom', '/robot3/cmd_accel'}
 
 
-def test_respawn_keeps_the_run_going(launcher, tmp_path):
-    orch = _kill_follower_mid_run(launcher, tmp_path, 96, respawn=True)
+def test_respawn_keeps_the_run_going(launcher, tmp_path, domain_id):
+    orch = _kill_follower_mid_run(launcher, tmp_path, domain_id, respawn=True)
     code, out, err = orch.wait(timeout=120)
     assert code == 0, f'{out}\n{err}'
     assert 'respawning' in err
@@ -525,12 +531,12 @@ def test_respawn_keeps_the_run_going(launcher, tmp_path):
     assert 'messages lost' not in out + err, out + err
 
 
-def test_nothing_outlives_a_killed_orchestrator(launcher):
+def test_nothing_outlives_a_killed_orchestrator(launcher, domain_id):
     """SIGKILL on formation-run itself: the kernel sends SIGTERM to every node (PDEATHSIG)."""
     from formation_control.bag import open_bag
-    orch = launcher([PAPER, '--domain-id', 98, '--quiet'],
+    orch = launcher([PAPER, '--domain-id', domain_id, '--quiet'],
                     env=run_env(**UDP_ONLY))
-    watch = ClockWatch(98)
+    watch = ClockWatch(domain_id)
     try:
         watch.wait_for(1.0, timeout=90, proc=orch.proc)
     finally:

@@ -136,7 +136,7 @@ def twist(stamp, v, w, frame='robot1/base_link'):
 
 
 def test_lockstep_twist_stamped_reproduces_the_physics_and_refuses_bad_commands(
-        tmp_path, ros_factory):
+        tmp_path, ros_factory, domain_id):
     params = {'use_sim_time': True, 'robots': ['robot1'], 'duration': 0.2,
               'robot1.pose': [0.5, 0.0, 0.3], 'base.torque_max': 0.2}
     period_ns = 10_000_000
@@ -145,7 +145,7 @@ def test_lockstep_twist_stamped_reproduces_the_physics_and_refuses_bad_commands(
     def command(n):
         v, w, frame = bad.get(n, (0.02 * n, 0.5, 'robot1/base_link'))
         return v, w, frame
-    ros = ros_factory(77)
+    ros = ros_factory(domain_id)
     pub = ros.node.create_publisher(TwistStamped, '/robot1/cmd_vel', QOS)
     enabled = []
 
@@ -154,7 +154,7 @@ def test_lockstep_twist_stamped_reproduces_the_physics_and_refuses_bad_commands(
             n = entry[0] // period_ns
             pub.publish(twist(entry[0], *command(n)[:2], frame=command(n)[2]))
     odom = OdomLog(ros, ['robot1'], answer)
-    sim = MujocoSim(tmp_path, params, 77)
+    sim = MujocoSim(tmp_path, params, domain_id)
     try:
         wait_matched(ros, sim, [pub], odom.subs)
         enabled.append(True)
@@ -181,12 +181,12 @@ def test_lockstep_twist_stamped_reproduces_the_physics_and_refuses_bad_commands(
     assert 'Traceback' not in out
 
 
-def test_realtime_base_stops_when_commands_stop(tmp_path, ros_factory):
+def test_realtime_base_stops_when_commands_stop(tmp_path, ros_factory, domain_id):
     params = {'robots': ['robot1'], 'mode': 'realtime', 'cmd_timeout': 0.3}
-    ros = ros_factory(78)
+    ros = ros_factory(domain_id)
     pub = ros.node.create_publisher(TwistStamped, '/robot1/cmd_vel', QOS)
     odom = OdomLog(ros, ['robot1'])
-    sim = MujocoSim(tmp_path, params, 78)
+    sim = MujocoSim(tmp_path, params, domain_id)
     try:
         wait_matched(ros, sim, [pub], odom.subs)
         ros.spin_until(lambda: odom.log['robot1'], 30.0, 'odometry', sim)
@@ -211,10 +211,10 @@ def test_realtime_base_stops_when_commands_stop(tmp_path, ros_factory):
                                        ({'robot1.command_interface': 'accel'},
                                         'robot1.command_interface'),
                                        ({'base.caster_radius': 0.05}, 'base.caster_radius')])
-def test_bad_parameters_exit_2_naming_the_parameter(tmp_path, bad, name):
+def test_bad_parameters_exit_2_naming_the_parameter(tmp_path, bad, name, domain_id):
     params = {'robots': ['robot1']}
     params.update(bad)
-    sim = MujocoSim(tmp_path, params, 79)
+    sim = MujocoSim(tmp_path, params, domain_id)
     try:
         assert sim.wait(60.0) == 2
     finally:

@@ -3,8 +3,8 @@
 The simulator runs as a child process (``python -m sim_nodes.simulator_node --ros-args
 --params-file ...``, in its own session, stopped with SIGINT, killed if it hangs) and is driven
 from a test-side rclpy node spun with the EventsExecutor in spin_once loops. Every test has its
-own ROS_DOMAIN_ID (70-79) and ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST; waits poll for
-matched counts or messages, each bounded in time.
+own ROS_DOMAIN_ID (the domain_id fixture) and ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST; waits
+poll for matched counts or messages, each bounded in time.
 """
 
 import math
@@ -132,18 +132,18 @@ LOCKSTEP = {
 }
 
 
-def test_lockstep_reproduces_offline_robots_bit_for_bit(tmp_path, sims, ros_factory):
+def test_lockstep_reproduces_offline_robots_bit_for_bit(tmp_path, sims, ros_factory, domain_id):
     params = LOCKSTEP
     commands = {'robot1': (0.4, 0.25), 'robot2': (-0.3, 0.6)}
     period_ns, steps, pause = 10_000_000, 50, 20
-    ros = ros_factory(70)
+    ros = ros_factory(domain_id)
     responder = Responder(ros, commands)
     responder.hold_from = pause * period_ns
     odom = OdomLog(ros, commands, responder.on_odom)
     clock = []
     ros.node.create_subscription(Clock, '/clock', lambda m: clock.append(stamp_ns(m.clock)),
                                  QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE))
-    sim = sims.start(tmp_path, params, 70)
+    sim = sims.start(tmp_path, params, domain_id)
     wait_matched(ros, sim, responder.pubs.values(), odom.subs)
     responder.enable()
 
@@ -190,20 +190,21 @@ def test_lockstep_reproduces_offline_robots_bit_for_bit(tmp_path, sims, ros_fact
     assert 'Traceback' not in out
 
 
-def test_lockstep_resends_then_holds_and_rejects_non_finite(tmp_path, sims, ros_factory):
+def test_lockstep_resends_then_holds_and_rejects_non_finite(tmp_path, sims, ros_factory,
+                                                            domain_id):
     params = {'use_sim_time': True, 'robots': ['robot1'], 'duration': 0.1, 'seed': 3,
               'step_timeout': 0.3, 'max_resends': 2,
               'robot1.disturbance_amplitude': [0.3, 0.3, 0.3],
               'robot1.disturbance_frequency': 2.0}
     command, period_ns = (0.5, -0.2), 10_000_000
-    ros = ros_factory(76)
+    ros = ros_factory(domain_id)
     responder = Responder(ros, {'robot1': command})
     responder.override[('robot1', 4 * period_ns)] = None                     # stays silent
     responder.override[('robot1', 6 * period_ns)] = (float('nan'), 1.0)      # rejected
     arrivals = []
     odom = OdomLog(ros, ['robot1'], lambda r, e: (arrivals.append((e[0], time.monotonic())),
                                                   responder.on_odom(r, e)))
-    sim = sims.start(tmp_path, params, 76)
+    sim = sims.start(tmp_path, params, domain_id)
     wait_matched(ros, sim, responder.pubs.values(), odom.subs)
     responder.enable()
     ros.spin_until(lambda: odom.last_stamp('robot1') == 10 * period_ns, 30.0, 'the run', sim)
@@ -223,7 +224,7 @@ def test_lockstep_resends_then_holds_and_rejects_non_finite(tmp_path, sims, ros_
     assert 'non-finite' in out and 'Traceback' not in out
 
 
-def test_lockstep_real_time_factor_three_robots(tmp_path, sims, ros_factory):
+def test_lockstep_real_time_factor_three_robots(tmp_path, sims, ros_factory, domain_id):
     """Three robots at 10 ms with an instant responder (raw odometry, stamp read from CDR)."""
     robots = ['robot1', 'robot2', 'robot3']
     duration, period = 5.0, 0.01
@@ -231,7 +232,7 @@ def test_lockstep_real_time_factor_three_robots(tmp_path, sims, ros_factory):
               'robot1.disturbance_amplitude': [0.5, 0.5, 0.5],
               'robot1.disturbance_frequency': 1.0,
               'robot2.pose': [-0.5, 0.2, 0.0], 'robot3.pose': [-0.5, -0.2, 0.0]}
-    ros = ros_factory(77)
+    ros = ros_factory(domain_id)
     final = int(round(duration * NS))
     start = 10 * int(round(period * NS))       # timed from step 10, past any start-up delay
     seen = {'first': None, 'last': None, 'done': set()}
@@ -255,7 +256,7 @@ def test_lockstep_real_time_factor_three_robots(tmp_path, sims, ros_factory):
         pubs.append(pub)
         subs.append(ros.node.create_subscription(Odometry, f'/{r}/odom', answer, QOS,
                                                  raw=True))
-    sim = sims.start(tmp_path, params, 77)
+    sim = sims.start(tmp_path, params, domain_id)
     wait_matched(ros, sim, pubs, subs)
     ros.spin_until(lambda: len(seen['done']) == 3, 120.0, 'the run', sim)
     wall = seen['last'] - seen['first']
@@ -273,13 +274,13 @@ def test_lockstep_real_time_factor_three_robots(tmp_path, sims, ros_factory):
 
 
 # --- realtime ---------------------------------------------------------------------------------
-def test_realtime_robot_brakes_after_cmd_timeout(tmp_path, sims, ros_factory):
+def test_realtime_robot_brakes_after_cmd_timeout(tmp_path, sims, ros_factory, domain_id):
     params = {'robots': ['robot1'], 'mode': 'realtime', 'cmd_timeout': 0.5,
               'robot1.fluctuation': [0.0, 0.0], 'robot1.pose': [0.0, 0.0, 0.0]}
-    ros = ros_factory(71)
+    ros = ros_factory(domain_id)
     pub = ros.node.create_publisher(AccelStamped, '/robot1/cmd_accel', QOS)
     odom = OdomLog(ros, ['robot1'])
-    sim = sims.start(tmp_path, params, 71)
+    sim = sims.start(tmp_path, params, domain_id)
     wait_matched(ros, sim, [pub], odom.subs)
     ros.spin_until(lambda: odom.log['robot1'], 30.0, 'odometry', sim)
     msg = AccelStamped()
@@ -305,11 +306,11 @@ def test_realtime_robot_brakes_after_cmd_timeout(tmp_path, sims, ros_factory):
 
 
 # --- kinematic --------------------------------------------------------------------------------
-def test_kinematic_cmd_vel_follows_the_arc(tmp_path, sims, ros_factory):
+def test_kinematic_cmd_vel_follows_the_arc(tmp_path, sims, ros_factory, domain_id):
     x0, y0, th0, v, w = 0.5, -0.2, 0.3, 0.4, 0.8
     params = {'use_sim_time': True, 'robots': ['robot1'], 'model': 'kinematic',
               'duration': 1.0, 'robot1.pose': [x0, y0, th0]}
-    ros = ros_factory(72)
+    ros = ros_factory(domain_id)
     pub = ros.node.create_publisher(Twist, '/robot1/cmd_vel', QOS)
     cmd = Twist()
     cmd.linear.x, cmd.angular.z = v, w
@@ -319,7 +320,7 @@ def test_kinematic_cmd_vel_follows_the_arc(tmp_path, sims, ros_factory):
         if gate:
             pub.publish(cmd)
     odom = OdomLog(ros, ['robot1'], answer)
-    sim = sims.start(tmp_path, params, 72)
+    sim = sims.start(tmp_path, params, domain_id)
     wait_matched(ros, sim, [pub], odom.subs)
     gate.append(True)
     if odom.log['robot1']:
@@ -347,15 +348,15 @@ def call(ros, sim, service):
     return future.result()
 
 
-def test_start_and_reset_services(tmp_path, sims, ros_factory):
+def test_start_and_reset_services(tmp_path, sims, ros_factory, domain_id):
     params = {'use_sim_time': True, 'robots': ['robot1'], 'autostart': False, 'seed': 8,
               'robot1.pose': [1.0, 2.0, 0.5], 'robot1.velocity': [0.2, 0.0],
               'robot1.odom_subscribers': 2}
     command, period_ns = (0.5, 0.3), 10_000_000
-    ros = ros_factory(73)
+    ros = ros_factory(domain_id)
     responder = Responder(ros, {'robot1': command})
     odom = OdomLog(ros, ['robot1'], responder.on_odom)
-    sim = sims.start(tmp_path, params, 73)
+    sim = sims.start(tmp_path, params, domain_id)
     wait_matched(ros, sim, responder.pubs.values(), odom.subs)
     responder.enable()
     ros.spin_for(0.5)
@@ -389,9 +390,10 @@ def test_start_and_reset_services(tmp_path, sims, ros_factory):
     assert sim.stop() == 0
 
 
-@pytest.mark.parametrize('key,domain', [('/**', 74), ('/**/unicycle_sim', 78)])
+@pytest.mark.parametrize('key', ['/**', '/**/unicycle_sim'])
 def test_two_uncontrolled_robots_publish_odometry_and_min_distance(tmp_path, sims, ros_factory,
-                                                                   key, domain):
+                                                                   key, domain_id):
+    domain = domain_id
     params = {'use_sim_time': True, 'robots': ['alpha', 'beta'], 'world_frame': 'map',
               'alpha.controlled': False, 'beta.controlled': False,
               'alpha.pose': [0, 0, 0], 'beta.pose': [3, 4, 1]}     # integers are accepted
@@ -427,10 +429,10 @@ def test_two_uncontrolled_robots_publish_odometry_and_min_distance(tmp_path, sim
     ({'robot1.odom_subscribers': -1}, 'robot1.odom_subscribers'),
     ({'clock_subscribers': 0.5}, 'clock_subscribers'),
 ])
-def test_bad_parameters_exit_2_naming_the_parameter(tmp_path, sims, bad, name):
+def test_bad_parameters_exit_2_naming_the_parameter(tmp_path, sims, bad, name, domain_id):
     params = {'robots': ['robot1']}
     params.update(bad)
-    sim = sims.start(tmp_path, params, 75)
+    sim = sims.start(tmp_path, params, domain_id)
     assert sim.wait(60.0) == 2
     err = sim.err_path.read_text()
     assert name in err, err

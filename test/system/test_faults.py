@@ -22,8 +22,8 @@ recorded (the MCAP bag), logged and returned:
    lockstep over UDP, about 10,000 messages/s).
 
 Helpers come from support.runs (formation-run as a child process) and support.nodes
-(single nodes against a test-side simulator). ROS_DOMAIN_IDs
-120-149; tests that kill processes run over UDP only, so nothing is left in /dev/shm.
+(single nodes against a test-side simulator). ROS_DOMAIN_IDs from the domain_id fixture;
+tests that kill processes run over UDP only, so nothing is left in /dev/shm.
 """
 
 import json
@@ -467,9 +467,9 @@ class Recorder:
                 [e for e in self.errors if start <= e < end])
 
 
-def test_follower_rejects_bad_input_and_bad_parameters(nodes, ros_factory):
+def test_follower_rejects_bad_input_and_bad_parameters(nodes, ros_factory, domain_id):
     from formation_control.core.geometry import place_follower
-    domain = 124
+    domain = domain_id
     ros = ros_factory(domain)
     params = REALTIME_FOLLOWER
     proc = nodes.start(FOLLOWER_MODULE, '/robot2', params, domain, 'f')
@@ -558,13 +558,13 @@ BAD_START_MORE = [
 ]
 
 
-def test_leader_rejects_bad_input_and_absorbs_a_flood(nodes, ros_factory):
+def test_leader_rejects_bad_input_and_absorbs_a_flood(nodes, ros_factory, domain_id):
     """The leader's node in realtime under the bad odometry of row 5.
 
     Braking on each fault, one law step per period under a flood, finite commands, throttled
     warnings.
     """
-    domain = 126
+    domain = domain_id
     ros = ros_factory(domain)
     params = dict(LEADER, use_sim_time=False, mode='realtime', odom_timeout=0.3)
     proc = nodes.start(LEADER_MODULE, '/robot1', params, domain, 'l')
@@ -689,7 +689,7 @@ def malformed_files(tmp_path):
     return files
 
 
-def test_malformed_scenarios_exit_2_naming_the_key_and_start_nothing(tmp_path):
+def test_malformed_scenarios_exit_2_naming_the_key_and_start_nothing(tmp_path, domain_id):
     import subprocess
     files = malformed_files(tmp_path)
     assert len(files) >= 20
@@ -697,7 +697,7 @@ def test_malformed_scenarios_exit_2_naming_the_key_and_start_nothing(tmp_path):
     marker = tmp_path / 'started.txt'
     env = run_env(FAULT_MARKER=str(marker))
     procs = [(subprocess.Popen([sys.executable, '-c', _NO_PROCESS, str(path), '--out',
-                                str(out_dir), '--domain-id', '126'], env=env, text=True,
+                                str(out_dir), '--domain-id', str(domain_id)], env=env, text=True,
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE), path, key)
              for path, key in files]
     for proc, path, key in procs:
@@ -714,14 +714,15 @@ def test_malformed_scenarios_exit_2_naming_the_key_and_start_nothing(tmp_path):
 
 # --- 8. actuator limits --------------------------------------------------------------------------
 
-def test_limits_clip_are_recorded_and_the_paper_scenario_still_converges(launcher, tmp_path):
+def test_limits_clip_are_recorded_and_the_paper_scenario_still_converges(launcher, tmp_path,
+                                                                         domain_id):
     from formation_control.core import closed_loop
     a_max, beta_max = 2.0, 20.0
     limits = f'    limits: {{a_max: {a_max}, beta_max: {beta_max}}}\n'
     scenario = realtime_scenario(tmp_path, 'limits', [
         ('duration: 30.0', 'duration: 12.0'),
         ('  robot2:\n', '  robot2:\n' + limits), ('  robot3:\n', '  robot3:\n' + limits)])
-    orch = launcher([scenario, '--domain-id', 127, '--quiet'])
+    orch = launcher([scenario, '--domain-id', domain_id, '--quiet'])
     code, out, err = orch.wait(timeout=150)
     assert code == 0, f'{out}\n{err}'
     run_dir = orch.run_dir()
@@ -772,9 +773,9 @@ def saturation_stamps(bag_dir, robot):
 
 # --- 9. load -------------------------------------------------------------------------------------
 
-def test_ten_followers_realtime_with_recording_lose_nothing(tmp_path):
+def test_ten_followers_realtime_with_recording_lose_nothing(tmp_path, domain_id):
     result = load_test.run(followers=10, duration=60.0, period=0.01, out=tmp_path,
-                           domain_id=128, timeout=400)
+                           domain_id=domain_id, timeout=400)
     print(load_test.format_result(result))
     assert result['exit_code'] == 0, result['stderr']
     assert not result['truncated']
@@ -794,7 +795,7 @@ def test_ten_followers_realtime_with_recording_lose_nothing(tmp_path):
 @pytest.mark.xfail(reason='open: rare losses on topics with several readers (104 of robot1\'s '
                           'cmd_accel in 1 of 8 runs, the last 412 of robot7\'s formation/error '
                           'in 1 of 22); see doc/faults.md', strict=False)
-def test_ten_followers_lockstep_over_udp_lose_nothing(tmp_path, monkeypatch):
+def test_ten_followers_lockstep_over_udp_lose_nothing(tmp_path, monkeypatch, domain_id):
     """Lockstep sends about 10,000 messages/s: the recorder may lag the publishers by seconds.
 
     With the publishers' history at 1000 samples, every one of 6 such runs lost 8-2097
@@ -806,7 +807,7 @@ def test_ten_followers_lockstep_over_udp_lose_nothing(tmp_path, monkeypatch):
     for variable, value in UDP.items():
         monkeypatch.setenv(variable, value)
     result = load_test.run(followers=10, duration=40.0, period=0.01, out=tmp_path,
-                           domain_id=129, timeout=400, mode='lockstep')
+                           domain_id=domain_id, timeout=400, mode='lockstep')
     print(load_test.format_result(result).split('\n  /')[0])
     assert result['exit_code'] == 0, result['stderr']
     assert not result['truncated']

@@ -29,28 +29,29 @@ PAPER = SCENARIOS / 'paper_circle.yaml'
 DURATION = 14.0   # the change at 10 s and its 3 s transition
 
 
-def test_wedge_formation_change_through_dds_equals_offline(tmp_path):
-    dds, offline = run_and_offline([WEDGE, '--domain-id', 108], load_scenario(WEDGE), 14.0,
+def test_wedge_formation_change_through_dds_equals_offline(tmp_path, domain_id):
+    dds, offline = run_and_offline([WEDGE, '--domain-id', domain_id], load_scenario(WEDGE), 14.0,
                                    tmp_path / 'runs')   # 14 s: the change at 10 s, 3 s long
     assert set(dds) == {'robot2', 'robot3', 'robot4', 'robot5'}
     # the change really happened: robot3 ends at its wedge place, not its column place
     assert offline.followers['robot3']['l'][-1] == pytest.approx(0.5, abs=5e-3)
 
 
-def test_smooth_controller_through_dds_equals_offline(tmp_path):
+def test_smooth_controller_through_dds_equals_offline(tmp_path, domain_id):
     scenario = load_scenario(PAPER).with_controller('smooth_dit_smc_ndob')
-    dds, _ = run_and_offline([PAPER, '--controller', 'smooth_dit_smc_ndob', '--domain-id', 109],
+    dds, _ = run_and_offline([PAPER, '--controller', 'smooth_dit_smc_ndob',
+                              '--domain-id', domain_id],
                              scenario, 9.0, tmp_path / 'runs')
     for follower in ('robot2', 'robot3'):    # it settles (doc/derivation.md §5: about 3.5 s)
         assert 3.0 < dds[follower]['settling_time_2pct'] < 4.0, dds[follower]
 
 
-def test_a_start_at_the_pi_cut_through_dds_equals_offline(tmp_path):
+def test_a_start_at_the_pi_cut_through_dds_equals_offline(tmp_path, domain_id):
     data = yaml.safe_load(PAPER.read_text(encoding='utf-8'))
     data['robots']['robot2']['initial'].update(l=1.0, psi=-math.pi / 2 + 1e-6)
     path = tmp_path / 'paper_at_the_cut.yaml'
     path.write_text(yaml.safe_dump(data), encoding='utf-8')
-    dds, offline = run_and_offline([path, '--domain-id', 107], load_scenario(path), 6.0,
+    dds, offline = run_and_offline([path, '--domain-id', domain_id], load_scenario(path), 6.0,
                                    tmp_path / 'runs')
     e_psi = offline.followers['robot2']['e_psi']
     assert np.min(e_psi) < -math.pi          # it crossed (the wrapped error would be > 0 there)

@@ -41,9 +41,9 @@ def test_followers_inside_5_percent_from_10_s_on():
         assert not f['braking'].any(), name
 
 
-def test_formation_run_on_mujoco_bases(tmp_path):
+def test_formation_run_on_mujoco_bases(tmp_path, domain_id):
     scenario = load_scenario(SCENARIO)
-    dds, _ = run_and_offline([SCENARIO, '--domain-id', 113], scenario, 12.0,
+    dds, _ = run_and_offline([SCENARIO, '--domain-id', domain_id], scenario, 12.0,
                              tmp_path / 'runs')
     for name in ('robot2', 'robot3'):
         assert dds[name]['settling_time_5pct'] < 10.0, dds[name]

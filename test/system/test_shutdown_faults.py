@@ -8,7 +8,7 @@
 * The bag writer alone on a full tmpfs: the failed chunk is cut off, later messages are
   dropped and counted, and what close() reports is what a reader reads.
 
-ROS_DOMAIN_IDs 50-54.
+ROS_DOMAIN_IDs from the domain_id fixture (test/conftest.py).
 """
 
 import json
@@ -50,8 +50,9 @@ def _bag_is_finished(bag_dir):
         return not reader.truncated and (Path(bag_dir) / 'metadata.yaml').exists(), counts
 
 
-@pytest.mark.parametrize('domain, second', [(50, signal.SIGINT), (51, signal.SIGTERM)])
-def test_a_second_signal_during_the_shutdown_does_not_lose_the_bag(launcher, domain, second):
+@pytest.mark.parametrize('second', [signal.SIGINT, signal.SIGTERM], ids=['SIGINT', 'SIGTERM'])
+def test_a_second_signal_during_the_shutdown_does_not_lose_the_bag(launcher, second, domain_id):
+    domain = domain_id
     orch = launcher([PAPER, '--duration', 30.0, '--domain-id', domain])
     watch = ClockWatch(domain)
     try:
@@ -74,9 +75,9 @@ def test_a_second_signal_during_the_shutdown_does_not_lose_the_bag(launcher, dom
     assert_nothing_left(orch.out_dir)
 
 
-def test_a_third_signal_kills_at_once(launcher):
-    orch = launcher([PAPER, '--duration', 30.0, '--domain-id', 52])
-    watch = ClockWatch(52)
+def test_a_third_signal_kills_at_once(launcher, domain_id):
+    orch = launcher([PAPER, '--duration', 30.0, '--domain-id', domain_id])
+    watch = ClockWatch(domain_id)
     try:
         watch.wait_for(1.0, timeout=90, proc=orch.proc)
     finally:
@@ -91,8 +92,8 @@ def test_a_third_signal_kills_at_once(launcher):
     assert_nothing_left(orch.out_dir)
 
 
-def test_a_full_disk_during_a_run(small_disk):
-    orch = Orchestrator([PAPER, '--duration', 20.0, '--domain-id', 53, '--quiet'],
+def test_a_full_disk_during_a_run(small_disk, domain_id):
+    orch = Orchestrator([PAPER, '--duration', 20.0, '--domain-id', domain_id, '--quiet'],
                         small_disk)
     try:
         code, out, err = orch.wait(120)

@@ -33,12 +33,12 @@ def velocity_scenario(tmp_path, interface='twist_stamped', lag=0.05, limits=None
     return path
 
 
-def test_twist_stamped_lockstep_equals_offline(tmp_path):
+def test_twist_stamped_lockstep_equals_offline(tmp_path, domain_id):
     # a lag and a v_max that binds (the followers start 0.5 m behind a 0.5 m/s leader) so
     # that the lagged model and the clamp are both on the compared path
     path = velocity_scenario(tmp_path, lag=0.05, limits={'v_max': 0.6, 'omega_max': 3.0})
     scenario = load_scenario(path)
-    dds, offline = run_and_offline([path, '--domain-id', 112], scenario, 4.0,
+    dds, offline = run_and_offline([path, '--domain-id', domain_id], scenario, 4.0,
                                    tmp_path / 'runs')
     assert set(dds) == {'robot2', 'robot3'}
     # the runs are the velocity runs: the commanded speed hit its limit
@@ -46,9 +46,9 @@ def test_twist_stamped_lockstep_equals_offline(tmp_path):
     assert 0.59 < max(v) <= 0.6 + 1e-9
 
 
-def test_plain_twist_lockstep_equals_offline(tmp_path):
+def test_plain_twist_lockstep_equals_offline(tmp_path, domain_id):
     # a Twist has no stamp: the simulator takes the first one after each step's odometry
     path = velocity_scenario(tmp_path, interface='twist', lag=0.0)
-    dds, _ = run_and_offline([path, '--domain-id', 114], load_scenario(path), 3.0,
+    dds, _ = run_and_offline([path, '--domain-id', domain_id], load_scenario(path), 3.0,
                              tmp_path / 'runs')
     assert set(dds) == {'robot2', 'robot3'}
