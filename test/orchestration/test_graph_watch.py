@@ -191,7 +191,7 @@ def test_an_exported_ros_domain_id_is_the_default(launcher, domain_id):
     code, out, err = orch.wait(120)
     assert code == 0, err
     assert f'ROS_DOMAIN_ID={domain_id}' in err
-    assert json.loads((orch.run_dir() / 'metrics.json').read_text())['domain_id'] == 48
+    assert json.loads((orch.run_dir() / 'metrics.json').read_text())['domain_id'] == domain_id
 
 
 def test_a_bad_exported_ros_domain_id_is_refused(launcher):
