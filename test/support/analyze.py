@@ -4,9 +4,7 @@ import os
 import subprocess
 import sys
 
-
 from support.paths import ROOT
-
 
 LOCKSTEP_DURATION = 12.0
 

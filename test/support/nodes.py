@@ -32,34 +32,17 @@ from sim_nodes.unicycle import odom_fields, UnicycleRobot  # noqa: E402
 from support.paths import ROOT  # noqa: E402
 from support.runs import UDP_ONLY  # noqa: E402
 
-
 NS = 1_000_000_000
-
-
 PERIOD_NS = 10_000_000
-
-
 QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
                  reliability=ReliabilityPolicy.RELIABLE)
-
-
 PATH_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                       reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
-
-
 FORMATION = ('measured', 'desired', 'error', 'sliding', 'disturbance_estimate')
-
-
 GAINS = {'K': [2.5, 2.0], 'c': [40.0, 40.0], 'eta': [0.2, 0.3]}
-
-
 FOLLOWER_MODULE = 'formation_control.nodes.follower_controller'
-
-
 LEADER_MODULE = 'formation_control.nodes.leader_trajectory'
-
-
 FOLLOWER = {
     'use_sim_time': True, 'mode': 'lockstep', 'leader': 'robot1', 'desired_l': 0.26,
     'desired_psi': math.pi / 2, 'controller': 'dit_smc_ndob', 'control_period': 0.01,

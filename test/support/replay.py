@@ -6,15 +6,11 @@ import subprocess
 import sys
 import time
 
-
 from formation_control.bag import open_bag
 
 from support.paths import ROOT
 
-
 OWN_TOPICS = {'/rosout', '/parameter_events'}   # the nodes' own, not the bag's
-
-
 RT_PRIORITY = 10
 
 

@@ -11,7 +11,6 @@ import time
 
 import pytest
 
-
 from formation_control.core import closed_loop
 from formation_control.orchestration import host_plan
 

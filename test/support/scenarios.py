@@ -18,8 +18,6 @@ def mutate(data, path, value):
 
 
 DELETE = object()
-
-
 MALFORMED = [
     ('duration', 'thirty', 'duration'),
     ('duration', -5.0, 'duration'),
