@@ -359,8 +359,8 @@ def offline():
 @needs_netns
 @pytest.mark.parametrize('discovery', ['local', 'multicast', 'server'])
 def test_lockstep_on_hosts_reproduces_the_offline_loop(launcher, offline, discovery, domain_id):
-    domain = domain_id
     """One host (the reference), three hosts with multicast, three with the discovery server."""
+    domain = domain_id
     from formation_control.analysis import runs as run_analysis
     args = [PAPER if discovery == 'local' else HOSTS, '--mode', 'lockstep', '--domain-id',
             domain, '--quiet']
