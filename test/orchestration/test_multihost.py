@@ -580,7 +580,7 @@ def test_discovery_server_on_one_host(launcher, domain_id):
     run = launcher([PAPER, '--duration', 2.0, '--discovery-server', '--domain-id', domain_id,
                     '--quiet'])
     run_dir, out, result = _finish(run, timeout=120)
-    port = host_plan.LOCAL_SERVER_PORT_BASE + 158
+    port = host_plan.LOCAL_SERVER_PORT_BASE + domain_id
     assert result['missed_steps'] == 0 and result['problems'] == []
     assert result['network']['discovery'] == 'server'
     assert f'network: discovery server on 127.0.0.1:{port} (local run)' in out
