@@ -3,7 +3,7 @@
 A run holds an exclusive ``flock`` on ``LOCK_DIR/domain-<id>.lock`` for its whole life
 (:class:`DomainLease`); the kernel drops it when the process ends, however it ends, so a lock
 never outlives its run. The lock files live in /dev/shm, the same scope as Fast DDS's
-shared-memory transport: one machine, or one ``/work/bin/isolated`` namespace.
+shared-memory transport: one machine, or one ``test/isolated.sh`` namespace.
 
 * ``--domain-id N`` (or an exported ``ROS_DOMAIN_ID``, which is the default when the flag is
   not given, so that tools in the same shell see the run): refused (DomainInUse) when another
@@ -112,9 +112,17 @@ class DomainLease:
         self._fd = fd
 
     @classmethod
-    def try_take(cls, domain_id, source):
-        """Return a lease of ``domain_id``, or None when another process holds its lock."""
-        path = lock_dir() / f'domain-{domain_id}.lock'
+    def try_take(cls, domain_id, source, kind='domain'):
+        """Return a lease of ``domain_id``, or None when another process holds its lock.
+
+        Args:
+            domain_id: the ROS_DOMAIN_ID.
+            source: what chose the id, for messages.
+            kind: the lock file's prefix: 'domain' for a run; another prefix is another
+                lock on the same id (the test suite reserves ids under 'test-domain',
+                so that the formation-run it starts on one can still take the run's lock).
+        """
+        path = lock_dir() / f'{kind}-{domain_id}.lock'
         cloexec = getattr(os, 'O_CLOEXEC', 0)
         writable = True
         try:
