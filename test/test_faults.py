@@ -436,6 +436,9 @@ def drive_phases(ros, phases, send):
             send(clock.now().nanoseconds, *args)
             sent += 1
             tick += 1.0 / rate
+            # receive even when sending falls behind the rate (a slow machine), or the
+            # commands are counted late, in the next phase
+            ros.executor.spin_once(timeout_sec=0.0)
             while time.monotonic() < tick:
                 ros.executor.spin_once(timeout_sec=max(0.0, tick - time.monotonic()))
         spans.append((name, start, time.monotonic(), sent / (time.monotonic() - start)))

@@ -191,6 +191,8 @@ class FollowerNode(Node):
         self._lead = None
         self._lead_meas = None
         self._lead_problem = None
+        self._own_raw = None      # realtime: newest own odometry bytes, parsed at the next tick
+        self._lead_raw = None     # realtime: newest leader odometry bytes, likewise
         self._done_ns = None      # stamp of the last command (computed or braking)
         self._cpu0 = None         # process CPU time at the first step
         self.steps = 0            # controller steps taken
@@ -223,7 +225,7 @@ class FollowerNode(Node):
         if mode == 'lockstep':
             own_cb, lead_cb = self._on_own_lockstep, self._on_leader_lockstep
         else:
-            own_cb, lead_cb = self._on_own_realtime, self._on_leader_realtime
+            own_cb, lead_cb = self._keep_own_raw, self._keep_leader_raw
         self._own_sub = self.create_subscription(odom, 'odom', own_cb, odom_qos, raw=True,
                                                  event_callbacks=conv.odom_events(self, 'odom'))
         self._lead_sub = self.create_subscription(
@@ -471,7 +473,25 @@ class FollowerNode(Node):
         self._lead_problem = None if sample.frame_ok else \
             f'leader odometry frame_id {sample.frame_id!r} is not {self.world_frame!r}'
 
+    # A flood costs only these two stores: the bytes are parsed once per control step, the
+    # newest only, so surplus odometry cannot starve the timer (the EventsExecutor runs events
+    # in arrival order; a callback slower than the arrival interval delays the timer unboundedly).
+    def _keep_own_raw(self, data):
+        self._own_raw = data
+
+    def _keep_leader_raw(self, data):
+        self._lead_raw = data
+
+    def _parse_newest(self):
+        own, lead = self._own_raw, self._lead_raw
+        self._own_raw = self._lead_raw = None
+        if own is not None:
+            self._on_own_realtime(own)
+        if lead is not None:
+            self._on_leader_realtime(lead)
+
     def _on_timer(self):
+        self._parse_newest()
         tick = time.monotonic_ns()
         if self._tick_ns is not None:
             self._periods[min((tick - self._tick_ns) // PERIOD_BIN_NS, PERIOD_BINS)] += 1

@@ -53,8 +53,12 @@ INPUT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
 # reader ignores. Not the default: a best-effort reader of a reliable writer gets no
 # retransmissions, and under load here that cost the respawn test (test_faults) its
 # re-convergence in 4 of 5 runs against 0 of 3 with reliable readers.
-BEST_EFFORT_ODOM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+BEST_EFFORT_ODOM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                                   reliability=ReliabilityPolicy.BEST_EFFORT)
+# Realtime odometry subscriptions (reliable): the control timer uses only the newest sample, so
+# a flood's surplus is overwritten in the reader's history (depth 1) instead of being taken.
+REALTIME_ODOM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                               reliability=ReliabilityPolicy.RELIABLE)
 ODOM_RELIABILITY = ('reliable', 'best_effort')
 BRAKE_GAIN = 2.0
 
@@ -161,8 +165,9 @@ def declare_odom_qos(node, mode):
     if value not in ODOM_RELIABILITY:
         raise ParameterError('odom_reliability', f'must be reliable or best_effort, got '
                                                  f'{value!r}')
-    return BEST_EFFORT_ODOM_QOS if mode == 'realtime' and value == 'best_effort' \
-        else INPUT_QOS
+    if mode != 'realtime':
+        return INPUT_QOS
+    return BEST_EFFORT_ODOM_QOS if value == 'best_effort' else REALTIME_ODOM_QOS
 
 
 def odom_events(node, topic):
