@@ -786,14 +786,23 @@ def test_ten_followers_realtime_with_recording_lose_nothing(tmp_path):
     assert result['exit_code'] == 0, result['stderr']
     assert not result['truncated']
     topics = result['topics']
-    # a follower steps once per new own odometry (the simulator's realtime timer, late when
-    # the machine is saturated: 5100-5300 steps of 6000 measured at 98 % CPU)
-    for k in range(2, 12):
-        for topic in ('cmd_accel', 'formation/error', 'odom'):
-            assert topics[f'/robot{k}/{topic}']['published'] > 0.7 * 60.0 / 0.01, topic
-    assert result['lost'] == {}, result['lost']
     periods = result['control_period_by_node']
     assert len(periods) == 10
+    published = {t: c['published'] for t, c in topics.items()}
+    sim_steps = published['/robot1/odom']
+    # counts from this run's own timing, not from the duration (a slow machine's timers skip
+    # periods): the simulator publishes every robot at each of its steps; it and the followers
+    # run timers of the same period on the same machine
+    assert sim_steps >= 0.5 * max(p['periods'] for p in periods.values()), sim_steps
+    for k in range(2, 12):
+        ticks = periods[f'/robot{k}/follower_controller']['periods']
+        assert published[f'/robot{k}/odom'] == sim_steps, k
+        steps = published[f'/robot{k}/formation/error']
+        assert published[f'/robot{k}/cmd_accel'] >= steps, k       # a command per step
+        # one step per tick holding new odometry; a step is missed only when two simulator
+        # steps fell between two ticks (79-96 % stepped beside two busy loops)
+        assert steps >= 0.5 * min(sim_steps, ticks), k
+    assert result['lost'] == {}, result['lost']
     for node, p in periods.items():
         assert abs(p['p50'] - 0.01) <= 0.002, (node, p)
 

@@ -451,9 +451,11 @@ def test_realtime_one_host_against_three_hosts(launcher, offline):
             late = series.t >= series.t[-1] - 1.0
             assert np.nanmax(np.abs(series.e_l[late])) < 0.02, (name, f)
             assert np.nanmax(np.abs(series.e_psi[late])) < 0.1, (name, f)
+        sim_steps = len(run_data.robots['robot1'].t)
         for robot, timing in result['loop_timing'].items():
-            # (a loaded machine skips timer periods: 845 of 1000 seen with load average 8)
-            assert timing['count'] >= 0.7 * REALTIME_DURATION / period, (name, robot)
+            # a command per follower tick; a loaded machine skips timer periods (845 of 1000
+            # seen at load 8), so the reference is the simulator's timer (same period) in this run
+            assert timing['count'] >= 0.7 * sim_steps, (name, robot, sim_steps)
             assert abs(timing['period_p50'] - period) <= 0.1 * period, (name, robot)
             assert timing['latency_p50'] < 5 * period, (name, robot, timing)
 
@@ -523,7 +525,11 @@ def test_partition_brakes_rejoins_and_reconverges(launcher, tmp_path):
     # after the link is back: re-converged to the band it held before the cut
     for series in (r2, r3):
         tail = series.t >= series.t[-1] - 2.0
-        assert np.nanmax(np.abs(series.e_l[tail])) < 0.02
+        # the band of the 1.5 s before the cut (settled: 2 % at 3.5 s) is this run's floor of
+        # jitter and disturbance; 20 mm where that floor is low
+        before = (series.t >= down - 1.5) & (series.t < down)
+        band = max(0.02, 1.5 * np.nanmax(np.abs(series.e_l[before])))
+        assert np.nanmax(np.abs(series.e_l[tail])) < band, band
         assert np.nanmax(np.abs(series.e_psi[tail])) < 0.1
 
 
