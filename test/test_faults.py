@@ -780,21 +780,24 @@ def saturation_stamps(bag_dir, robot):
 # --- 9. load -------------------------------------------------------------------------------------
 
 def test_ten_followers_realtime_with_recording_lose_nothing(tmp_path):
-    result = load_test.run(followers=10, duration=60.0, period=0.01, out=tmp_path,
+    from formation_control.orchestration import capacity
+    # as many as formation-run admits on the CPUs this test may use (10 on 2, 7 on one core)
+    followers = min(10, capacity.max_followers('realtime', 0.01, capacity.cpu_count()))
+    result = load_test.run(followers=followers, duration=60.0, period=0.01, out=tmp_path,
                            domain_id=128, timeout=400)
     print(load_test.format_result(result))
     assert result['exit_code'] == 0, result['stderr']
     assert not result['truncated']
     topics = result['topics']
     periods = result['control_period_by_node']
-    assert len(periods) == 10
+    assert len(periods) == followers
     published = {t: c['published'] for t, c in topics.items()}
     sim_steps = published['/robot1/odom']
     # counts from this run's own timing, not from the duration (a slow machine's timers skip
     # periods): the simulator publishes every robot at each of its steps; it and the followers
     # run timers of the same period on the same machine
     assert sim_steps >= 0.5 * max(p['periods'] for p in periods.values()), sim_steps
-    for k in range(2, 12):
+    for k in range(2, followers + 2):
         ticks = periods[f'/robot{k}/follower_controller']['periods']
         assert published[f'/robot{k}/odom'] == sim_steps, k
         steps = published[f'/robot{k}/formation/error']
