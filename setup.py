@@ -16,10 +16,12 @@ Where the console scripts go:
 """
 
 import os
+import shutil
 import stat
 from glob import glob
 
 from setuptools import find_packages, setup
+from setuptools.command.build_py import build_py
 
 try:  # setuptools >= 70 has its own install_data; older ones use distutils'
     from setuptools.command.install_data import install_data
@@ -80,6 +82,20 @@ def write_launchers(directory):
         os.chmod(path, mode | stat.S_IXUSR | stat.S_IXGRP | stat.S_IXOTH)
         paths.append(path)
     return paths
+
+
+class BuildPyFromSource(build_py):
+    """Build the packages from the source tree alone.
+
+    pip builds in the source tree (``build/lib``), and setuptools copies new files over old
+    ones but never removes a module that has since been moved or deleted, so a repeated
+    install after a change of layout would also install the old modules.
+    """
+
+    def run(self):
+        for package in ('formation_control', 'sim_nodes'):
+            shutil.rmtree(os.path.join(self.build_lib, package), ignore_errors=True)
+        super().run()
 
 
 class InstallDataWithLaunchers(install_data):
@@ -147,5 +163,5 @@ setup(
         'console_scripts': [
             '{} = {}'.format(name, target) for name, target in CONSOLE_SCRIPTS.items()],
     },
-    cmdclass={'install_data': InstallDataWithLaunchers},
+    cmdclass={'build_py': BuildPyFromSource, 'install_data': InstallDataWithLaunchers},
 )
