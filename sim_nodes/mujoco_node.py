@@ -24,7 +24,9 @@ import sys
 from rcl_interfaces.msg import ParameterType
 
 from sim_nodes.mujoco_base import check_geometry, DEFAULTS, MujocoBase
-from sim_nodes.simulator_node import ConfigError, serve, SimRobot, SimulatorNode
+from sim_nodes.sim_messages import SimRobot
+from sim_nodes.sim_parameters import ConfigError
+from sim_nodes.simulator_node import serve, SimulatorNode
 from sim_nodes.unicycle import Disturbance
 
 NODE_NAME = 'mujoco_sim'

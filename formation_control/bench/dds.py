@@ -103,7 +103,7 @@ class _Child:
 def _odometry_template():
     """Return (buffer, packers): the simulator's pre-serialized Odometry."""
     from nav_msgs.msg import Odometry
-    from sim_nodes.simulator_node import ODOM_FIELDS, RawTemplate
+    from sim_nodes.sim_messages import ODOM_FIELDS, RawTemplate
     msg = Odometry()
     msg.header.frame_id = 'world'
     msg.child_frame_id = 'robot2/base_link'

@@ -26,7 +26,7 @@ from rosgraph_msgs.msg import Clock  # noqa: E402
 from std_msgs.msg import Float64  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
 
-from sim_nodes.simulator_node import parse_accel, SimRobot  # noqa: E402
+from sim_nodes.sim_messages import parse_accel, SimRobot  # noqa: E402
 from sim_nodes.unicycle import (Disturbance, draw_fluctuation, odom_fields,  # noqa: E402
                                 UnicycleRobot)
 
