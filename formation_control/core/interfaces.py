@@ -28,6 +28,8 @@ START_SERVICE = '/unicycle_sim/start'
 MIN_DISTANCE_TOPIC = '/unicycle_sim/min_distance'
 MUJOCO_MIN_DISTANCE_TOPIC = '/mujoco_sim/min_distance'
 IGNORED_TOPICS = ('/rosout', '/parameter_events')   # every rclpy node publishes these
+# rmw's name for an endpoint whose node is not known yet (discovery shows endpoints first)
+UNKNOWN_NODE_NAME = '_NODE_NAME_UNKNOWN_'
 
 # message types as rosbag2 names them
 ODOM_TYPE = 'nav_msgs/msg/Odometry'

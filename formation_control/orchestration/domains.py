@@ -25,7 +25,7 @@ from pathlib import Path
 import socket
 import tempfile
 
-from formation_control.core.interfaces import IGNORED_TOPICS
+from formation_control.core.interfaces import IGNORED_TOPICS, UNKNOWN_NODE_NAME
 
 MAX_DOMAIN_ID = 232          # highest id whose Fast DDS ports stay below 65535
 AUTO_DOMAIN_IDS = range(110, 230)  # derived ids (the test suite uses ids below 110)
@@ -73,9 +73,10 @@ def publishers_on(domain_id, wait=PROBE_WAIT):
     """Return [(topic, node fqn)] of the publishers seen on ``domain_id`` within ``wait`` s.
 
     Joins the domain with its own rclpy context and node and looks at the graph every
-    PROBE_POLL s: it returns as soon as a publisher shows (discovery on a loaded machine can
-    take well over a second, so a single look after a fixed sleep missed them), or [] after
-    ``wait`` s. /rosout and /parameter_events, which every node publishes, do not count.
+    PROBE_POLL s: it returns as soon as a publisher shows with its node's name (discovery on
+    a loaded machine can take well over a second, so a single look after a fixed sleep missed
+    them), or what it found after ``wait`` s. /rosout and /parameter_events, which every node
+    publishes, do not count.
     """
     import rclpy
     import time
@@ -87,14 +88,16 @@ def publishers_on(domain_id, wait=PROBE_WAIT):
         try:
             deadline = time.monotonic() + wait
             while True:
-                found = []
+                found, named = [], True
                 for topic, _ in node.get_topic_names_and_types():
                     if topic in IGNORED_TOPICS:
                         continue
                     for info in node.get_publishers_info_by_topic(topic):
                         found.append((topic,
                                       f'{info.node_namespace.rstrip("/")}/{info.node_name}'))
-                if found or time.monotonic() >= deadline:
+                        named &= info.node_name != UNKNOWN_NODE_NAME
+                # an endpoint can show before its node's name does: wait for the name
+                if (found and named) or time.monotonic() >= deadline:
                     return sorted(found)
                 time.sleep(PROBE_POLL)
         finally:

@@ -20,11 +20,10 @@ node's own cached view (no network traffic): ~0.1 ms per robot and check.
 import os
 import time
 
-from formation_control.core.interfaces import COMMAND_TOPICS
+from formation_control.core.interfaces import COMMAND_TOPICS, UNKNOWN_NODE_NAME
 
 PERIOD = 0.2          # s between two looks: a rogue publisher is reported within ~0.2 s
 MONITOR_PREFIX = 'formation_run_'
-UNKNOWN = '_NODE_NAME_UNKNOWN_'     # rmw's name of an endpoint whose node is not known yet
 NAME_WAIT = 1.0       # s to wait for the name of such a publisher before reporting it anyway
 
 
@@ -74,14 +73,14 @@ class GraphWatch:
             names = [_fqn(i.node_name, i.node_namespace) for i in infos]
             own = self.controller.get(robot)
             foreign = [n for n in names if n != own]
-            if foreign and all(UNKNOWN in n for n in foreign):
+            if foreign and all(UNKNOWN_NODE_NAME in n for n in foreign):
                 # the endpoint is discovered before its node's name: wait a little for the
                 # name, which the message should give
                 first = self.unnamed.setdefault(topic, time.monotonic())
                 if time.monotonic() - first < NAME_WAIT:
                     continue
             if foreign:
-                who = ('a node whose name is not known' if UNKNOWN in foreign[0]
+                who = ('a node whose name is not known' if UNKNOWN_NODE_NAME in foreign[0]
                        else foreign[0])
                 return (f'an unexpected publisher on {topic}: {who} (only {own} may '
                         f'command {robot}); the run is stopped')

@@ -271,7 +271,9 @@ def set_params(ros, client, **values):
     request = SetParameters.Request()
     for name, value in values.items():
         p = ParameterMsg(name=name)
-        if isinstance(value, float):
+        if isinstance(value, bool):
+            p.value = ParameterValue(type=ParameterType.PARAMETER_BOOL, bool_value=value)
+        elif isinstance(value, float):
             p.value = ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=value)
         elif isinstance(value, list) and all(isinstance(v, int) for v in value):
             p.value = ParameterValue(type=ParameterType.PARAMETER_INTEGER_ARRAY,

@@ -163,3 +163,17 @@ def run_and_offline(args, scenario, duration, out_dir):
     assert_metrics_equal(dds, offline.metrics())
     assert_nothing_left(out_dir)
     return dds, offline
+
+
+def assert_completed(code, out, err, collisions_may_happen=False):
+    """Assert formation-run completed: exit 0, or exit 3 only for bodies that touched.
+
+    ``collisions_may_happen``: the test injects a fault that can bring two robots together (a
+    killed follower, a cut link); the unsafe-run verdict then rightly says so (exit 3, one
+    ``UNSAFE: ... collided`` line per pair), and nothing else may be wrong.
+    """
+    if collisions_may_happen and code == 3:
+        unsafe = [line for line in (out + err).splitlines() if line.startswith('UNSAFE: ')]
+        assert unsafe and all('collided' in line for line in unsafe), f'{out}\n{err}'
+        return
+    assert code == 0, f'exit code {code}\n{out}\n{err}'

@@ -51,7 +51,8 @@ from formation_control.core.scenario import load_scenario  # noqa: E402
 from sim_nodes.unicycle import odom_fields  # noqa: E402
 
 from support.paths import PAPER  # noqa: E402
-from support.runs import assert_nothing_left, Orchestrator, pid_of, run_env, UDP_ONLY  # noqa: E402
+from support.runs import (assert_completed, assert_nothing_left, Orchestrator,  # noqa: E402
+                          pid_of, run_env, UDP_ONLY)
 from support.scenarios import DELETE, MALFORMED, mutate  # noqa: E402
 from support.faults import (braking_warnings, drive_phases, Recorder,  # noqa: E402
                             REALTIME_FOLLOWER, TopicWatch)
@@ -155,7 +156,8 @@ def respawn_run(tmp_path_factory):
     finally:
         for orch in started:
             orch.kill()
-    assert code == 0, f'{out}\n{err}'
+    # the killed follower's robot drifts while it is down: bodies may touch (exit 3, said so)
+    assert_completed(code, out, err, collisions_may_happen=True)
     assert_nothing_left(orch.out_dir)
     run_dir = orch.run_dir()
     run = run_analysis.load_run(run_dir / 'bag')

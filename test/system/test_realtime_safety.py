@@ -172,10 +172,12 @@ def test_forged_stamps_absurd_odometry_and_absurd_parameters_are_refused(
 
     def send(now, kind):
         lead.publish(now, fields=lead_ok)
-        if kind == 'forged once' and not sent:
+        fol.publish(now, fields=absurd if kind == 'absurd' else own_ok)
+        if kind == 'forged once' and len(sent) < 5:
+            # after the good one, so that it is the newest message at a control step (the
+            # realtime follower reads only the newest): 5 in a row, 50 ms of the phase
             sent.append(now)
             fol.publish(now + 10 ** 6 * NS, fields=forged)     # 10^6 s in the future
-        fol.publish(now, fields=absurd if kind == 'absurd' else own_ok)
     phases = [('good', 1.0, 100, 'good'), ('forged once', 1.0, 100, 'forged once'),
               ('absurd', 0.8, 100, 'absurd'), ('good again', 1.0, 100, 'good')]
     spans = drive_phases(ros, phases, send)
