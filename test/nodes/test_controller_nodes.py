@@ -266,9 +266,14 @@ def test_follower_realtime_brakes_on_stale_and_invalid_odometry(nodes, ros_facto
     def braking(msgs):
         return any((m.accel.linear.x, m.accel.angular.z) == (-2 * v, -2 * w) for m in msgs)
 
-    # fresh, valid odometry: the timer steps the controller (formation topics flow)
+    # fresh, valid odometry: the timer steps the controller (formation topics flow) and does
+    # not brake once it has both robots' odometry (a tick between the two first messages
+    # rightly brakes: 'no odometry from /robot1/odom')
     publish_until(lambda msgs: len(fol.formation['error']) > 2, 'controller steps')
-    assert not braking(fol.commands)
+    first = fol.formation['error'][0].header.stamp
+    first_ns = first.sec * NS + first.nanosec
+    assert not braking([m for m in fol.commands
+                        if m.header.stamp.sec * NS + m.header.stamp.nanosec >= first_ns])
     publish_until(braking, 'braking on NaN', own_fields=(math.nan,) + odom_fields(fstate)[1:])
     stepped = len(fol.formation['error'])
     # the leader's odometry is stale (stamped 1 s ago): braking
