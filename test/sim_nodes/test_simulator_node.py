@@ -220,7 +220,10 @@ def test_lockstep_resends_then_holds_and_rejects_non_finite(tmp_path, sims, ros_
         assert got[(n + 1) * period_ns] == odom_fields(robot.state), n + 1
     assert sim.stop() == 0
     out = sim.output()
-    assert '3 missed steps' in out and '1 non-finite commands rejected' in out, out
+    # step 4's silence costs 3 missed steps; step 0 may cost more when its odometry reached
+    # the responder before responder.enable() (each extra copy of stamp 0 is one missed step)
+    missed = 3 + sum(1 for s, _ in arrivals if s == 0) - 1
+    assert f'{missed} missed steps' in out and '1 non-finite commands rejected' in out, out
     assert 'non-finite' in out and 'Traceback' not in out
 
 
