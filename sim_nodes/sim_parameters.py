@@ -12,7 +12,7 @@ from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValu
 from rclpy.parameter import Parameter
 
 from formation_control.core import limits
-from formation_control.ros.conversions import refuse_clock_change as limits_callback
+from formation_control.ros.parameters import refuse_clock_change as limits_callback
 
 
 _TYPE_NAMES = {ParameterType.PARAMETER_BOOL: 'a bool', ParameterType.PARAMETER_INTEGER:

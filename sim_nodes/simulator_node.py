@@ -53,7 +53,8 @@ from std_srvs.srv import Trigger
 
 from formation_control.core import limits
 from formation_control.ros import exit_report
-from formation_control.ros.conversions import flush_and_report, STATE_QOS
+from formation_control.ros.qos import STATE_QOS
+from formation_control.ros.runtime import flush_and_report
 from sim_nodes.base_guard import BaseGuard
 from sim_nodes.unicycle import Disturbance, draw_fluctuation, UnicycleRobot
 from sim_nodes.sim_messages import CLOCK_FIELDS, RawTemplate, SimRobot, parse_accel, parse_twist

@@ -129,11 +129,11 @@ def role_echo(args):
     """Answer every Odometry on /bench/odom with an AccelStamped of its stamp (a follower)."""
     from geometry_msgs.msg import AccelStamped
     from nav_msgs.msg import Odometry
-    from formation_control.ros import conversions as conv
+    from formation_control.ros import conversions, odometry, qos
     child = _Child('bench_echo')
-    reader = conv.OdometryReader('world')
-    writer = conv.accel_writer('robot2/base_link')
-    pub = child.node.create_publisher(AccelStamped, PONG_TOPIC, conv.STATE_QOS)
+    reader = odometry.OdometryReader('world')
+    writer = conversions.accel_writer('robot2/base_link')
+    pub = child.node.create_publisher(AccelStamped, PONG_TOPIC, qos.STATE_QOS)
     count = [0, None]
 
     def on_odom(data):
@@ -142,7 +142,7 @@ def role_echo(args):
         if count[1] is None:
             count[1] = time.process_time()
         count[0] += 1
-    child.node.create_subscription(Odometry, PING_TOPIC, on_odom, conv.INPUT_QOS, raw=True)
+    child.node.create_subscription(Odometry, PING_TOPIC, on_odom, qos.INPUT_QOS, raw=True)
     child.spin_until(lambda: False, args.duration)
     cpu = time.process_time() - count[1] if count[1] is not None else math.nan
     child.close({'echoed': count[0], 'cpu_per_echo_us': cpu / max(1, count[0] - 1) * 1e6})
@@ -152,12 +152,12 @@ def role_ping(args):
     """Send Odometry to the echo and time the AccelStamped answers (RTT, CPU per round)."""
     from geometry_msgs.msg import AccelStamped
     from nav_msgs.msg import Odometry
-    from formation_control.ros import conversions as conv
+    from formation_control.ros import qos
     child = _Child('bench_ping')
     node = child.node
     buf, packers = _odometry_template()
     (pack_sec, off_sec), (pack_nsec, off_nsec) = packers[0], packers[1]
-    pub = node.create_publisher(Odometry, PING_TOPIC, conv.STATE_QOS)
+    pub = node.create_publisher(Odometry, PING_TOPIC, qos.STATE_QOS)
     rtts = []
     state = {'sent': None, 'rounds': 0, 'chain': False}
     stamp_of = struct.Struct('<iI').unpack_from
@@ -177,7 +177,7 @@ def role_ping(args):
         state['rounds'] += 1
         if state['chain'] and state['rounds'] < args.rounds:
             send()
-    node.create_subscription(AccelStamped, PONG_TOPIC, on_pong, conv.INPUT_QOS, raw=True)
+    node.create_subscription(AccelStamped, PONG_TOPIC, on_pong, qos.INPUT_QOS, raw=True)
     matched = child.spin_until(lambda: pub.get_subscription_count() > 0
                                and node.count_publishers(PONG_TOPIC) > 0, args.timeout)
     if not matched:

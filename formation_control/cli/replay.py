@@ -230,7 +230,7 @@ class Player:
 
     def wait_for_acks(self, timeout):
         """Give reliable publishers up to ``timeout`` s to have everything acknowledged."""
-        from formation_control.ros.conversions import flush_publishers
+        from formation_control.ros.runtime import flush_publishers
         publishers = list(self.publishers.values())
         if self.clock_pub is not None:
             publishers.append(self.clock_pub)

@@ -29,15 +29,18 @@ import math
 import sys
 import time
 
-from rcl_interfaces.msg import SetParametersResult
+from rcl_interfaces.msg import ParameterType, SetParametersResult
 from rclpy.node import Node
 from rclpy.validate_topic_name import validate_topic_name
 
-from formation_control.ros import conversions as conv
+from formation_control.ros import conversions, odometry, qos, robot_node, runtime
+from formation_control.ros.parameters import (coerce_parameters, declare, declare_gains, finite,
+                                              gain_value, INF, limit, ranged)
 from formation_control.ros.command_output import CommandOutput, declare_command_parameters
 from formation_control.controllers import CONTROLLERS, make_controller, ParameterError
 from formation_control.core.follower import Follower
 from formation_control.core.geometry import RobotMeasurement
+from formation_control.core.interfaces import NS_PER_S
 from formation_control.core import limits
 
 NODE_NAME = 'follower_controller'
@@ -104,7 +107,7 @@ class FollowerNode(Node):
 
     # --- set-up ----------------------------------------------------------------------------
     def _configure(self):
-        d = conv.declare
+        d = declare
         robot = self.get_namespace().strip('/')
         self.robot = robot
         leader = d(self, 'leader', '', 'name of the leader robot: its odometry is '
@@ -124,36 +127,36 @@ class FollowerNode(Node):
                 from None
         self.leader = leader
         l_d = d(self, 'desired_l', 0.5, 'desired distance l_d from the leader (m), > 0',
-                lo=0.0, hi=conv.INF, check=lambda v: conv.finite('desired_l', v, 0.0))
+                lo=0.0, hi=INF, check=lambda v: finite('desired_l', v, 0.0))
         psi_d = d(self, 'desired_psi', math.pi / 2, 'desired bearing psi_d from the leader '
                   'heading (rad)')
-        conv.finite('desired_l', l_d, 0.0)
-        conv.finite('desired_psi', psi_d)
+        finite('desired_l', l_d, 0.0)
+        finite('desired_psi', psi_d)
         kind = d(self, 'controller', 'dit_smc_ndob',
                  f'formation law, one of: {", ".join(CONTROLLERS)}', read_only=True)
         if kind not in CONTROLLERS:
             raise ParameterError('controller', f'unknown controller {kind!r} '
                                                f'(known: {", ".join(CONTROLLERS)})')
         self._spec = CONTROLLERS[kind].spec
-        gains = conv.declare_gains(self, CONTROLLERS[kind])
+        gains = declare_gains(self, CONTROLLERS[kind])
         period = d(self, 'control_period', 0.01, 'control period T (s)', read_only=True,
-                   lo=0.0, hi=conv.INF, check=lambda v: conv.finite('control_period', v, 0.0))
+                   lo=0.0, hi=INF, check=lambda v: finite('control_period', v, 0.0))
         radius = d(self, 'robot_radius', 0.05, 'reference-point offset r (m)',
-                   read_only=True, lo=0.0, hi=conv.INF,
-                   check=lambda v: conv.finite('robot_radius', v, 0.0))
+                   read_only=True, lo=0.0, hi=INF,
+                   check=lambda v: finite('robot_radius', v, 0.0))
         a_max = d(self, 'a_max', limits.DEFAULT_CONTROLLER_LIMITS[0], 'the law\'s acceleration '
                   'limit (m/s^2, > 0; default 4 x the base\'s, doc/realtime_safety.md)',
-                  lo=0.0, hi=conv.INF, check=lambda v: conv.limit('a_max', v))
+                  lo=0.0, hi=INF, check=lambda v: limit('a_max', v))
         beta_max = d(self, 'beta_max', limits.DEFAULT_CONTROLLER_LIMITS[1], 'the law\'s angular '
                      'acceleration limit (rad/s^2, > 0; default 4 x the base\'s)', lo=0.0,
-                     hi=conv.INF, check=lambda v: conv.limit('beta_max', v))
+                     hi=INF, check=lambda v: limit('beta_max', v))
         interface, v_max, omega_max = declare_command_parameters(self)
         self._limits = limits.RobotLimits(v_max, omega_max)
         odom_timeout = d(self, 'odom_timeout', 0.5, 'odometry older than this (s) is stale '
-                         '(realtime: brake)', lo=0.0, hi=conv.INF,
-                         check=lambda v: conv.finite('odom_timeout', v, 0.0))
+                         '(realtime: brake)', lo=0.0, hi=INF,
+                         check=lambda v: finite('odom_timeout', v, 0.0))
         l_min = d(self, 'l_min', 0.02, 'brake when l falls below this (m)', lo=0.0,
-                  hi=conv.INF)
+                  hi=INF)
         mode = d(self, 'mode', 'lockstep', 'time mode: lockstep | realtime', read_only=True)
         clock_from_odom = d(self, 'clock_from_odom', False, 'lockstep with use_sim_time: take '
                             'the ROS time from odometry stamps (= /clock of the step) instead of '
@@ -164,15 +167,15 @@ class FollowerNode(Node):
             raise ParameterError('mode', f'must be lockstep or realtime, got {mode!r}')
         if not world:
             raise ParameterError('world_frame', 'must not be empty')
-        period = conv.finite('control_period', period, 0.0)
+        period = finite('control_period', period, 0.0)
         self.period_ns = int(round(period * 1e9))
         if self.period_ns <= 0:
             raise ParameterError('control_period', f'must be at least 1 ns, got {period!r}')
-        self._odom_timeout_ns = int(conv.ranged('odom_timeout', conv.finite(
+        self._odom_timeout_ns = int(ranged('odom_timeout', finite(
             'odom_timeout', odom_timeout, 0.0)) * 1e9)
-        conv.ranged('desired_l', l_d)
-        conv.ranged('control_period', period)
-        l_min = conv.finite('l_min', l_min, 0.0, strict=False)
+        ranged('desired_l', l_d)
+        ranged('control_period', period)
+        l_min = finite('l_min', l_min, 0.0, strict=False)
         try:
             controller = make_controller(kind, self.period_ns / 1e9, radius, gains,
                                          a_max=a_max, beta_max=beta_max)
@@ -180,10 +183,10 @@ class FollowerNode(Node):
             name = f'gains.{exc.name}' if exc.name in self._spec else exc.name
             raise ParameterError(name, exc.reason) from None
         transition = d(self, 'transition_time', 3.0, 'duration of the minimum-jerk move of '
-                       'the reference to a new desired (l, psi) (s), > 0', lo=0.0, hi=conv.INF,
-                       check=lambda v: conv.finite('transition_time', v, 0.0))
-        transition = conv.finite('transition_time', transition, 0.0)
-        conv.ranged('transition_time', transition)
+                       'the reference to a new desired (l, psi) (s), > 0', lo=0.0, hi=INF,
+                       check=lambda v: finite('transition_time', v, 0.0))
+        transition = finite('transition_time', transition, 0.0)
+        ranged('transition_time', transition)
         schedule = self._declare_schedule()
         self.follower = Follower(controller, (l_d, psi_d), l_min=l_min,
                                  transition_time=transition, schedule=schedule)
@@ -191,9 +194,9 @@ class FollowerNode(Node):
         self.world_frame = world
 
         # --- state
-        self._reader = conv.OdometryReader(world)
-        self._frames = conv.declare_odom_frames(self, world)
-        self._throttle = conv.Throttle(2.0)
+        self._reader = odometry.OdometryReader(world)
+        self._frames = odometry.declare_odom_frames(self, world)
+        self._throttle = robot_node.Throttle(2.0)
         self._own = None          # latest OdometrySample of this robot
         self._own_meas = None
         self._own_problem = None  # why the latest own odometry cannot be used (or None)
@@ -225,26 +228,27 @@ class FollowerNode(Node):
         base = f'{robot}/base_link' if robot else 'base_link'
         self._out = CommandOutput(self, interface, base, self.period_ns / 1e9, v_max,
                                   omega_max, controller.a_max, controller.beta_max)
-        self._vectors = [conv.vector_writer('') for _ in FORMATION_TOPICS]
+        self._vectors = [conversions.vector_writer('') for _ in FORMATION_TOPICS]
         from geometry_msgs.msg import AccelStamped, Vector3Stamped
         self._formation_pubs = [
-            self.create_publisher(Vector3Stamped, f'formation/{name}', conv.STATE_QOS)
+            self.create_publisher(Vector3Stamped, f'formation/{name}', qos.STATE_QOS)
             for name in FORMATION_TOPICS]
         # one message per clipped controller step: x, y = 1 if a, β hit its limit, z = count
-        self._sat_pub = self.create_publisher(Vector3Stamped, SATURATION_TOPIC, conv.STATE_QOS)
-        self._sat_writer = conv.vector_writer('')
+        self._sat_pub = self.create_publisher(Vector3Stamped, SATURATION_TOPIC, qos.STATE_QOS)
+        self._sat_writer = conversions.vector_writer('')
         odom = _odometry_type()
-        odom_qos = conv.declare_odom_qos(self, mode)
+        odom_qos = odometry.declare_odom_qos(self, mode)
         if mode == 'lockstep':
             own_cb, lead_cb = self._on_own_lockstep, self._on_leader_lockstep
         else:
             own_cb, lead_cb = self._keep_own_raw, self._keep_leader_raw
-        self._own_sub = self.create_subscription(odom, 'odom', own_cb, odom_qos, raw=True,
-                                                 event_callbacks=conv.odom_events(self, 'odom'))
+        self._own_sub = self.create_subscription(
+            odom, 'odom', own_cb, odom_qos, raw=True,
+            event_callbacks=odometry.odom_events(self, 'odom'))
         self._lead_sub = self.create_subscription(
             odom, leader_topic, lead_cb, odom_qos, raw=True,
-            event_callbacks=conv.odom_events(self, leader_topic))
-        self._stamp_clock = conv.StampClock.attach(self) \
+            event_callbacks=odometry.odom_events(self, leader_topic))
+        self._stamp_clock = odometry.StampClock.attach(self) \
             if mode == 'lockstep' and clock_from_odom else None
         self._timer = None
         self._lead_cmd_sub = None
@@ -253,9 +257,9 @@ class FollowerNode(Node):
             # the leader's commands tell whether its controller is alive: a robot whose
             # controller has died is not followed (see _on_timer)
             self._lead_cmd_sub = self.create_subscription(
-                AccelStamped, f'/{leader}/cmd_accel', self._on_leader_command, conv.INPUT_QOS,
+                AccelStamped, f'/{leader}/cmd_accel', self._on_leader_command, qos.INPUT_QOS,
                 raw=True)
-        self.add_pre_set_parameters_callback(lambda ps: conv.coerce_parameters(self, ps))
+        self.add_pre_set_parameters_callback(lambda ps: coerce_parameters(self, ps))
         self.add_on_set_parameters_callback(self._validate_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
         self.get_logger().info(
@@ -269,8 +273,8 @@ class FollowerNode(Node):
         for key, text in (('t', 'time of each formation change (s)'),
                           ('l', 'desired l of each change (m), > 0'),
                           ('psi', 'desired psi of each change (rad)')):
-            value = conv.declare(self, f'schedule.{key}', None, text, read_only=True,
-                                 ros_type=conv.ParameterType.PARAMETER_DOUBLE_ARRAY)
+            value = declare(self, f'schedule.{key}', None, text, read_only=True,
+                            ros_type=ParameterType.PARAMETER_DOUBLE_ARRAY)
             columns[key] = list(value or [])
         n = len(columns['t'])
         for key in ('l', 'psi'):
@@ -278,11 +282,11 @@ class FollowerNode(Node):
                 raise ParameterError(f'schedule.{key}', f'needs one entry per schedule.t ({n}), '
                                                         f'got {len(columns[key])}')
         for t in columns['t']:
-            conv.finite('schedule.t', t, 0.0, strict=False)
+            finite('schedule.t', t, 0.0, strict=False)
         for l_d in columns['l']:
-            conv.finite('schedule.l', l_d, 0.0)
+            finite('schedule.l', l_d, 0.0)
         for psi in columns['psi']:
-            conv.finite('schedule.psi', psi)
+            finite('schedule.psi', psi)
         return list(zip(columns['t'], columns['l'], columns['psi']))
 
     def exit_report(self):
@@ -369,7 +373,7 @@ class FollowerNode(Node):
             return None
         if self._ahead(sample.stamp_ns, who):
             return None
-        sample = conv.in_common_frame(sample, self._frames)
+        sample = odometry.in_common_frame(sample, self._frames)
         if not sample.frame_ok:
             self._warn(f'frame-{who}', f'{who} odometry has frame_id {sample.frame_id!r}, '
                                        f'expected {self.world_frame!r}: braking')
@@ -391,7 +395,7 @@ class FollowerNode(Node):
             a, b = self.follower.brake(meas)
         self.brakes += 1
         self._publish_command(stamp, a, b, meas, True, cache)
-        self._warn(conv.warning_key(reason), f'braking: {reason}')
+        self._warn(robot_node.warning_key(reason), f'braking: {reason}')
 
     def _step(self, stamp, dt=None):
         """Step the controller with the held pair (both usable) and publish everything.
@@ -573,7 +577,7 @@ class FollowerNode(Node):
             # then send one zero command and stop commanding until odometry comes back: a
             # stale v must not drive the robot backwards, and nothing piles up for a
             # simulator (or robot driver) that is gone.
-            if age <= timeout + conv.NS_PER_S / conv.BRAKE_GAIN:
+            if age <= timeout + NS_PER_S / robot_node.BRAKE_GAIN:
                 self._brake(now, self._own_meas, f'own odometry is {age / 1e9:.3f} s old')
             elif not self._silent:
                 self._silent = True
@@ -629,20 +633,20 @@ class FollowerNode(Node):
                 key = name[len('gains.'):]
                 if key not in self._spec:
                     raise ParameterError(name, 'unknown gain of this controller')
-                gains[key] = conv.gain_value(self._spec[key][0], value)
+                gains[key] = gain_value(self._spec[key][0], value)
             elif name == 'desired_l':
-                out[name] = conv.ranged(name, conv.finite(name, value, 0.0))
+                out[name] = ranged(name, finite(name, value, 0.0))
             elif name == 'desired_psi':
-                out[name] = conv.finite(name, value)
+                out[name] = finite(name, value)
             elif name in ('a_max', 'beta_max', 'v_max', 'omega_max'):
-                out[name] = conv.limit(name, value)
+                out[name] = limit(name, value)
             elif name == 'odom_timeout':
-                out[name] = conv.ranged(name, conv.finite(name, value, 0.0))
+                out[name] = ranged(name, finite(name, value, 0.0))
             elif name == 'l_min':
-                out[name] = conv.ranged(name, conv.finite(name, value, 0.0, strict=False),
-                                        inclusive_low=True)
+                out[name] = ranged(name, finite(name, value, 0.0, strict=False),
+                                   inclusive_low=True)
             elif name == 'transition_time':
-                out[name] = conv.ranged(name, conv.finite(name, value, 0.0))
+                out[name] = ranged(name, finite(name, value, 0.0))
             elif name == 'use_sim_time':
                 raise ParameterError(name, 'cannot be changed on a running node (set it at '
                                            'start)')
@@ -715,8 +719,8 @@ def main(args=None):
     """Run the follower_controller node(s); exit code 2 on bad parameters."""
     robots = _robots_argument(args)
     if not robots:
-        return conv.run([FollowerNode], args, NODE_NAME)
-    return conv.run([lambda r=r: FollowerNode(namespace=r) for r in robots], args, NODE_NAME)
+        return runtime.run([FollowerNode], args, NODE_NAME)
+    return runtime.run([lambda r=r: FollowerNode(namespace=r) for r in robots], args, NODE_NAME)
 
 
 if __name__ == '__main__':

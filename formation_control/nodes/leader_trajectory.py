@@ -23,15 +23,17 @@ import math
 import sys
 import time
 
-from rcl_interfaces.msg import SetParametersResult
+from rcl_interfaces.msg import ParameterType, SetParametersResult
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from formation_control.ros import conversions as conv
+from formation_control.ros import odometry, robot_node, runtime
 from formation_control.core.closed_loop import build_trajectory
+from formation_control.ros.parameters import coerce_parameters, declare, finite, INF, limit, ranged
 from formation_control.ros.command_output import CommandOutput, declare_command_parameters
 from formation_control.controllers import ParameterError
 from formation_control.core.geometry import RobotMeasurement
+from formation_control.core.interfaces import NS_PER_S
 from formation_control.core.trajectories import LeaderController, TRAJECTORIES
 
 NODE_NAME = 'leader_trajectory'
@@ -47,22 +49,22 @@ MAX_PATH_POSES = 10000
 def trajectory_params(kind, v, omega, size, period, points):
     """Return the keyword arguments of trajectory ``kind``; ParameterError if invalid."""
     if kind == 'circle':
-        return {'v': conv.finite('trajectory.v', v),
-                'omega': conv.finite('trajectory.omega', omega)}
+        return {'v': finite('trajectory.v', v),
+                'omega': finite('trajectory.omega', omega)}
     if kind == 'line':
-        return {'v': conv.finite('trajectory.v', v)}
+        return {'v': finite('trajectory.v', v)}
     if kind == 'figure_eight':
-        return {'size': conv.finite('trajectory.size', size, 0.0),
-                'period': conv.finite('trajectory.period', period, 0.0)}
+        return {'size': finite('trajectory.size', size, 0.0),
+                'period': finite('trajectory.period', period, 0.0)}
     points = list(points or [])
     if len(points) < 4 or len(points) % 2:
         raise ParameterError('trajectory.points', 'needs a flat list [x0, y0, x1, y1, ...] of '
                                                   f'at least two points, got {points}')
     for value in points:
-        conv.finite('trajectory.points', value)
+        finite('trajectory.points', value)
     return {'points': [(float(points[i]), float(points[i + 1]))
                        for i in range(0, len(points), 2)],
-            'v': conv.finite('trajectory.v', v, 0.0)}
+            'v': finite('trajectory.v', v, 0.0)}
 
 
 class LeaderNode(Node):
@@ -80,26 +82,26 @@ class LeaderNode(Node):
             raise
 
     def _configure(self):
-        d = conv.declare
+        d = declare
         robot = self.get_namespace().strip('/')
         mode = d(self, 'mode', 'lockstep', 'time mode: lockstep | realtime', read_only=True)
         if mode not in MODES:
             raise ParameterError('mode', f'must be lockstep or realtime, got {mode!r}')
         period = d(self, 'control_period', 0.01, 'control period T (s), realtime timer',
-                   read_only=True, lo=0.0, hi=conv.INF)
-        period = conv.finite('control_period', period, 0.0)
+                   read_only=True, lo=0.0, hi=INF)
+        period = finite('control_period', period, 0.0)
         self.period_ns = int(round(period * 1e9))
         if self.period_ns <= 0:
             raise ParameterError('control_period', f'must be at least 1 ns, got {period!r}')
         timeout = d(self, 'odom_timeout', 0.5, 'odometry older than this (s) is stale '
-                    '(realtime: brake)', lo=0.0, hi=conv.INF)
-        self._odom_timeout_ns = int(conv.finite('odom_timeout', timeout, 0.0) * 1e9)
+                    '(realtime: brake)', lo=0.0, hi=INF)
+        self._odom_timeout_ns = int(finite('odom_timeout', timeout, 0.0) * 1e9)
         interface, v_max, omega_max = declare_command_parameters(self)
-        a_max = d(self, 'a_max', conv.INF, 'velocity modes: acceleration limit (m/s^2, > 0, '
-                  'inf allowed)', lo=0.0, hi=conv.INF, check=lambda v: conv.limit('a_max', v))
-        beta_max = d(self, 'beta_max', conv.INF, 'velocity modes: angular acceleration limit '
-                     '(rad/s^2, > 0, inf allowed)', lo=0.0, hi=conv.INF,
-                     check=lambda v: conv.limit('beta_max', v))
+        a_max = d(self, 'a_max', INF, 'velocity modes: acceleration limit (m/s^2, > 0, '
+                  'inf allowed)', lo=0.0, hi=INF, check=lambda v: limit('a_max', v))
+        beta_max = d(self, 'beta_max', INF, 'velocity modes: angular acceleration limit '
+                     '(rad/s^2, > 0, inf allowed)', lo=0.0, hi=INF,
+                     check=lambda v: limit('beta_max', v))
         kind = d(self, 'trajectory.type', 'circle',
                  f'reference trajectory, one of: {", ".join(TRAJECTORIES)}', read_only=True)
         if kind not in TRAJECTORIES:
@@ -109,21 +111,21 @@ class LeaderNode(Node):
         omega = d(self, 'trajectory.omega', 1.0, 'circle: reference yaw rate (rad/s)',
                   read_only=True)
         size = d(self, 'trajectory.size', 2.0, 'figure_eight: half width A (m)',
-                 read_only=True, lo=0.0, hi=conv.INF)
+                 read_only=True, lo=0.0, hi=INF)
         tperiod = d(self, 'trajectory.period', 30.0, 'figure_eight: period of one lap (s)',
-                    read_only=True, lo=0.0, hi=conv.INF)
+                    read_only=True, lo=0.0, hi=INF)
         points = d(self, 'trajectory.points', None, 'waypoints: flat [x0, y0, x1, y1, ...] (m)',
-                   ros_type=conv.ParameterType.PARAMETER_DOUBLE_ARRAY, read_only=True)
+                   ros_type=ParameterType.PARAMETER_DOUBLE_ARRAY, read_only=True)
         pose = d(self, 'trajectory.start_pose', [0.0, 0.0, 0.0],
                  'circle/line: start pose [x (m), y (m), theta (rad)]', read_only=True)
         if len(pose) != 3:
             raise ParameterError('trajectory.start_pose', f'must be [x, y, theta], got {pose}')
-        pose = [conv.finite('trajectory.start_pose', value) for value in pose]
+        pose = [finite('trajectory.start_pose', value) for value in pose]
         gains = {}
         for name in GAINS:
             value = d(self, f'tracking_gains.{name}', GAIN_DEFAULTS[name],
-                      f'leader tracking gain {name} (>= 0)', lo=0.0, hi=conv.INF)
-            gains[name] = conv.finite(f'tracking_gains.{name}', value, 0.0, strict=False)
+                      f'leader tracking gain {name} (>= 0)', lo=0.0, hi=INF)
+            gains[name] = finite(f'tracking_gains.{name}', value, 0.0, strict=False)
         clock_from_odom = d(self, 'clock_from_odom', False, 'lockstep with use_sim_time: take '
                             'the ROS time from odometry stamps (= /clock of the step) instead of '
                             'subscribing to /clock', read_only=True)
@@ -132,8 +134,8 @@ class LeaderNode(Node):
         if not world:
             raise ParameterError('world_frame', 'must not be empty')
         path_duration = d(self, 'path_duration', 30.0, 'seconds of reference published on '
-                          'path (0: none)', read_only=True, lo=0.0, hi=conv.INF)
-        path_duration = conv.finite('path_duration', path_duration, 0.0, strict=False)
+                          'path (0: none)', read_only=True, lo=0.0, hi=INF)
+        path_duration = finite('path_duration', path_duration, 0.0, strict=False)
         params = trajectory_params(kind, v, omega, size, tperiod, points)
         try:
             trajectory = build_trajectory(kind, params, pose)
@@ -144,9 +146,9 @@ class LeaderNode(Node):
         self.mode = mode
         self.world_frame = world
 
-        self._reader = conv.OdometryReader(world)
-        self._frames = conv.declare_odom_frames(self, world)
-        self._throttle = conv.Throttle(2.0)
+        self._reader = odometry.OdometryReader(world)
+        self._frames = odometry.declare_odom_frames(self, world)
+        self._throttle = robot_node.Throttle(2.0)
         self._latest = None        # realtime: latest OdometrySample
         self._latest_meas = None
         self._problem = None
@@ -162,18 +164,18 @@ class LeaderNode(Node):
         from nav_msgs.msg import Odometry, Path
         self._out = CommandOutput(self, interface, f'{robot}/base_link' if robot else
                                   'base_link', self.period_ns / 1e9, v_max, omega_max,
-                                  conv.limit('a_max', a_max), conv.limit('beta_max', beta_max))
+                                  limit('a_max', a_max), limit('beta_max', beta_max))
         self._path_pub = self.create_publisher(Path, 'path', PATH_QOS)
         cb = self._on_odom_lockstep if mode == 'lockstep' else self._on_odom_realtime
         self._sub = self.create_subscription(Odometry, 'odom', cb,
-                                             conv.declare_odom_qos(self, mode), raw=True,
-                                             event_callbacks=conv.odom_events(self, 'odom'))
-        self._stamp_clock = conv.StampClock.attach(self) \
+                                             odometry.declare_odom_qos(self, mode), raw=True,
+                                             event_callbacks=odometry.odom_events(self, 'odom'))
+        self._stamp_clock = odometry.StampClock.attach(self) \
             if mode == 'lockstep' and clock_from_odom else None
         self._timer = None
         if mode == 'realtime':
             self._timer = self.create_timer(self.period_ns / 1e9, self._on_timer)
-        self.add_pre_set_parameters_callback(lambda ps: conv.coerce_parameters(self, ps))
+        self.add_pre_set_parameters_callback(lambda ps: coerce_parameters(self, ps))
         self.add_on_set_parameters_callback(self._validate_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
         if path_duration > 0.0:
@@ -232,14 +234,14 @@ class LeaderNode(Node):
         self._out.resend()
 
     def _brake(self, stamp, fields, reason, cache=True):
-        a, b = (0.0, 0.0) if fields is None else conv.brake(fields[4], fields[6])
+        a, b = (0.0, 0.0) if fields is None else robot_node.brake(fields[4], fields[6])
         self.brakes += 1
         self._publish_command(stamp, a, b, fields, True, cache)
-        self._warn(conv.warning_key(reason), f'braking: {reason}')
+        self._warn(robot_node.warning_key(reason), f'braking: {reason}')
 
     def _read(self, data):
         try:
-            return conv.in_common_frame(self._reader.read(data), self._frames)
+            return odometry.in_common_frame(self._reader.read(data), self._frames)
         except ValueError as exc:
             self._warn('bad', f'ignoring odometry: {exc}')
             return None
@@ -304,7 +306,7 @@ class LeaderNode(Node):
             # brake on the last known velocity for as long as stopping takes, then one zero
             # command and no more until odometry comes back (nothing piles up for a
             # simulator or robot driver that is gone)
-            if age <= timeout + conv.NS_PER_S / conv.BRAKE_GAIN:
+            if age <= timeout + NS_PER_S / robot_node.BRAKE_GAIN:
                 self._brake(now, sample.fields, f'odometry is {age / 1e9:.3f} s old')
             elif not self._silent:
                 self._silent = True
@@ -333,11 +335,11 @@ class LeaderNode(Node):
                 if key not in GAINS:
                     raise ParameterError(p.name, f'unknown tracking gain (known: '
                                                  f'{", ".join(GAINS)})')
-                out[key] = conv.finite(p.name, p.value, 0.0, strict=False)
+                out[key] = finite(p.name, p.value, 0.0, strict=False)
             elif p.name == 'odom_timeout':
-                out['odom_timeout'] = conv.ranged(p.name, conv.finite(p.name, p.value, 0.0))
+                out['odom_timeout'] = ranged(p.name, finite(p.name, p.value, 0.0))
             elif p.name in ('a_max', 'beta_max', 'v_max', 'omega_max'):
-                out[p.name] = conv.limit(p.name, p.value)
+                out[p.name] = limit(p.name, p.value)
             elif p.name == 'use_sim_time':
                 raise ParameterError(p.name, 'cannot be changed on a running node (set it at '
                                              'start)')
@@ -366,7 +368,7 @@ class LeaderNode(Node):
 
 def main(args=None):
     """Run the leader_trajectory node; exit code 2 on bad parameters."""
-    return conv.run([LeaderNode], args, NODE_NAME)
+    return runtime.run([LeaderNode], args, NODE_NAME)
 
 
 if __name__ == '__main__':

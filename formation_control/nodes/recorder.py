@@ -48,7 +48,7 @@ from formation_control.bag import (
     BagWriter, COMPRESSIONS, get_message_class, qos_profile, qos_profiles_yaml)
 from formation_control.core.interfaces import CLOCK_TOPIC
 
-RECORD_DEPTH = 20000      # = conversions.STATE_QOS.depth, see the module docstring
+RECORD_DEPTH = 20000      # = formation_control.ros.qos.STATE_QOS.depth, see the module docstring
 
 _HISTORY = {0: 'system_default', 1: 'keep_last', 2: 'keep_all'}
 _RELIABILITY = {0: 'system_default', 1: 'reliable', 2: 'best_effort', 4: 'best_available'}

@@ -546,7 +546,7 @@ class Orchestrator:
         """Return lines about nodes whose teardown watchdog ended them (killed by SIGALRM).
 
         A node's exit flushes its messages first and then destroys its DDS entities under a
-        watchdog (conversions.run); a hang there loses nothing, so it is a warning.
+        watchdog (ros.runtime.run); a hang there loses nothing, so it is a warning.
         """
         return [f'warning: node {proc.label} hung in its DDS teardown after flushing its '
                 f'messages and was ended by its watchdog (SIGALRM); last lines of '

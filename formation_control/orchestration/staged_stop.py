@@ -2,7 +2,7 @@
 
 The stages stop in order (controllers, then the simulator): a stage's exit flush needs the
 next stage's readers. What the next stage waits for is that flush, not the process's end: a
-node destroys its publishers right after its flush (conversions.run), so once the graph no
+node destroys its publishers right after its flush (ros.runtime.run), so once the graph no
 longer shows them, the next stage gets its SIGINT while the previous one tears Fast DDS down
 (measured 1.5-3.5 s per stage on the loaded 2-core machine, which made a normal stop take
 5-9 s). A stage whose publishers were never seen in the graph waits for its processes' ends,

@@ -17,7 +17,7 @@ law's, limited, or the braking ramp): the recorder and the analysis read the law
 there, and nothing subscribes to it for driving.
 """
 
-from formation_control.ros import conversions as conv
+from formation_control.ros import conversions, parameters, qos
 from formation_control.controllers import ParameterError
 from formation_control.core.velocity_command import (
     COMMAND_INTERFACES, VELOCITY_INTERFACES, VelocityIntegrator)
@@ -31,12 +31,12 @@ def _set_twist(msg, values):
 def twist_writer(frame_id):
     """Return the writer of geometry_msgs/TwistStamped; ``data(stamp, v, 0, 0, 0, 0, ω)``."""
     from geometry_msgs.msg import TwistStamped
-    return conv.StampedDoublesWriter(TwistStamped, frame_id, 6, _set_twist)
+    return conversions.StampedDoublesWriter(TwistStamped, frame_id, 6, _set_twist)
 
 
 def declare_command_parameters(node):
     """Declare command_interface, v_max and omega_max; return (interface, v_max, omega_max)."""
-    d = conv.declare
+    d = parameters.declare
     interface = d(node, 'command_interface', 'accel', 'command output: accel (AccelStamped '
                   'on cmd_accel) | twist_stamped (TwistStamped on cmd_vel) | twist (Twist on '
                   'cmd_vel)', read_only=True)
@@ -44,12 +44,12 @@ def declare_command_parameters(node):
         raise ParameterError('command_interface', f'must be one of '
                                                   f'{", ".join(COMMAND_INTERFACES)}, got '
                                                   f'{interface!r}')
-    v_max = d(node, 'v_max', conv.INF, 'velocity modes: forward speed limit (m/s, > 0, inf '
-              'allowed)', lo=0.0, hi=conv.INF, check=lambda v: conv.limit('v_max', v))
-    omega_max = d(node, 'omega_max', conv.INF, 'velocity modes: yaw rate limit (rad/s, > 0, '
-                  'inf allowed)', lo=0.0, hi=conv.INF,
-                  check=lambda v: conv.limit('omega_max', v))
-    return interface, conv.limit('v_max', v_max), conv.limit('omega_max', omega_max)
+    v_max = d(node, 'v_max', parameters.INF, 'velocity modes: forward speed limit (m/s, > 0, inf '
+              'allowed)', lo=0.0, hi=parameters.INF, check=lambda v: parameters.limit('v_max', v))
+    omega_max = d(node, 'omega_max', parameters.INF, 'velocity modes: yaw rate limit (rad/s, > 0, '
+                  'inf allowed)', lo=0.0, hi=parameters.INF,
+                  check=lambda v: parameters.limit('omega_max', v))
+    return interface, parameters.limit('v_max', v_max), parameters.limit('omega_max', omega_max)
 
 
 class CommandOutput:
@@ -67,8 +67,8 @@ class CommandOutput:
         from geometry_msgs.msg import AccelStamped, Twist, TwistStamped
         self.interface = interface
         self.velocity = interface in VELOCITY_INTERFACES
-        self._accel = conv.accel_writer(frame_id)
-        self.accel_pub = node.create_publisher(AccelStamped, 'cmd_accel', conv.STATE_QOS)
+        self._accel = conversions.accel_writer(frame_id)
+        self.accel_pub = node.create_publisher(AccelStamped, 'cmd_accel', qos.STATE_QOS)
         self.vel_pub = None
         self.integrator = None
         self.accel_sent = 0
@@ -78,11 +78,11 @@ class CommandOutput:
             self.integrator = VelocityIntegrator(period, v_max, omega_max, a_max, beta_max)
             if interface == 'twist_stamped':
                 self._twist = twist_writer(frame_id)
-                self.vel_pub = node.create_publisher(TwistStamped, 'cmd_vel', conv.STATE_QOS)
+                self.vel_pub = node.create_publisher(TwistStamped, 'cmd_vel', qos.STATE_QOS)
             else:
                 self._twist = None
                 self._plain = Twist()
-                self.vel_pub = node.create_publisher(Twist, 'cmd_vel', conv.STATE_QOS)
+                self.vel_pub = node.create_publisher(Twist, 'cmd_vel', qos.STATE_QOS)
 
     def set_limits(self, **limits):
         """Change v_max, omega_max, a_max or beta_max of the velocity integration."""

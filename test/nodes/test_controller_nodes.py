@@ -31,7 +31,7 @@ from rclpy.qos import QoSProfile  # noqa: E402
 from rclpy.qos import ReliabilityPolicy  # noqa: E402
 from rclpy.serialization import serialize_message  # noqa: E402
 
-from formation_control.ros import conversions  # noqa: E402
+from formation_control.ros import conversions, odometry, runtime  # noqa: E402
 from formation_control.core.closed_loop import build_trajectory  # noqa: E402
 from formation_control.core.trajectories import LeaderController  # noqa: E402
 from sim_nodes.unicycle import odom_fields, UnicycleRobot  # noqa: E402
@@ -52,15 +52,15 @@ ROOT = Path(__file__).resolve().parents[2]
 def test_odometry_reader_reads_the_serialized_fields_bit_for_bit():
     state = (1.25, -3.5, 2.9, 0.3, -0.2, 0.7)
     msg = odom_msg('robot2', 12 * NS + 345, state)
-    sample = conversions.OdometryReader('world').read(serialize_message(msg))
+    sample = odometry.OdometryReader('world').read(serialize_message(msg))
     assert sample.stamp_ns == 12 * NS + 345
     assert sample.frame_ok and sample.frame_id is None
     assert sample.fields == odom_fields(state)
-    other = conversions.OdometryReader('map').read(serialize_message(msg))
+    other = odometry.OdometryReader('map').read(serialize_message(msg))
     assert not other.frame_ok and other.frame_id == 'world'
     assert other.fields == odom_fields(state)
     with pytest.raises(ValueError):
-        conversions.OdometryReader('world').read(serialize_message(msg)[:200])
+        odometry.OdometryReader('world').read(serialize_message(msg)[:200])
 
 
 def test_writers_produce_what_rclpy_serializes():
@@ -420,15 +420,15 @@ def test_flush_names_the_publishers_a_stopped_reader_has_not_acknowledged(ros_fa
     try:
         ros.spin_until(lambda: pub.get_subscription_count() == 1, 30.0, 'the reader')
         pub.publish(Float64(data=1.0))
-        assert conversions.flush_publishers([quiet, pub], timeout=20.0) == []
+        assert runtime.flush_publishers([quiet, pub], timeout=20.0) == []
         os.kill(proc.pid, signal.SIGSTOP)
         for k in range(10):
             pub.publish(Float64(data=float(k)))
         start = time.monotonic()
-        assert conversions.flush_publishers([quiet, pub], timeout=1.0) == ['/acked']
+        assert runtime.flush_publishers([quiet, pub], timeout=1.0) == ['/acked']
         assert time.monotonic() - start < 5.0
         os.kill(proc.pid, signal.SIGCONT)
-        assert conversions.flush_publishers([pub, quiet], timeout=20.0) == []
+        assert runtime.flush_publishers([pub, quiet], timeout=20.0) == []
     finally:
         proc.kill()
         proc.wait()
@@ -437,7 +437,7 @@ def test_flush_names_the_publishers_a_stopped_reader_has_not_acknowledged(ros_fa
 HUNG_TEARDOWN = """
 import sys, time
 from rclpy.node import Node
-from formation_control.ros import conversions
+from formation_control.ros import runtime
 
 class HungTeardown(Node):
     def __init__(self):
@@ -453,7 +453,7 @@ class HungTeardown(Node):
     def destroy_node(self):          # a middleware teardown that never returns
         time.sleep(60.0)
 
-sys.exit(conversions.run([HungTeardown], [], 'hung_teardown', teardown_timeout=0.5))
+sys.exit(runtime.run([HungTeardown], [], 'hung_teardown', teardown_timeout=0.5))
 """
 
 

@@ -231,7 +231,7 @@ def test_output_is_required(processes):
 def test_subscription_qos_follows_the_offers():
     from rclpy.duration import Duration
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-    from formation_control.ros.conversions import STATE_QOS
+    from formation_control.ros.qos import STATE_QOS
     from formation_control.nodes.recorder import offered_qos, RECORD_DEPTH, subscription_qos
     reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
     best_effort = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)

@@ -40,7 +40,7 @@ def drive_phases(ros, phases, send):
 
 def braking_warnings(out):
     """Return a node's braking warnings (their reasons) and their count per cause."""
-    from formation_control.ros.conversions import warning_key
+    from formation_control.ros.robot_node import warning_key
     warnings = [line.split('braking: ', 1)[1] for line in out.splitlines() if 'braking: ' in line]
     by_cause = {}
     for text in warnings:

@@ -309,7 +309,7 @@ def test_leader_killed_followers_brake_and_the_run_says_who_and_when(launcher, t
 # --- 3. the simulator killed ---------------------------------------------------------------------
 
 def test_simulator_killed_controllers_stop_commanding(launcher, tmp_path):
-    from formation_control.ros.conversions import BRAKE_GAIN
+    from formation_control.ros.robot_node import BRAKE_GAIN
     scenario = realtime_scenario(tmp_path, 'sim_dies')
     timeout = load_scenario(scenario).robots['robot2'].odom_timeout
     orch, killed_at = start_and_kill(launcher, scenario, 122, 'unicycle_sim', 5.0,
@@ -724,7 +724,7 @@ def test_ten_followers_lockstep_over_udp_lose_nothing(tmp_path, monkeypatch, dom
     """Lockstep sends about 10,000 messages/s: the recorder may lag the publishers by seconds.
 
     With the publishers' history at 1000 samples, every one of 6 such runs lost 8-2097
-    messages (see conversions.STATE_QOS); those set FASTDDS_BUILTIN_TRANSPORTS=UDPv4 under the
+    messages (see ros.qos.STATE_QOS); those set FASTDDS_BUILTIN_TRANSPORTS=UDPv4 under the
     LOCALHOST range, which gave Fast DDS' default shared memory instead. Over UDP only
     (UDP_ONLY) the recorder's keep-all readers then lost half or more of the steps, which is
     why it keeps the last 20000 instead (recorder.RECORD_DEPTH).
