@@ -25,8 +25,9 @@ from rcl_interfaces.msg import ParameterType
 
 from sim_nodes.mujoco_base import check_geometry, DEFAULTS, MujocoBase
 from sim_nodes.sim_messages import SimRobot
-from sim_nodes.sim_parameters import ConfigError
-from sim_nodes.simulator_node import serve, SimulatorNode
+from formation_control.controllers import ParameterError
+from formation_control.ros import runtime
+from sim_nodes.simulator_node import SimulatorNode
 from sim_nodes.unicycle import Disturbance
 
 NODE_NAME = 'mujoco_sim'
@@ -49,9 +50,9 @@ class MujocoSimNode(SimulatorNode):
             self.geometry = check_geometry(geometry)
         except ValueError as exc:
             key, _, reason = str(exc).partition(': ')
-            raise ConfigError(f'base.{key}', reason) from None
+            raise ParameterError(f'base.{key}', reason) from None
         self.physics_step = self._declare('physics_step', 0.0005, "MuJoCo's timestep (s)",
-                                          fp_range=(1e-6, 0.1))
+                                          lo=1e-6, hi=0.1)
         super()._read_parameters()
 
     def _build_robots(self):
@@ -61,9 +62,9 @@ class MujocoSimNode(SimulatorNode):
             p = self.robot_params[name]
             interface = p['command_interface'] or 'twist_stamped'
             if interface not in INTERFACES:
-                raise ConfigError(f'{name}.command_interface',
-                                  f'mujoco_sim bases take velocity commands (twist_stamped or '
-                                  f'twist), got {interface!r}')
+                raise ParameterError(f'{name}.command_interface',
+                                     f'mujoco_sim bases take velocity commands (twist_stamped or '
+                                     f'twist), got {interface!r}')
             x, y, th = p['pose']
             robot = MujocoBase(x, y, th, v=p['velocity'][0], omega=p['velocity'][1],
                                geometry=self.geometry,
@@ -93,7 +94,7 @@ class MujocoSimNode(SimulatorNode):
 
 def main(args=None):
     """Run the mujoco_sim node until SIGINT/SIGTERM; return the exit code."""
-    return serve(MujocoSimNode, args)
+    return runtime.run([MujocoSimNode], args, NODE_NAME)
 
 
 if __name__ == '__main__':

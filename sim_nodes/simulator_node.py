@@ -35,7 +35,6 @@ Bad parameters stop the node before it starts: one error line naming the paramet
 """
 
 import math
-import signal
 import sys
 import time
 
@@ -43,22 +42,19 @@ from geometry_msgs.msg import AccelStamped, Twist, TwistStamped
 from nav_msgs.msg import Odometry
 import rclpy
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.signals import SignalHandlerOptions
 from rclpy.time import Time
 from rosgraph_msgs.msg import Clock as ClockMsg
 from std_msgs.msg import Float64
 from std_srvs.srv import Trigger
 
 from formation_control.core import limits
-from formation_control.ros import exit_report
+from formation_control.ros import runtime
 from formation_control.ros.qos import STATE_QOS
-from formation_control.ros.runtime import flush_and_report
 from sim_nodes.base_guard import BaseGuard
 from sim_nodes.unicycle import Disturbance, draw_fluctuation, UnicycleRobot
 from sim_nodes.sim_messages import CLOCK_FIELDS, RawTemplate, SimRobot, parse_accel, parse_twist
-from sim_nodes.sim_parameters import ConfigError, MAX_CATCH_UP, SimulatorParameters
+from sim_nodes.sim_parameters import MAX_CATCH_UP, SimulatorParameters
 from formation_control.core.interfaces import NS_PER_S
 
 NODE_NAME = 'unicycle_sim'
@@ -71,14 +67,16 @@ class SimulatorNode(SimulatorParameters, Node):
 
     def __init__(self, **kwargs):
         super().__init__(self.NODE_NAME, **kwargs)
-        self._declared = set()
+        runtime.configure(self, self._configure)
+
+    # --- construction -----------------------------------------------------------------------
+    def _configure(self):
         self._read_parameters()
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._build_robots()
         self._setup_interfaces()
         self._log_configuration()
 
-    # --- construction -----------------------------------------------------------------------
     def _build_robots(self):
         """Build every UnicycleRobot exactly as closed_loop.build_robot does."""
         self.robots = []
@@ -577,15 +575,16 @@ class SimulatorNode(SimulatorParameters, Node):
                 text += f', {cpu / self.steps_done * 1e6:.0f} µs CPU per step'
         return text
 
-    def shutdown(self):
-        """Publish the final minimum distance and log the run's summary."""
+    # --- hooks of formation_control.ros.runtime.run ----------------------------------------
+    def finish(self):
+        """Publish the final minimum distance (the runtime then reports and flushes)."""
         if rclpy.ok(context=self.context):
             self._publish_min_distance()
-            flush_and_report(self)
-        report = self.exit_report()
-        self.get_logger().info(f'exiting: {self._summary()}; published: '
-                               + ', '.join(f'{t} {n}' for t, n in report['published'].items()))
-        exit_report.write(report)
+
+    def summary(self, report):
+        """Return the exit log line: the run's summary and what was published."""
+        return (f'{self._summary()}; published: '
+                + ', '.join(f'{t} {n}' for t, n in report['published'].items()))
 
     def exit_report(self):
         """Return the simulator's exit figures (see formation_control.ros.exit_report)."""
@@ -610,56 +609,7 @@ class SimulatorNode(SimulatorParameters, Node):
 
 def main(args=None):
     """Run the unicycle_sim node until SIGINT/SIGTERM; return the exit code."""
-    return serve(SimulatorNode, args)
-
-
-def serve(node_class, args=None):
-    """Run a simulator node of ``node_class`` until SIGINT/SIGTERM; return the exit code."""
-    name = node_class.NODE_NAME
-    stop = []
-
-    def on_signal(signum, frame):
-        stop.append(signum)
-
-    try:
-        # Our own signal handlers: the context must still be up at exit to publish the final
-        # minimum distance (rclpy's handlers shut it down first).
-        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    except Exception as exc:    # bad --ros-args (e.g. an unreadable params file)
-        print(f'{name}: error: {exc}', file=sys.stderr)
-        return 2
-    previous = {}
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        try:
-            previous[signum] = signal.signal(signum, on_signal)
-        except ValueError:      # not the main thread: the caller handles signals
-            pass
-    node = None
-    try:
-        try:
-            node = node_class()
-        except ConfigError as exc:
-            print(f'{name}: error: {exc}', file=sys.stderr)
-            return 2
-        from rclpy.experimental import EventsExecutor
-        executor = EventsExecutor()
-        executor.add_node(node)
-        try:
-            # EventsExecutor.spin() and spin_once() without a timeout never run callbacks in
-            # these wheels: drive it with a timeout.
-            while not stop and rclpy.ok():
-                executor.spin_once(timeout_sec=0.1)
-        except (KeyboardInterrupt, ExternalShutdownException):
-            pass
-        node.shutdown()
-        executor.remove_node(node)
-        return 0
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-        for s, handler in previous.items():
-            signal.signal(s, handler)
+    return runtime.run([SimulatorNode], args, NODE_NAME)
 
 
 if __name__ == '__main__':

@@ -98,12 +98,7 @@ class FollowerNode(Node):
 
     def __init__(self, **kwargs):
         super().__init__(NODE_NAME, **kwargs)
-        try:
-            self._configure()
-        except ParameterError as exc:
-            self.get_logger().error(f'bad parameter {exc.name}: {exc.reason}')
-            self.destroy_node()
-            raise
+        runtime.configure(self, self._configure)
 
     # --- set-up ----------------------------------------------------------------------------
     def _configure(self):

@@ -74,12 +74,7 @@ class LeaderNode(Node):
 
     def __init__(self, **kwargs):
         super().__init__(NODE_NAME, **kwargs)
-        try:
-            self._configure()
-        except ParameterError as exc:
-            self.get_logger().error(f'bad parameter {exc.name}: {exc.reason}')
-            self.destroy_node()
-            raise
+        runtime.configure(self, self._configure)
 
     def _configure(self):
         d = declare

@@ -27,14 +27,11 @@ SingleThreadedExecutor), driven by ``spin_once(timeout_sec=...)``, because in rc
 current chunk (about 2 us); a full chunk is compressed and written in the same thread.
 """
 
-import signal
 import struct
 import sys
 import time
 
-import rclpy
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import ExternalShutdownException
 from rclpy.expand_topic_name import expand_topic_name
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -43,7 +40,7 @@ from rclpy.validate_full_topic_name import validate_full_topic_name
 
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
 
-from formation_control.ros import exit_report
+from formation_control.ros import runtime
 from formation_control.bag import (
     BagWriter, COMPRESSIONS, get_message_class, qos_profile, qos_profiles_yaml)
 from formation_control.core.interfaces import CLOCK_TOPIC
@@ -56,7 +53,7 @@ _DURABILITY = {0: 'system_default', 1: 'transient_local', 2: 'volatile', 4: 'bes
 _LIVELINESS = {0: 'system_default', 1: 'automatic', 3: 'manual_by_topic', 5: 'best_available'}
 
 
-class RecorderError(Exception):
+class RecorderError(runtime.StartError):
     """A configuration problem that stops the recorder before it records anything."""
 
 
@@ -246,7 +243,7 @@ class Recorder(Node):
             self._write_failed(exc)
 
     def _write_failed(self, exc: OSError) -> None:
-        """Note the first failed write (a full disk): main() stops the recorder at once."""
+        """Note the first failed write (a full disk): stop_code() stops the recorder at once."""
         if self.write_error is None:
             self.write_error = exc
 
@@ -289,7 +286,35 @@ class Recorder(Node):
         except (IndexError, struct.error):
             pass
 
-    # -- shutting down -----------------------------------------------------------------------
+    # -- shutting down (hooks of formation_control.ros.runtime.run) --------------------------
+    def stop_code(self):
+        """Return 1 (and log why) once a write failed, else None: the runtime stops then."""
+        if self.write_error is None:
+            return None
+        # logged first, while the failed chunk's room is free: the log is on the same disk
+        self.get_logger().error(self.write_error_line())
+        return 1
+
+    def finish(self) -> int:
+        """Drain the subscriptions, finalise the bag and log its lines; return the exit code.
+
+        Called once the executor let go of the node; a second SIGINT cannot interrupt it (the
+        runtime's handlers only ask the loop to end).
+        """
+        code = 0
+        logger = self.get_logger()
+        for line in self.close():
+            if line.startswith('ERROR: '):
+                logger.error(line[len('ERROR: '):])
+                code = 1
+            else:
+                logger.info(line)
+        return code
+
+    def exit_report(self):
+        """Return the recorder's exit figures once the bag is closed (else None)."""
+        return self.report
+
     def drain(self) -> int:
         """Record the messages that arrived but were not handed to a callback yet.
 
@@ -353,79 +378,9 @@ class Recorder(Node):
         return lines
 
 
-def _make_executor(context=None):
-    try:
-        from rclpy.experimental import EventsExecutor
-    except ImportError:  # an rclpy without it
-        from rclpy.executors import SingleThreadedExecutor
-        return SingleThreadedExecutor(context=context)
-    return EventsExecutor(context=context)
-
-
-def _ignore_sigint(signum, frame):
-    """Let rclpy's own SIGINT handler shut the context down; raise nothing here.
-
-    rclpy calls the Python handler after its own. The default one raises KeyboardInterrupt at
-    whatever line runs at that moment, which may be in the middle of a bag write.
-    """
-
-
 def main(args=None):
-    """Run the recorder until SIGINT or SIGTERM; return the exit code."""
-    previous = None
-    try:
-        previous = signal.signal(signal.SIGINT, _ignore_sigint)
-    except ValueError:  # not the main thread: keep Python's handler
-        pass
-    rclpy.init(args=args)
-    node = executor = None
-    code = 0
-    try:
-        node = Recorder()
-        executor = _make_executor(node.context)
-        executor.add_node(node)
-        # EventsExecutor: spin() and spin_once() without a timeout never run callbacks and
-        # block signal handlers in rclpy 7.1.6; spin_once with a timeout works.
-        while node.context.ok() and node.write_error is None:
-            try:
-                executor.spin_once(timeout_sec=0.1)
-            except Exception as exc:  # RCLError: the context went away in the middle
-                if isinstance(exc, ExternalShutdownException) or not node.context.ok():
-                    break
-                raise
-        if node.write_error is not None:
-            # first, while the failed chunk's room is free: the log is on the same disk
-            rclpy.logging.get_logger('recorder').error(node.write_error_line())
-            code = 1
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except RecorderError as exc:
-        rclpy.logging.get_logger('recorder').fatal(str(exc))
-        code = 1
-    finally:
-        if executor is not None:
-            try:
-                executor.shutdown()  # lets go of the node, so that destroy_node really does
-            except Exception:  # the context is already gone: nothing to shut down
-                pass
-        if node is not None:
-            try:
-                lines = node.close()
-            finally:
-                node.destroy_node()
-            logger = rclpy.logging.get_logger('recorder')
-            for line in lines:
-                if line.startswith('ERROR: '):
-                    logger.error(line[len('ERROR: '):])
-                    code = 1
-                else:
-                    logger.info(line)
-            if getattr(node, 'report', None) is not None:
-                exit_report.write(node.report)
-        rclpy.try_shutdown()
-        if previous is not None:
-            signal.signal(signal.SIGINT, previous)
-    return code
+    """Run the recorder until SIGINT or SIGTERM; return the exit code (1: the bag failed)."""
+    return runtime.run([Recorder], args, 'recorder')
 
 
 if __name__ == '__main__':

@@ -215,13 +215,30 @@ def limit(name, value):
     return float(value)
 
 
-def ranged(name, value, inclusive_low=False):
-    """Return ``value`` if it is within ``limits.RANGES[name]``, else raise ParameterError."""
+def ranged(name, value, inclusive_low=False, key=None):
+    """Return ``value`` if it is within ``limits.RANGES[key or name]``, else raise ParameterError.
+
+    ``key`` names the range when the parameter's name is not its key (``robot1.v_max``).
+    """
     from formation_control.core.limits import range_problem
-    problem = range_problem(name, value, inclusive_low)
+    problem = range_problem(key or name, value, inclusive_low)
     if problem:
         raise ParameterError(name, problem)
     return value
+
+
+def declare_ranged(node, name, default, description, *, key=None, inclusive_low=False,
+                   **desc):
+    """Declare a number whose range is ``limits.RANGES[key or name]``; return it, checked.
+
+    The range goes into the descriptor (``ros2 param describe`` shows it) and its refusal
+    names the parameter with the range and unit (``ranged``).
+    """
+    from formation_control.core.limits import RANGES
+    lo, hi, _ = RANGES[key or name]
+    value = declare(node, name, default, description, lo=lo, hi=hi,
+                    check=lambda v: ranged(name, v, inclusive_low, key), **desc)
+    return ranged(name, value, inclusive_low, key)
 
 
 def refuse_clock_change(params):

@@ -120,8 +120,12 @@ def _recorder_args(output, *params):
     return args
 
 
-def _run(tmp_path, processes, domain, stop_signal, *params):
-    """Record one publisher run; return (recorder exit code, its output, the bag path)."""
+def _run(tmp_path, processes, domain, stop_signal, *params, then=()):
+    """Record one publisher run; return (recorder exit code, its output, the bag path).
+
+    ``then``: signals sent over and over, every 2 ms, after ``stop_signal`` until the recorder
+    ends (a user pressing Ctrl-C again while the bag is finalised).
+    """
     env = run_env(domain)
     script = tmp_path / 'publisher.py'
     script.write_text(PUBLISHER)
@@ -140,6 +144,14 @@ def _run(tmp_path, processes, domain, stop_signal, *params):
     assert 'MATCHED' in pub_out and 'DONE' in pub_out, pub_out
     assert recorder.poll() is None, recorder.communicate()[0]
     os.killpg(recorder.pid, stop_signal)
+    deadline = time.monotonic() + 30
+    while then and recorder.poll() is None and time.monotonic() < deadline:
+        for signum in then:
+            try:
+                os.killpg(recorder.pid, signum)
+            except ProcessLookupError:
+                break
+        time.sleep(0.002)
     try:
         rec_out, _ = recorder.communicate(timeout=60)
     except subprocess.TimeoutExpired:
@@ -191,6 +203,19 @@ def test_sigint_records_every_message_of_every_topic(tmp_path, processes):
     topics, clock = _check_bag(output, TYPES)
     assert {t.name for t in topics} >= set(TYPES)  # everything, /rosout etc. too
     assert all(start <= m.log_time_ns <= time.time_ns() for m in clock)  # system time
+    for topic in TYPES:
+        assert f'{topic}: {N} messages' in out, out
+
+
+def test_further_signals_during_the_shutdown_do_not_cut_the_bag_short(tmp_path, processes,
+                                                                      domain_id):
+    # SIGINT, then SIGINT and SIGTERM every 2 ms until it exits: the signals only ask the
+    # runtime's loop to end, so the drain and the bag's summary and metadata.yaml are complete
+    code, out, output = _run(tmp_path, processes, domain_id, signal.SIGINT,
+                             then=(signal.SIGINT, signal.SIGTERM))
+    assert code == 0, out
+    assert 'Traceback' not in out and 'KeyboardInterrupt' not in out, out
+    _check_bag(output, TYPES)
     for topic in TYPES:
         assert f'{topic}: {N} messages' in out, out
 

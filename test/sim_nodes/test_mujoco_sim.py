@@ -221,4 +221,4 @@ def test_bad_parameters_exit_2_naming_the_parameter(tmp_path, bad, name, domain_
         sim.stop()
     err = sim.err_path.read_text()
     assert name in err and 'Traceback' not in err + sim.out_path.read_text(), err
-    assert len([line for line in err.splitlines() if 'error' in line]) == 1, err
+    assert len([line for line in err.splitlines() if 'error' in line.lower()]) == 1, err

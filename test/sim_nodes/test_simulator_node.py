@@ -446,4 +446,4 @@ def test_bad_parameters_exit_2_naming_the_parameter(tmp_path, sims, bad, name, d
     err = sim.err_path.read_text()
     assert name in err, err
     assert 'Traceback' not in err + sim.out_path.read_text()
-    assert len([line for line in err.splitlines() if 'error' in line]) == 1, err
+    assert len([line for line in err.splitlines() if 'error' in line.lower()]) == 1, err
