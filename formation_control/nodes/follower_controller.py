@@ -29,22 +29,20 @@ import math
 import sys
 import time
 
-from rcl_interfaces.msg import ParameterType, SetParametersResult
-from rclpy.node import Node
+from rcl_interfaces.msg import ParameterType
 from rclpy.validate_topic_name import validate_topic_name
 
-from formation_control.ros import conversions, odometry, qos, robot_node, runtime
-from formation_control.ros.parameters import (coerce_parameters, declare, declare_gains, finite,
-                                              gain_value, INF, limit, ranged)
-from formation_control.ros.command_output import CommandOutput, declare_command_parameters
 from formation_control.controllers import CONTROLLERS, make_controller, ParameterError
+from formation_control.core import limits
 from formation_control.core.follower import Follower
 from formation_control.core.geometry import RobotMeasurement
-from formation_control.core.interfaces import NS_PER_S
-from formation_control.core import limits
+from formation_control.ros import conversions, odometry, qos, runtime
+from formation_control.ros.command_output import declare_command_parameters
+from formation_control.ros.parameters import (declare, declare_gains, finite, gain_value, INF,
+                                              ranged)
+from formation_control.ros.robot_node import RobotNode
 
 NODE_NAME = 'follower_controller'
-MODES = ('lockstep', 'realtime')
 FORMATION_TOPICS = ('measured', 'desired', 'error', 'sliding', 'disturbance_estimate')
 SATURATION_TOPIC = 'formation/saturation'
 # lockstep: a stamp of ours re-sent this many times without the leader's odometry → brake
@@ -86,19 +84,11 @@ def error_percentiles(histogram, period_ns, fractions, bin_ns=PERIOD_BIN_NS):
                                  fractions)
 
 
-def _odometry_type():
-    from nav_msgs.msg import Odometry
-    return Odometry
-
-
-class FollowerNode(Node):
+class FollowerNode(RobotNode):
     """The follower_controller node (module docstring)."""
 
     NODE_NAME = NODE_NAME
-
-    def __init__(self, **kwargs):
-        super().__init__(NODE_NAME, **kwargs)
-        runtime.configure(self, self._configure)
+    ROLE = 'follower'
 
     # --- set-up ----------------------------------------------------------------------------
     def _configure(self):
@@ -134,42 +124,21 @@ class FollowerNode(Node):
                                                f'(known: {", ".join(CONTROLLERS)})')
         self._spec = CONTROLLERS[kind].spec
         gains = declare_gains(self, CONTROLLERS[kind])
-        period = d(self, 'control_period', 0.01, 'control period T (s)', read_only=True,
-                   lo=0.0, hi=INF, check=lambda v: finite('control_period', v, 0.0))
+        clock_from_odom = self._declare_common()
+        mode = self.mode
         radius = d(self, 'robot_radius', 0.05, 'reference-point offset r (m)',
                    read_only=True, lo=0.0, hi=INF,
                    check=lambda v: finite('robot_radius', v, 0.0))
-        a_max = d(self, 'a_max', limits.DEFAULT_CONTROLLER_LIMITS[0], 'the law\'s acceleration '
-                  'limit (m/s^2, > 0; default 4 x the base\'s, doc/realtime_safety.md)',
-                  lo=0.0, hi=INF, check=lambda v: limit('a_max', v))
-        beta_max = d(self, 'beta_max', limits.DEFAULT_CONTROLLER_LIMITS[1], 'the law\'s angular '
-                     'acceleration limit (rad/s^2, > 0; default 4 x the base\'s)', lo=0.0,
-                     hi=INF, check=lambda v: limit('beta_max', v))
+        a_max = self._declare_limit('a_max', limits.DEFAULT_CONTROLLER_LIMITS[0], 'the law\'s '
+                                    'acceleration limit (m/s^2, > 0; default 4 x the base\'s, '
+                                    'doc/realtime_safety.md)')
+        beta_max = self._declare_limit('beta_max', limits.DEFAULT_CONTROLLER_LIMITS[1], 'the '
+                                       'law\'s angular acceleration limit (rad/s^2, > 0; '
+                                       'default 4 x the base\'s)')
         interface, v_max, omega_max = declare_command_parameters(self)
-        self._limits = limits.RobotLimits(v_max, omega_max)
-        odom_timeout = d(self, 'odom_timeout', 0.5, 'odometry older than this (s) is stale '
-                         '(realtime: brake)', lo=0.0, hi=INF,
-                         check=lambda v: finite('odom_timeout', v, 0.0))
         l_min = d(self, 'l_min', 0.02, 'brake when l falls below this (m)', lo=0.0,
                   hi=INF)
-        mode = d(self, 'mode', 'lockstep', 'time mode: lockstep | realtime', read_only=True)
-        clock_from_odom = d(self, 'clock_from_odom', False, 'lockstep with use_sim_time: take '
-                            'the ROS time from odometry stamps (= /clock of the step) instead of '
-                            'subscribing to /clock', read_only=True)
-        world = d(self, 'world_frame', 'world', 'expected header.frame_id of odometry',
-                  read_only=True)
-        if mode not in MODES:
-            raise ParameterError('mode', f'must be lockstep or realtime, got {mode!r}')
-        if not world:
-            raise ParameterError('world_frame', 'must not be empty')
-        period = finite('control_period', period, 0.0)
-        self.period_ns = int(round(period * 1e9))
-        if self.period_ns <= 0:
-            raise ParameterError('control_period', f'must be at least 1 ns, got {period!r}')
-        self._odom_timeout_ns = int(ranged('odom_timeout', finite(
-            'odom_timeout', odom_timeout, 0.0)) * 1e9)
         ranged('desired_l', l_d)
-        ranged('control_period', period)
         l_min = finite('l_min', l_min, 0.0, strict=False)
         try:
             controller = make_controller(kind, self.period_ns / 1e9, radius, gains,
@@ -185,13 +154,9 @@ class FollowerNode(Node):
         schedule = self._declare_schedule()
         self.follower = Follower(controller, (l_d, psi_d), l_min=l_min,
                                  transition_time=transition, schedule=schedule)
-        self.mode = mode
-        self.world_frame = world
 
         # --- state
-        self._reader = odometry.OdometryReader(world)
-        self._frames = odometry.declare_odom_frames(self, world)
-        self._throttle = robot_node.Throttle(2.0)
+        self._setup_robot(interface, v_max, omega_max, controller.a_max, controller.beta_max)
         self._own = None          # latest OdometrySample of this robot
         self._own_meas = None
         self._own_problem = None  # why the latest own odometry cannot be used (or None)
@@ -201,18 +166,10 @@ class FollowerNode(Node):
         self._lead_problem = None
         self._own_raw = None      # realtime: newest own odometry bytes, parsed at the next tick
         self._lead_raw = None     # realtime: newest leader odometry bytes, likewise
-        self._done_ns = None      # stamp of the last command (computed or braking)
-        self._cpu0 = None         # process CPU time at the first step
-        self.steps = 0            # controller steps taken
-        self.brakes = 0           # braking commands sent
-        self.commands_sent = 0    # cmd_accel messages published (steps, brakes, re-sends)
         self.saturated = 0        # saturation messages published (= clipped controller steps)
         self._sat_seen = 0        # the controller's saturation_count at the last step
         self._lead_cmd_ns = None  # realtime: monotonic time of the leader's last command
         self._backwards = 0       # lockstep: consecutive own stamps behind the last step
-        self.refused = 0          # odometry messages refused (stamp ahead, implausible)
-        self._trusted = None      # own measurement of the last controller step
-        self._silent = False      # realtime: stopped commanding (no odometry for long)
         self._tick_ns = None      # realtime: monotonic time of the last timer tick
         self._periods = array('L', bytes(array('L').itemsize * (PERIOD_BINS + 1)))
         self._first_tick_ns = None
@@ -220,9 +177,6 @@ class FollowerNode(Node):
         self._latency = array('L', bytes(array('L').itemsize * (PERIOD_BINS + 1)))
 
         # --- interfaces
-        base = f'{robot}/base_link' if robot else 'base_link'
-        self._out = CommandOutput(self, interface, base, self.period_ns / 1e9, v_max,
-                                  omega_max, controller.a_max, controller.beta_max)
         self._vectors = [conversions.vector_writer('') for _ in FORMATION_TOPICS]
         from geometry_msgs.msg import AccelStamped, Vector3Stamped
         self._formation_pubs = [
@@ -231,20 +185,14 @@ class FollowerNode(Node):
         # one message per clipped controller step: x, y = 1 if a, β hit its limit, z = count
         self._sat_pub = self.create_publisher(Vector3Stamped, SATURATION_TOPIC, qos.STATE_QOS)
         self._sat_writer = conversions.vector_writer('')
-        odom = _odometry_type()
         odom_qos = odometry.declare_odom_qos(self, mode)
         if mode == 'lockstep':
             own_cb, lead_cb = self._on_own_lockstep, self._on_leader_lockstep
         else:
             own_cb, lead_cb = self._keep_own_raw, self._keep_leader_raw
-        self._own_sub = self.create_subscription(
-            odom, 'odom', own_cb, odom_qos, raw=True,
-            event_callbacks=odometry.odom_events(self, 'odom'))
-        self._lead_sub = self.create_subscription(
-            odom, leader_topic, lead_cb, odom_qos, raw=True,
-            event_callbacks=odometry.odom_events(self, leader_topic))
-        self._stamp_clock = odometry.StampClock.attach(self) \
-            if mode == 'lockstep' and clock_from_odom else None
+        self._own_sub = self._subscribe_odom('odom', own_cb, odom_qos)
+        self._lead_sub = self._subscribe_odom(leader_topic, lead_cb, odom_qos)
+        self._stamp_clock = self._attach_stamp_clock(clock_from_odom)
         self._timer = None
         self._lead_cmd_sub = None
         if mode == 'realtime':
@@ -254,9 +202,7 @@ class FollowerNode(Node):
             self._lead_cmd_sub = self.create_subscription(
                 AccelStamped, f'/{leader}/cmd_accel', self._on_leader_command, qos.INPUT_QOS,
                 raw=True)
-        self.add_pre_set_parameters_callback(lambda ps: coerce_parameters(self, ps))
-        self.add_on_set_parameters_callback(self._validate_parameters)
-        self.add_post_set_parameters_callback(self._apply_parameters)
+        self._install_parameter_callbacks()
         self.get_logger().info(
             f'{kind} follower of {leader_topic} ({mode}, {interface}, '
             f'T = {self.period_ns / 1e9:g} s, '
@@ -290,12 +236,8 @@ class FollowerNode(Node):
         ``published`` holds every topic with the number of messages this node published on
         it: what a recorder of the run must hold.
         """
-        report = {'node': self.get_fully_qualified_name(), 'role': 'follower',
-                  'steps': self.steps, 'braking_commands': self.brakes,
-                  'odometry_refused': self.refused,
-                  'saturated_steps': self.follower.controller.saturation_count}
-        if self._cpu0 is not None and self.steps > 1:
-            report['cpu_per_step_us'] = (time.process_time() - self._cpu0) / (self.steps - 1) * 1e6
+        report = super().exit_report()
+        report['saturated_steps'] = self.follower.controller.saturation_count
         ticks = sum(self._periods)
         if ticks:
             p50, p99, p100 = period_percentiles(self._periods, (0.5, 0.99, 1.0))
@@ -307,21 +249,17 @@ class FollowerNode(Node):
         if measured:
             l50, l99 = period_percentiles(self._latency, (0.5, 0.99))
             report['latency_s'] = {'p50': l50, 'p99': l99, 'count': measured}
-        ns = self.get_namespace().rstrip('/')
-        counts = self._out.counts(ns)
-        counts += [(f'{ns}/formation/{name}', self.steps) for name in FORMATION_TOPICS]
-        counts.append((f'{ns}/{SATURATION_TOPIC}', self.saturated))
-        report['published'] = dict(counts)
         return report
 
-    def summary(self, report=None):
-        """Return the exit log line: the exit report in words."""
-        r = self.exit_report() if report is None else report
-        text = (f'{r["steps"]} controller steps, {r["braking_commands"]} braking commands, '
-                f'{r["odometry_refused"]} odometry messages refused, '
-                f'{r["saturated_steps"]} saturated steps')
-        if 'cpu_per_step_us' in r:
-            text += f', {r["cpu_per_step_us"]:.0f} µs process CPU per step'
+    def _published(self, namespace):
+        return ([(f'{namespace}/formation/{name}', self.steps) for name in FORMATION_TOPICS]
+                + [(f'{namespace}/{SATURATION_TOPIC}', self.saturated)])
+
+    def _summary_text(self, r):
+        return super()._summary_text(r) + f', {r["saturated_steps"]} saturated steps'
+
+    def _summary_timing(self, r):
+        text = ''
         if 'period_s' in r:
             p, e = r['period_s'], r['period_error_s']
             text += (f', control period p50 {p["p50"] * 1e3:.1f} ms, p99 {p["p99"] * 1e3:.1f} '
@@ -332,65 +270,14 @@ class FollowerNode(Node):
             lat = r['latency_s']
             text += (f', odometry-to-command latency p50 {lat["p50"] * 1e3:.2f} ms, p99 '
                      f'{lat["p99"] * 1e3:.2f} ms ({lat["count"]} steps)')
-        return text + '; published: ' + ', '.join(f'{t} {n}' for t, n in r['published'].items())
+        return text
 
     # --- helpers ---------------------------------------------------------------------------
-    def _warn(self, key, text):
-        if self._throttle(key):
-            self.get_logger().warning(text)
-
     def _on_leader_command(self, data):
         self._lead_cmd_ns = time.monotonic_ns()
 
-    def _ahead(self, stamp, who):
-        """Return True (and warn) if ``stamp`` is too far ahead of this node's clock.
-
-        Realtime: the system clock. Lockstep: the later of the ROS clock and the last step;
-        before either exists there is no evidence to judge by, and the stamp is taken.
-        """
-        now = self.get_clock().now().nanoseconds
-        if self.mode == 'lockstep':
-            now = max(now, self._done_ns or 0)
-            if now == 0:
-                return False
-        problem = limits.stamp_problem(stamp, now)
-        if problem is None:
-            return False
-        self.refused += 1
-        self._warn(f'ahead-{who}', f'ignoring {who} odometry: {problem}')
-        return True
-
-    def _read(self, data, who):
-        try:
-            sample = self._reader.read(data)
-        except ValueError as exc:
-            self._warn(f'bad-{who}', f'ignoring {who} odometry: {exc}')
-            return None
-        if self._ahead(sample.stamp_ns, who):
-            return None
-        sample = odometry.in_common_frame(sample, self._frames)
-        if not sample.frame_ok:
-            self._warn(f'frame-{who}', f'{who} odometry has frame_id {sample.frame_id!r}, '
-                                       f'expected {self.world_frame!r}: braking')
-        return sample
-
-    def _publish_command(self, stamp, a, b, meas, braking=False, cache=True):
-        self.commands_sent += 1
-        v, w = (None, None) if meas is None else (meas.v, meas.omega)
-        self._out.send(stamp, a, b, v, w, braking, cache)
-
-    def _republish(self):
-        self.commands_sent += 1
-        self._out.resend()
-
-    def _brake(self, stamp, meas, reason, cache=True):
-        if meas is None:
-            a = b = 0.0
-        else:
-            a, b = self.follower.brake(meas)
-        self.brakes += 1
-        self._publish_command(stamp, a, b, meas, True, cache)
-        self._warn(robot_node.warning_key(reason), f'braking: {reason}')
+    def _brake_command(self, meas):
+        return self.follower.brake(meas)
 
     def _step(self, stamp, dt=None):
         """Step the controller with the held pair (both usable) and publish everything.
@@ -400,12 +287,7 @@ class FollowerNode(Node):
         fol = self.follower
         own, lead = self._own_meas, self._lead_meas
         if own.is_finite() and lead.is_finite():   # (non-finite: Follower.command brakes)
-            problem = limits.measurement_problem(own, self._limits) or \
-                limits.measurement_problem(lead, self._limits)
-            if problem is not None:
-                # brake from the latest velocity that can be trusted: the measurement of the
-                # last step (an absurd message's velocity is no evidence)
-                self._brake(stamp, self._trusted, problem)
+            if self._refuse_implausible(stamp, own, lead):
                 return
         a, b, problem = fol.command(self._lead_meas, self._own_meas, stamp / 1e9, dt)
         self._publish_command(stamp, a, b, self._own_meas, problem is not None)
@@ -413,10 +295,7 @@ class FollowerNode(Node):
             self.brakes += 1
             self._warn('cmd-' + problem.split()[0], f'braking: {problem}')
             return
-        if self._cpu0 is None:
-            self._cpu0 = time.process_time()
-        self._trusted = own
-        self.steps += 1
+        self._stepped(own)
         fs = fol.state
         ctrl = fol.controller
         # the reference the law tracked at t (idempotent for the t just stepped)
@@ -565,21 +444,10 @@ class FollowerNode(Node):
                 self.get_logger().info(f'waiting for odometry on {self._own_sub.topic_name}')
             return
         now = self.get_clock().now().nanoseconds
-        age = now - own.stamp_ns
-        timeout = self._odom_timeout_ns
-        if age > timeout:
-            # Brake on the last known velocity for as long as that takes to stop (1/k s),
-            # then send one zero command and stop commanding until odometry comes back: a
-            # stale v must not drive the robot backwards, and nothing piles up for a
-            # simulator (or robot driver) that is gone.
-            if age <= timeout + NS_PER_S / robot_node.BRAKE_GAIN:
-                self._brake(now, self._own_meas, f'own odometry is {age / 1e9:.3f} s old')
-            elif not self._silent:
-                self._silent = True
-                self._brake(now, None, f'no odometry for {age / 1e9:.3f} s: stopped '
-                                       f'commanding until {self._own_sub.topic_name} comes back')
+        if self._brake_if_stale(now, own.stamp_ns, self._own_meas, 'own odometry',
+                                self._own_sub.topic_name):
             return
-        self._silent = False
+        timeout = self._odom_timeout_ns
         lead_cmd = self._lead_cmd_ns
         if lead_cmd is not None and tick - lead_cmd > timeout:
             self._brake(own.stamp_ns, self._own_meas,
@@ -618,56 +486,34 @@ class FollowerNode(Node):
                           PERIOD_BINS)] += 1
 
     # --- parameters --------------------------------------------------------------------------
-    def _check_parameters(self, params):
-        """Return {name: value} of the changes ``params`` ask for; ParameterError if invalid."""
-        out = {}
-        gains = {}
-        for p in params:
-            name, value = p.name, p.value
-            if name.startswith('gains.'):
-                key = name[len('gains.'):]
-                if key not in self._spec:
-                    raise ParameterError(name, 'unknown gain of this controller')
-                gains[key] = gain_value(self._spec[key][0], value)
-            elif name == 'desired_l':
-                out[name] = ranged(name, finite(name, value, 0.0))
-            elif name == 'desired_psi':
-                out[name] = finite(name, value)
-            elif name in ('a_max', 'beta_max', 'v_max', 'omega_max'):
-                out[name] = limit(name, value)
-            elif name == 'odom_timeout':
-                out[name] = ranged(name, finite(name, value, 0.0))
-            elif name == 'l_min':
-                out[name] = ranged(name, finite(name, value, 0.0, strict=False),
-                                   inclusive_low=True)
-            elif name == 'transition_time':
-                out[name] = ranged(name, finite(name, value, 0.0))
-            elif name == 'use_sim_time':
-                raise ParameterError(name, 'cannot be changed on a running node (set it at '
-                                           'start)')
-        if gains:
+    def _check_parameter(self, name, value, out):
+        if name.startswith('gains.'):
+            key = name[len('gains.'):]
+            if key not in self._spec:
+                raise ParameterError(name, 'unknown gain of this controller')
+            out.setdefault('gains', {})[key] = gain_value(self._spec[key][0], value)
+        elif name == 'desired_l':
+            out[name] = ranged(name, finite(name, value, 0.0))
+        elif name == 'desired_psi':
+            out[name] = finite(name, value)
+        elif name == 'l_min':
+            out[name] = ranged(name, finite(name, value, 0.0, strict=False),
+                               inclusive_low=True)
+        elif name == 'transition_time':
+            out[name] = ranged(name, finite(name, value, 0.0))
+
+    def _checked(self, out):
+        if 'gains' in out:           # the relations between gains, with the unchanged ones
             ctrl = self.follower.controller
             merged = dict(ctrl.params)
-            merged.update(gains)
+            merged.update(out['gains'])
             try:
                 ctrl.validate(merged)
             except ParameterError as exc:
                 raise ParameterError(f'gains.{exc.name}', exc.reason) from None
-            out['gains'] = gains
         return out
 
-    def _validate_parameters(self, params):
-        try:
-            self._check_parameters(params)
-        except ParameterError as exc:
-            return SetParametersResult(successful=False, reason=f'{exc.name}: {exc.reason}')
-        return SetParametersResult(successful=True)
-
-    def _apply_parameters(self, params):
-        try:
-            changes = self._check_parameters(params)
-        except ParameterError:   # cannot happen: validated before
-            return
+    def _apply(self, changes):
         fol = self.follower
         ctrl = fol.controller
         if 'gains' in changes:
@@ -679,16 +525,10 @@ class FollowerNode(Node):
             ctrl.a_max = changes['a_max']
         if 'beta_max' in changes:
             ctrl.beta_max = changes['beta_max']
-        self._out.set_limits(**{k: v for k, v in changes.items()
-                                if k in ('a_max', 'beta_max', 'v_max', 'omega_max')})
-        if 'odom_timeout' in changes:
-            self._odom_timeout_ns = int(changes['odom_timeout'] * 1e9)
         if 'l_min' in changes:
             fol.l_min = changes['l_min']
         if 'transition_time' in changes:
             fol.transition_time = changes['transition_time']
-        if changes:
-            self.get_logger().info('parameters changed: ' + ', '.join(p.name for p in params))
 
 
 def _robots_argument(args):
