@@ -10,7 +10,7 @@ Time: ``stamp_ns(sec, nanosec) = sec * 1_000_000_000 + nanosec`` (integers), t =
 
 import struct
 
-from rclpy.serialization import deserialize_message, serialize_message
+from rclpy.serialization import deserialize_message
 
 from formation_control.core.interfaces import NS_PER_S
 
@@ -56,9 +56,9 @@ class StampedDoublesWriter:
             got = deserialize_message(self.pack(1_234_567_890_123, *probe), self.msg_type)
         except Exception:  # noqa: B902
             return False
-        want = self.message(1_234_567_890_123, *probe)
-        return (serialize_message(got) == serialize_message(want)
-                and got.header.frame_id == want.header.frame_id)
+        # field by field: rclpy's serializer leaves its alignment padding uninitialised, so
+        # two serializations of one message can differ in those bytes
+        return got == self.message(1_234_567_890_123, *probe)
 
     def pack(self, stamp, *values):
         """Return the serialized message with ``stamp`` (int ns) and ``values``."""
