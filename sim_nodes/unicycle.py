@@ -10,8 +10,18 @@ Model (doc/derivation.md §1), for one robot with effective input ũ = (I + Δ)u
 
 with e(θ) = (cos θ, sin θ) and J the rotation by +90°. A planar disturbance with a lateral
 component makes the robot slip sideways (``slip=True``, eq. (2) literally, six states
-x, y, θ, ẋ, ẏ, ω). With ``slip=False`` the planar disturbance is projected on the heading and
-the robot keeps the rolling constraint (five states x, y, θ, v, ω with v̇ = ã + π_xy·e(θ)).
+x, y, θ, ẋ, ẏ, ω). Eq. (2) has no lateral friction: the lateral speed v⊥ = ṗ·e⊥(θ) integrates
+the sideways disturbance, v̇⊥ = π_xy·e⊥(θ), without bound, and once |v⊥| exceeds the speed of
+the follower's reference point its heading (the formation's internal dynamics) has no
+equilibrium and it turns round (doc/derivation.md §1, §4). ``slip_time`` τ (s) adds the tyres'
+lateral friction, a viscous −v⊥/τ along e⊥(θ):
+
+    p̈ = ã e(θ) + ω J ṗ + π_xy − (v⊥/τ) e⊥(θ),    so  v̇⊥ = π_xy·e⊥(θ) − v⊥/τ,
+
+which bounds |v⊥| by τ max|π_xy·e⊥|. τ = inf (the default here) is eq. (2) literally, bit for
+bit; scenarios default to 0.5 s (formation_control.core.scenario). With ``slip=False`` the
+planar disturbance is projected on the heading and the robot keeps the rolling constraint
+(five states x, y, θ, v, ω with v̇ = ã + π_xy·e(θ)).
 
 The kinematic model (``model='kinematic'``) takes velocity commands (v_c, ω_c): a base whose
 own wheel-speed loop tracks them, ideally (``velocity_lag`` τ = 0: v = v_c, ω = ω_c over the
@@ -76,7 +86,7 @@ class UnicycleRobot:
 
     def __init__(self, x=0.0, y=0.0, theta=0.0, v=0.0, omega=0.0, v_lat=0.0,
                  fluctuation=(0.0, 0.0), disturbance=None, slip=True, model='dynamic',
-                 velocity_lag=0.0):
+                 velocity_lag=0.0, slip_time=math.inf):
         if model not in ('dynamic', 'kinematic'):
             raise ValueError(f"model must be 'dynamic' or 'kinematic', got {model!r}")
         if not (math.isfinite(velocity_lag) and velocity_lag >= 0.0):
@@ -84,6 +94,11 @@ class UnicycleRobot:
         self.model = model
         self.velocity_lag = float(velocity_lag)
         self.slip = bool(slip)
+        if not slip_time > 0.0:
+            raise ValueError(f'slip_time must be > 0 (inf: no friction), got {slip_time!r}')
+        self.slip_time = float(slip_time)
+        # the lateral friction rate 1/τ (1/s); 0 is eq. (2) literally
+        self.slip_friction = 1.0 / self.slip_time
         self.fluctuation = (float(fluctuation[0]), float(fluctuation[1]))
         self.disturbance = disturbance if disturbance is not None else Disturbance()
         c, s = math.cos(theta), math.sin(theta)
@@ -119,7 +134,10 @@ class UnicycleRobot:
         a = (1.0 + eps_a) * command[0]
         b = (1.0 + eps_b) * command[1]
         if self.slip:
-            self.state = self._rk4_slip(self.state, a, b, t0, h, substeps)
+            if self.slip_friction:
+                self.state = self._rk4_slip_friction(self.state, a, b, t0, h, substeps)
+            else:
+                self.state = self._rk4_slip(self.state, a, b, t0, h, substeps)
             return
         x, yy, th, vx, vy, w = self.state
         y = (x, yy, th, vx * math.cos(th) + vy * math.sin(th), w)
@@ -171,6 +189,55 @@ class UnicycleRobot:
             sd = sin(wd * (t0 + (j + 1) * h) + ph)
             ax4 = a * cos(th4) - w4 * vy4 + (dox + dax * sd)
             ay4 = a * sin(th4) + w4 * vx4 + (doy + day * sd)
+            aw4 = b + (dot + dat * sd)
+            x += sixth * (vx + 2.0 * vx2 + 2.0 * vx3 + vx4)
+            y += sixth * (vy + 2.0 * vy2 + 2.0 * vy3 + vy4)
+            th += sixth * (w + 2.0 * w2 + 2.0 * w3 + w4)
+            vx += sixth * (ax1 + 2.0 * ax2 + 2.0 * ax3 + ax4)
+            vy += sixth * (ay1 + 2.0 * ay2 + 2.0 * ay3 + ay4)
+            w += sixth * (aw1 + 2.0 * aw2 + 2.0 * aw3 + aw4)
+        return x, y, th, vx, vy, w
+
+    def _rk4_slip_friction(self, state, a, b, t0, h, substeps):
+        """RK4 of eq. (2) with the lateral friction −(v⊥/τ) e⊥(θ), unrolled as ``_rk4_slip``.
+
+        With c = 1/τ and v⊥ = −ẋ sin θ + ẏ cos θ: ẍ = ã cos θ − ω ẏ + π_x + c v⊥ sin θ,
+        ÿ = ã sin θ + ω ẋ + π_y − c v⊥ cos θ, ω̇ = β̃ + π_θ.
+        """
+        x, y, th, vx, vy, w = state
+        c = self.slip_friction
+        wd, ph, dax, day, dat, dox, doy, dot = self.disturbance.coefficients
+        cos, sin = math.cos, math.sin
+        half = 0.5 * h
+        sixth = h / 6.0
+        sd = sin(wd * t0 + ph)
+        for j in range(substeps):
+            t = t0 + j * h
+            ct, st = cos(th), sin(th)
+            f = c * (vy * ct - vx * st)
+            ax1 = a * ct - w * vy + (dox + dax * sd) + f * st
+            ay1 = a * st + w * vx + (doy + day * sd) - f * ct
+            aw1 = b + (dot + dat * sd)
+            th2, vx2, vy2, w2 = th + half * w, vx + half * ax1, vy + half * ay1, w + half * aw1
+            sd = sin(wd * (t + half) + ph)
+            px, py, pt = dox + dax * sd, doy + day * sd, dot + dat * sd
+            ct, st = cos(th2), sin(th2)
+            f = c * (vy2 * ct - vx2 * st)
+            ax2 = a * ct - w2 * vy2 + px + f * st
+            ay2 = a * st + w2 * vx2 + py - f * ct
+            aw2 = b + pt
+            th3, vx3, vy3, w3 = th + half * w2, vx + half * ax2, vy + half * ay2, w + half * aw2
+            ct, st = cos(th3), sin(th3)
+            f = c * (vy3 * ct - vx3 * st)
+            ax3 = a * ct - w3 * vy3 + px + f * st
+            ay3 = a * st + w3 * vx3 + py - f * ct
+            aw3 = b + pt
+            th4, vx4, vy4, w4 = th + h * w3, vx + h * ax3, vy + h * ay3, w + h * aw3
+            sd = sin(wd * (t0 + (j + 1) * h) + ph)
+            ct, st = cos(th4), sin(th4)
+            f = c * (vy4 * ct - vx4 * st)
+            ax4 = a * ct - w4 * vy4 + (dox + dax * sd) + f * st
+            ay4 = a * st + w4 * vx4 + (doy + day * sd) - f * ct
             aw4 = b + (dot + dat * sd)
             x += sixth * (vx + 2.0 * vx2 + 2.0 * vx3 + vx4)
             y += sixth * (vy + 2.0 * vy2 + 2.0 * vy3 + vy4)

@@ -61,7 +61,8 @@ def build_robot(scenario, name):
                          disturbance=Disturbance(d['amplitude'], d['frequency'], d['phase'],
                                                  d['offset']),
                          slip=scenario.slip, model='kinematic' if kinematic else 'dynamic',
-                         velocity_lag=getattr(scenario, 'velocity_lag', 0.0))
+                         velocity_lag=getattr(scenario, 'velocity_lag', 0.0),
+                         slip_time=getattr(scenario, 'slip_time', math.inf))
 
 
 def build_integrator(scenario, name):
@@ -112,6 +113,19 @@ def measure(state):
                             vx * c + vy * s, -vx * s + vy * c, w)
 
 
+def _lateral_friction(robot, meas):
+    """Return the lateral friction −(v⊥/τ) e⊥(θ) (m/s², world frame) of ``robot`` at ``meas``.
+
+    ``meas`` is its RobotMeasurement (θ, v⊥); (0, 0) for a robot without it (no slip,
+    kinematic, MuJoCo or τ = inf).
+    """
+    c = getattr(robot, 'slip_friction', 0.0)
+    if not c or not robot.slip or robot.model != 'dynamic':
+        return 0.0, 0.0
+    f = c * meas.v_lat
+    return f * sin(meas.theta), -f * cos(meas.theta)
+
+
 def lumped_disturbance(fs, u_k, u_i, robot_k, robot_i, t):
     """Return the true d_ℓ = ÿ − G u_k = G Δ_k u_k + L̃ ũ_i + F + P at t (doc/derivation.md §7).
 
@@ -126,6 +140,12 @@ def lumped_disturbance(fs, u_k, u_i, robot_k, robot_i, t):
     ui2 = (1.0 + robot_i.fluctuation[1]) * u_i[1]
     pi_x, pi_y, pi_t = robot_i.disturbance(t)
     pk_x, pk_y, pk_t = robot_k.disturbance(t)
+    if getattr(robot_i, 'slip_friction', 0.0) or getattr(robot_k, 'slip_friction', 0.0):
+        # the lateral friction −(v⊥/τ) e⊥(θ) is a planar force like π_xy (unicycle.py)
+        fx, fy = _lateral_friction(robot_i, fs.leader)
+        pi_x, pi_y = pi_x + fx, pi_y + fy
+        fx, fy = _lateral_friction(robot_k, fs.follower)
+        pk_x, pk_y = pk_x + fx, pk_y + fy
     cg, sg, r, length = fs.cos_gamma, fs.sin_gamma, fs.r, fs.l
     ca, sa = fs.cos_alpha, fs.sin_alpha
     # G ũ_k

@@ -139,6 +139,54 @@ def test_default_limits_follow_from_the_robot_and_the_paper_peaks_fit():
             assert np.abs(st[:, 5]).max() < limits.DEFAULT_OMEGA_MAX, (kind, name)
 
 
+def test_lateral_friction_damps_the_slip_at_the_rate_one_over_slip_time():
+    # no command, no disturbance: eq. (2) keeps v⊥ for ever, the friction decays it as
+    # v⊥(t) = v⊥(0) exp(−t/τ); a constant sideways push π⊥ settles it at v⊥ = τ π⊥
+    from sim_nodes.unicycle import Disturbance
+    tau, t_end = 0.5, 1.0
+    free = UnicycleRobot(0.0, 0.0, 0.3, v=0.2, v_lat=0.1)
+    damped = UnicycleRobot(0.0, 0.0, 0.3, v=0.2, v_lat=0.1, slip_time=tau)
+    for robot in (free, damped):
+        robot.step((0.0, 0.0), 0.0, t_end, 100)
+    states = (free.state, damped.state)
+    lateral = [-s[3] * math.sin(s[2]) + s[4] * math.cos(s[2]) for s in states]
+    assert lateral[0] == pytest.approx(0.1, rel=1e-12)
+    assert lateral[1] == pytest.approx(0.1 * math.exp(-t_end / tau), rel=1e-8)
+    forward = damped.state[3] * math.cos(0.3) + damped.state[4] * math.sin(0.3)
+    assert forward == pytest.approx(0.2, rel=1e-12)      # the friction is lateral only
+    push = UnicycleRobot(0.0, 0.0, 0.0, slip_time=tau,
+                         disturbance=Disturbance(offset=(0.0, 0.2, 0.0)))
+    push.step((0.0, 0.0), 0.0, 20 * tau, 1000)
+    assert push.state[4] == pytest.approx(tau * 0.2, rel=1e-6)
+
+
+def test_paper_followers_keep_their_heading_and_bodies_apart_beyond_30_s():
+    # The followers' heading is the formation's internal dynamics; it has an equilibrium only
+    # while the slip speed stays inside ±(speed of the reference point) (doc/derivation.md
+    # §4: robot3 −0.29 to +0.19 m/s). Without lateral friction v⊥ integrates the paper's
+    # sideways disturbance, reaches 0.55 m/s, the followers turn round and robot2's and
+    # robot3's bodies touch (centres 0.040 m apart at 50-60 s, 0.030 m at 109 s; offline,
+    # so with no load at all). With the default slip_time the slip is bounded by τ max|π⊥|.
+    from formation_control.core.closed_loop import simulate
+    sc = parse_scenario(dict(_paper_data(), duration=60.0))
+    assert sc.slip_time == limits.DEFAULT_SLIP_TIME
+    run = simulate(sc)
+    t = np.arange(sc.steps + 1) * sc.control_period
+    leader_heading = run.states['robot1'][:, 2]
+    bodies = 2 * limits.DEFAULT_BODY_RADIUS
+    for name in sc.followers:
+        st = run.states[name]
+        slip = np.abs(-st[:, 3] * np.sin(st[:, 2]) + st[:, 4] * np.cos(st[:, 2]))
+        amplitude = np.hypot(*sc.robots[name].disturbance['amplitude'][:2])
+        assert slip.max() <= sc.slip_time * amplitude, name     # |v⊥| ≤ τ max|π⊥|
+        turned = np.abs(np.angle(np.exp(1j * (st[:, 2] - leader_heading))))[t > 5.0]
+        assert turned.max() < math.pi / 2, name                  # never turned round
+    pairs = [(a, b) for i, a in enumerate(sc.robots) for b in list(sc.robots)[i + 1:]]
+    for a, b in pairs:
+        gap = np.hypot(*(run.states[a][:, :2] - run.states[b][:, :2]).T)
+        assert gap.min() > bodies, (a, b, gap.min())
+
+
 # --- DDS: a live follower under attack ----------------------------------------------------------
 
 rclpy = pytest.importorskip('rclpy', reason='the DDS tests need rclpy')
