@@ -314,16 +314,25 @@ def _loaded_realtime_run(launcher, tmp_path, duration, domain, scenario=PAPER):
     assert not run.unsafe, run.unsafe
     sim_log = (orch.run_dir() / 'logs' / 'unicycle_sim.log').read_text()
     assert '0 robot faults' in sim_log
+    stalls = re.search(r'(\d+) stalls', sim_log)
     for name, s in run.followers.items():
         e_l, e_psi = np.asarray(s.e_l), np.asarray(s.e_psi)
         assert np.all(np.isfinite(e_l)) and np.all(np.isfinite(e_psi)), name
         # converged: over the last 5 s the median error is that of a settled formation
         # (the paper's law settles to < 1 mm, < 5 mrad; a load kick decays within ~1 s)
-        tail = np.asarray(s.t) > s.t[-1] - 5.0
+        t = np.asarray(s.t)
+        tail = t > t[-1] - 5.0
+        late = t > 5.0                      # after the initial convergence (3.5 s)
         med_l, med_psi = np.median(np.abs(e_l[tail])), np.median(np.abs(e_psi[tail]))
-        print(f'{name}: median |e_l| {med_l * 1e3:.2f} mm, |e_psi| {med_psi * 1e3:.2f} mrad, '
-              f'max |e_l| {np.abs(e_l).max() * 1e3:.1f} mm over the run')
+        print(f'{name}: median |e_l| {med_l * 1e3:.2f} mm, |e_psi| {med_psi * 1e3:.2f} mrad '
+              f'over the last 5 s; max |e_l| {np.abs(e_l[late]).max() * 1e3:.1f} mm, '
+              f'|e_psi| {np.abs(e_psi[late]).max() * 1e3:.1f} mrad after 5 s; '
+              f'{stalls.group(1) if stalls else "?"} stalls; min distance '
+              f'{run.min_distance():.4f} m')
         assert med_l < 5e-3 and med_psi < 0.05, name
+        # bounded: a kick never takes a follower across its leader (|e_l| < l_d)
+        desired_l = run.scenario.robots[name].desired[0]
+        assert np.abs(e_l[late]).max() < desired_l, name
     return run
 
 
