@@ -185,9 +185,10 @@ class SmoothDitSmcNdob(DitSmcNdob):
     s / ‖s‖₁ → s / max(‖s‖₁, Φ₁ + Φ₂): inside the layer the law is linear in s with gain K/Φ
     (plus η), outside it is the paper's law. The command is then continuous in the state, so
     G⁻¹ no longer maps a ±K switching into ±K sin γ / r yaw accelerations (doc/derivation.md §6).
-    The width is proportional to the control period, Φ_K = layer_rate_K · T_c, so the sampled
-    loop gain T_c K/Φ = K/layer_rate is the same at every period (a fixed Φ tuned at 10 ms
-    chatters again at 20 ms, measured).
+    The width is proportional to the step's period, Φ_K = layer_rate_K · T (T the nominal
+    control period, or in realtime the measured time between the step's measurements), so the
+    sampled loop gain T K/Φ = K/layer_rate is the same at every period (a fixed Φ tuned at
+    10 ms chatters again at 20 ms, measured).
 
     Why a boundary layer and not super-twisting on the DIT surface: s enters ṡ through
     D J(ė0) with J = |ė0|^{a1−1}, which vanishes at ė0 = 0, so a second-order sliding law on s
@@ -205,11 +206,15 @@ class SmoothDitSmcNdob(DitSmcNdob):
 
     def _configure(self):
         super()._configure()
-        rate = self.params['layer_rate']
-        self._width = (rate[0] * self.period, rate[1] * self.period)
+        self._rate = self.params['layer_rate']
 
     def _switching(self, s1, s2):
-        w1, w2 = self._width
+        # Φ_K = layer_rate_K · T with T the step's period (the measured one in realtime): at
+        # the nominal width, steps 20 ms apart with 10 ms of latency (a loaded machine) make
+        # the layer's sampled loop unstable (column10: |e_l| 1.6 m, offline)
+        r1, r2 = self._rate
+        dt = self.dt
+        w1, w2 = r1 * dt, r2 * dt
         sw1 = max(-1.0, min(1.0, s1 / w1))
         sw2 = max(-1.0, min(1.0, s2 / w2))
         norm = max(abs(s1) + abs(s2), w1 + w2)

@@ -187,6 +187,58 @@ def test_paper_followers_keep_their_heading_and_bodies_apart_beyond_30_s():
         assert gap.min() > bodies, (a, b, gap.min())
 
 
+def _late_slow_loop(sc, period, latency, seconds):
+    """Step sc's robots offline as a loaded machine does; return {follower: Follower}.
+
+    The laws keep their nominal period (the scenario's) but step every ``period`` s, told
+    dt = ``period``, and each command reaches the base ``latency`` s late (the previous one
+    is applied until then), as in a realtime run whose follower steps every other tick.
+    """
+    from formation_control.core import closed_loop as cl
+    names = list(sc.robots)
+    robots = {n: cl.build_robot(sc, n) for n in names}
+    guards = {n: BaseGuard(robots[n], sc.robots[n].body) for n in names}
+    leaders = {n: cl.build_leader(sc, n) for n in sc.leaders}
+    followers = {n: cl.build_follower(sc, n) for n in sc.followers}
+    worst = {n: 0.0 for n in followers}
+    previous = None
+    for k in range(int(round(seconds / period))):
+        t = k * period
+        meas = {n: cl.measure(robots[n].state) for n in names}
+        u = {n: law.step(meas[n], t) for n, law in leaders.items()}
+        for n, fol in followers.items():
+            a, b, _ = fol.command(meas[sc.robots[n].leader], meas[n], t, period)
+            u[n] = (a, b)
+            if t > 5.0:                       # after the initial convergence
+                worst[n] = max(worst[n], abs(fol.controller.e[0]))
+        previous = previous or u
+        for n in names:
+            guards[n].step(guards[n].command(*previous[n]), t, latency, 1)
+            guards[n].step(guards[n].command(*u[n]), t + latency, period - latency, 1)
+        previous = u
+    return worst
+
+
+def test_smooth_law_layer_follows_the_measured_period():
+    # Steps 20 ms apart with 10 ms of latency (a loaded machine: column10's followers stepped
+    # at 80 Hz with a 20 ms p99 latency). With the boundary layer at its nominal width
+    # Φ = layer_rate · 10 ms, the layer's sampled loop gain doubles and robot3 diverged
+    # (|e_l| 1.7 m, 108 clipped steps); with Φ = layer_rate · dt it holds (7.7 mm measured).
+    sc = parse_scenario(dict(_paper_data(), duration=10.0)).with_controller(
+        'smooth_dit_smc_ndob')
+    worst = _late_slow_loop(sc, 0.02, 0.01, 10.0)
+    for name, e_l in worst.items():
+        # a settled formation's scale at this sampling (mm), far from a lost one (metres)
+        assert e_l < 0.02, (name, e_l)
+    # the nominal period is the old width bit for bit (lockstep, offline)
+    from formation_control.controllers import make_controller
+    law = make_controller('smooth_dit_smc_ndob', 0.01, 0.05)
+    law.dt = 0.01
+    assert law._switching(0.03, -0.5)[0] == 0.03 / (5.0 * 0.01)
+    law.dt = 0.02
+    assert law._switching(0.03, -0.5)[0] == 0.03 / (5.0 * 0.02)
+
+
 # --- DDS: a live follower under attack ----------------------------------------------------------
 
 rclpy = pytest.importorskip('rclpy', reason='the DDS tests need rclpy')
