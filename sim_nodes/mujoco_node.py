@@ -14,9 +14,9 @@ commands.
 
 Parameters beyond unicycle_sim's: ``base.<key>`` for every key of
 ``mujoco_base.DEFAULTS`` (geometry, masses, motor torque limit and servo gain, friction) and
-``physics_step`` (MuJoCo's timestep, s). ``model``, ``slip``, ``slip_time``, ``velocity_lag``, the
-fluctuations and ``integration_step`` do not apply (the dynamics are MuJoCo's); the planar
-disturbances act as a force and torque on the base.
+``physics_step`` (MuJoCo's timestep, s). ``model``, ``slip``, ``slip_damping``,
+``velocity_lag``, the fluctuations and ``integration_step`` do not apply (the dynamics are
+MuJoCo's); the planar disturbances act as a force and torque on the base.
 """
 
 import sys

@@ -186,11 +186,9 @@ class SimulatorParameters:
                                    fp_range=(0.0, 0.99))
         self.slip = d('slip', True, 'model lateral slip (eq. (2) literally); false: rolling '
                       'constraint, planar disturbance projected on the heading')
-        self.slip_time = d('slip_time', limits.DEFAULT_SLIP_TIME, 'time constant of the '
-                           'lateral friction (s): the slip speed decays as v_lat / slip_time',
-                           fp_range=limits.RANGES['slip_time'][:2])
-        if not self.slip_time > 0.0:
-            raise ConfigError('slip_time', f'must be > 0 s, got {self.slip_time!r}')
+        self.slip_damping = d('slip_damping', 0.0, 'lateral friction rate of the tyres (1/s): '
+                              'the slip speed decays as d(v_lat)/dt = -slip_damping * v_lat; 0: '
+                              'eq. (2) literally', fp_range=limits.RANGES['slip_damping'][:2])
         self.velocity_lag = d('velocity_lag', 0.0, 'kinematic robots: time constant of the '
                               'first-order lag from the commanded to the actual (v, omega) '
                               '(s, 0: ideal)', fp_range=(0.0, 1e6))

@@ -97,7 +97,7 @@ class SimulatorNode(SimulatorParameters, Node):
                                                           p['disturbance_phase'],
                                                           p['disturbance_offset']),
                                   slip=self.slip, model=model,
-                                  velocity_lag=self.velocity_lag, slip_time=self.slip_time)
+                                  velocity_lag=self.velocity_lag, slip_damping=self.slip_damping)
             # Kinematic robots keep their initial velocity until commanded; dynamic ones coast.
             initial_cmd = (float(p['velocity'][0]), float(p['velocity'][1])) \
                 if model == 'kinematic' else (0.0, 0.0)

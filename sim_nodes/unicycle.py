@@ -13,13 +13,13 @@ component makes the robot slip sideways (``slip=True``, eq. (2) literally, six s
 x, y, θ, ẋ, ẏ, ω). Eq. (2) has no lateral friction: the lateral speed v⊥ = ṗ·e⊥(θ) integrates
 the sideways disturbance, v̇⊥ = π_xy·e⊥(θ), without bound, and once |v⊥| exceeds the speed of
 the follower's reference point its heading (the formation's internal dynamics) has no
-equilibrium and it turns round (doc/derivation.md §1, §4). ``slip_time`` τ (s) adds the tyres'
-lateral friction, a viscous −v⊥/τ along e⊥(θ):
+equilibrium and it turns round (doc/derivation.md §1, §4). ``slip_damping`` c (1/s) adds the
+tyres' lateral friction, a viscous −c v⊥ along e⊥(θ):
 
-    p̈ = ã e(θ) + ω J ṗ + π_xy − (v⊥/τ) e⊥(θ),    so  v̇⊥ = π_xy·e⊥(θ) − v⊥/τ,
+    p̈ = ã e(θ) + ω J ṗ + π_xy − c v⊥ e⊥(θ),    so  v̇⊥ = π_xy·e⊥(θ) − c v⊥,
 
-which bounds |v⊥| by τ max|π_xy·e⊥|. τ = inf (the default here) is eq. (2) literally, bit for
-bit; scenarios default to 0.5 s (formation_control.core.scenario). With ``slip=False`` the
+which bounds |v⊥| by max|π_xy·e⊥| / c. c = 0 (the default, here and in scenarios) is eq. (2)
+literally, bit for bit. With ``slip=False`` the
 planar disturbance is projected on the heading and the robot keeps the rolling constraint
 (five states x, y, θ, v, ω with v̇ = ã + π_xy·e(θ)).
 
@@ -86,7 +86,7 @@ class UnicycleRobot:
 
     def __init__(self, x=0.0, y=0.0, theta=0.0, v=0.0, omega=0.0, v_lat=0.0,
                  fluctuation=(0.0, 0.0), disturbance=None, slip=True, model='dynamic',
-                 velocity_lag=0.0, slip_time=math.inf):
+                 velocity_lag=0.0, slip_damping=0.0):
         if model not in ('dynamic', 'kinematic'):
             raise ValueError(f"model must be 'dynamic' or 'kinematic', got {model!r}")
         if not (math.isfinite(velocity_lag) and velocity_lag >= 0.0):
@@ -94,11 +94,10 @@ class UnicycleRobot:
         self.model = model
         self.velocity_lag = float(velocity_lag)
         self.slip = bool(slip)
-        if not slip_time > 0.0:
-            raise ValueError(f'slip_time must be > 0 (inf: no friction), got {slip_time!r}')
-        self.slip_time = float(slip_time)
-        # the lateral friction rate 1/τ (1/s); 0 is eq. (2) literally
-        self.slip_friction = 1.0 / self.slip_time
+        if not (math.isfinite(slip_damping) and slip_damping >= 0.0):
+            raise ValueError(f'slip_damping must be finite and >= 0, got {slip_damping!r}')
+        # the lateral friction rate c (1/s); 0 is eq. (2) literally
+        self.slip_friction = float(slip_damping)
         self.fluctuation = (float(fluctuation[0]), float(fluctuation[1]))
         self.disturbance = disturbance if disturbance is not None else Disturbance()
         c, s = math.cos(theta), math.sin(theta)
@@ -199,9 +198,9 @@ class UnicycleRobot:
         return x, y, th, vx, vy, w
 
     def _rk4_slip_friction(self, state, a, b, t0, h, substeps):
-        """RK4 of eq. (2) with the lateral friction −(v⊥/τ) e⊥(θ), unrolled as ``_rk4_slip``.
+        """RK4 of eq. (2) with the lateral friction −c v⊥ e⊥(θ), unrolled as ``_rk4_slip``.
 
-        With c = 1/τ and v⊥ = −ẋ sin θ + ẏ cos θ: ẍ = ã cos θ − ω ẏ + π_x + c v⊥ sin θ,
+        With v⊥ = −ẋ sin θ + ẏ cos θ: ẍ = ã cos θ − ω ẏ + π_x + c v⊥ sin θ,
         ÿ = ã sin θ + ω ẋ + π_y − c v⊥ cos θ, ω̇ = β̃ + π_θ.
         """
         x, y, th, vx, vy, w = state

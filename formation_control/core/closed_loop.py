@@ -62,7 +62,7 @@ def build_robot(scenario, name):
                                                  d['offset']),
                          slip=scenario.slip, model='kinematic' if kinematic else 'dynamic',
                          velocity_lag=getattr(scenario, 'velocity_lag', 0.0),
-                         slip_time=getattr(scenario, 'slip_time', math.inf))
+                         slip_damping=getattr(scenario, 'slip_damping', 0.0))
 
 
 def build_integrator(scenario, name):
@@ -114,10 +114,10 @@ def measure(state):
 
 
 def _lateral_friction(robot, meas):
-    """Return the lateral friction −(v⊥/τ) e⊥(θ) (m/s², world frame) of ``robot`` at ``meas``.
+    """Return the lateral friction −c v⊥ e⊥(θ) (m/s², world frame) of ``robot`` at ``meas``.
 
     ``meas`` is its RobotMeasurement (θ, v⊥); (0, 0) for a robot without it (no slip,
-    kinematic, MuJoCo or τ = inf).
+    kinematic, MuJoCo or c = 0).
     """
     c = getattr(robot, 'slip_friction', 0.0)
     if not c or not robot.slip or robot.model != 'dynamic':
@@ -141,7 +141,7 @@ def lumped_disturbance(fs, u_k, u_i, robot_k, robot_i, t):
     pi_x, pi_y, pi_t = robot_i.disturbance(t)
     pk_x, pk_y, pk_t = robot_k.disturbance(t)
     if getattr(robot_i, 'slip_friction', 0.0) or getattr(robot_k, 'slip_friction', 0.0):
-        # the lateral friction −(v⊥/τ) e⊥(θ) is a planar force like π_xy (unicycle.py)
+        # the lateral friction −c v⊥ e⊥(θ) is a planar force like π_xy (unicycle.py)
         fx, fy = _lateral_friction(robot_i, fs.leader)
         pi_x, pi_y = pi_x + fx, pi_y + fy
         fx, fy = _lateral_friction(robot_k, fs.follower)

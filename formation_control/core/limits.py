@@ -27,14 +27,6 @@ DEFAULT_ACCEL_TIME = 0.1     # s from rest to v_max at full acceleration
 DEFAULT_BODY_RADIUS = 0.03   # m
 DEFAULT_ROBOT_RADIUS = 0.05  # m, the reference-point offset r
 DEFAULT_OMEGA_MAX = DEFAULT_V_MAX / DEFAULT_ROBOT_RADIUS     # rad/s
-# s: time constant of the tyres' lateral friction (scenario key ``slip_time``), v̇⊥ = π⊥ − v⊥/τ.
-# Eq. (2) has none, so the slip speed v⊥ integrates the sideways disturbance without bound: in
-# the paper scenario it reaches 0.55 m/s by 60 s (offline loop, no load), beyond the 0.19 m/s
-# at which robot3's heading still has an equilibrium (doc/derivation.md §4), and the followers
-# turn round and touch. With τ, |v⊥| ≤ τ max|π⊥| = 0.5 s · 0.28 m/s² = 0.14 m/s, inside that
-# range; the paper's 30 s metrics move by < 0.1 % (doc/realtime_safety.md). Real tyres grip
-# harder still (``slip: false``).
-DEFAULT_SLIP_TIME = 0.5
 # |x|, |y| beyond this (m) is no place a robot of a formation can be: an absurd measurement
 WORLD_BOUND = 1.0e4
 # a measured speed beyond this multiple of the top speed is absurd (disturbances and slip may
@@ -192,7 +184,7 @@ RANGES = {
     'a_max': (0.0, 1000.0, 'm/s^2'),
     'beta_max': (0.0, 1e5, 'rad/s^2'),
     'accel_time': (1e-3, 60.0, 's'),
-    'slip_time': (0.0, 1e6, 's'),             # 1e6 s: eq. (2)'s frictionless slip, in effect
+    'slip_damping': (0.0, 1e3, '1/s'),        # 0: eq. (2)'s frictionless slip
     'l_min': (0.0, 10.0, 'm'),
     'cmd_timeout': (1e-3, 60.0, 's'),
     'step_timeout': (1e-3, 3600.0, 's'),

@@ -140,7 +140,7 @@ def sim_params(scenario, mode):
         'seed': int(scenario.seed),
         'fluctuation_range': float(scenario.fluctuation_range),
         'slip': bool(scenario.slip),
-        'slip_time': float(scenario.slip_time),
+        'slip_damping': float(scenario.slip_damping),
         'world_frame': scenario.world_frame,
         'autostart': False,
         'velocity_lag': float(scenario.velocity_lag),

@@ -14,7 +14,7 @@ before anything starts. Angles may be written as numbers or as simple expression
     fluctuation_range: 0.15     # Δ ~ U(−range, range), drawn once per robot (eq. (35))
     robot_radius: 0.05          # r, reference-point offset (m)
     slip: true                  # eq. (2) literally (lateral slip) or the no-slip model
-    slip_time: 0.5              # s, lateral friction: the slip speed decays as v⊥/τ
+    slip_damping: 0.0           # 1/s, tyres' lateral friction v̇⊥ = π⊥ − c v⊥ (0: eq. (2))
     world_frame: world
     velocity_lag: 0.0           # s, first-order lag of velocity-commanded bases (0: ideal)
     odom_frames:                # odometry frames accepted beside world_frame (REP 105)
@@ -186,7 +186,7 @@ class Scenario:
         self.fluctuation_range = 0.15
         self.robot_radius = 0.05
         self.slip = True
-        self.slip_time = limits.DEFAULT_SLIP_TIME   # s, lateral friction (limits.py)
+        self.slip_damping = 0.0       # 1/s, lateral friction; 0 is eq. (2) literally
         self.world_frame = 'world'
         self.velocity_lag = 0.0       # s, first-order lag of velocity-commanded bases
         self.plant = 'unicycle'       # unicycle (unicycle_sim) | mujoco (mujoco_sim)
@@ -267,7 +267,7 @@ class _UniqueKeyLoader(AliasLimitMixin, yaml.SafeLoader):
 
 
 _TOP = {'name', 'description', 'duration', 'control_period', 'integration_step', 'time_mode',
-        'seed', 'fluctuation_range', 'robot_radius', 'slip', 'slip_time', 'world_frame',
+        'seed', 'fluctuation_range', 'robot_radius', 'slip', 'slip_damping', 'world_frame',
         'controllers', 'robots', 'record', 'hosts', 'network', 'velocity_lag', 'plant', 'base',
         'physics_step', 'odom_frames', 'body'}
 PLANTS = ('unicycle', 'mujoco')
@@ -389,8 +389,8 @@ def parse_scenario(data):
     if not isinstance(slip, bool):
         raise ScenarioError('slip', f'must be true or false, got {slip!r}')
     sc.slip = slip
-    sc.slip_time = _ranged(data.get('slip_time', limits.DEFAULT_SLIP_TIME), 'slip_time',
-                           'slip_time')
+    sc.slip_damping = _ranged(data.get('slip_damping', 0.0), 'slip_damping', 'slip_damping',
+                              inclusive_low=True)
     sc.velocity_lag = number(data.get('velocity_lag', 0.0), 'velocity_lag', 0.0,
                              allow_equal=True)
     _parse_plant(sc, data)

@@ -270,10 +270,6 @@ def large_error_with_limits(paper, controller, limits):
     import copy
     from formation_control.core.geometry import place_follower
     sc = copy.deepcopy(paper.with_controller(controller))
-    # eq. (2)'s frictionless slip (slip_time 1e6 s), the model this start was tuned on: with the
-    # tyres' friction (0.5 s) or no slip, |beta| <= 10 from 2 m away does not bring robot2
-    # back (its heading is internal dynamics, doc/derivation.md §4)
-    sc.slip_time = 1e6
     for name, l0 in (('robot2', 2.0), ('robot3', 2.5)):
         spec = sc.robots[name]
         spec.limits = limits

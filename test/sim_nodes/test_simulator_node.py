@@ -26,7 +26,6 @@ from rosgraph_msgs.msg import Clock  # noqa: E402
 from std_msgs.msg import Float64  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
 
-from formation_control.core import limits  # noqa: E402
 from sim_nodes.sim_messages import parse_accel, SimRobot  # noqa: E402
 from sim_nodes.unicycle import (Disturbance, draw_fluctuation, odom_fields,  # noqa: E402
                                 UnicycleRobot)
@@ -94,7 +93,7 @@ def offline_robot(params, name, model='dynamic'):
                                                  p['disturbance_phase'],
                                                  p['disturbance_offset']),
                          slip=params.get('slip', True), model=model,
-                         slip_time=params.get('slip_time', limits.DEFAULT_SLIP_TIME))
+                         slip_damping=params.get('slip_damping', 0.0))
 
 
 # --- in-process checks of the raw message paths -------------------------------------------------

@@ -139,52 +139,62 @@ def test_default_limits_follow_from_the_robot_and_the_paper_peaks_fit():
             assert np.abs(st[:, 5]).max() < limits.DEFAULT_OMEGA_MAX, (kind, name)
 
 
-def test_lateral_friction_damps_the_slip_at_the_rate_one_over_slip_time():
+def test_lateral_friction_damps_the_slip_at_the_rate_slip_damping():
     # no command, no disturbance: eq. (2) keeps v⊥ for ever, the friction decays it as
-    # v⊥(t) = v⊥(0) exp(−t/τ); a constant sideways push π⊥ settles it at v⊥ = τ π⊥
+    # v⊥(t) = v⊥(0) exp(−c t); a constant sideways push π⊥ settles it at v⊥ = π⊥ / c
     from sim_nodes.unicycle import Disturbance
-    tau, t_end = 0.5, 1.0
+    c, t_end = 2.0, 1.0
     free = UnicycleRobot(0.0, 0.0, 0.3, v=0.2, v_lat=0.1)
-    damped = UnicycleRobot(0.0, 0.0, 0.3, v=0.2, v_lat=0.1, slip_time=tau)
+    damped = UnicycleRobot(0.0, 0.0, 0.3, v=0.2, v_lat=0.1, slip_damping=c)
     for robot in (free, damped):
         robot.step((0.0, 0.0), 0.0, t_end, 100)
     states = (free.state, damped.state)
     lateral = [-s[3] * math.sin(s[2]) + s[4] * math.cos(s[2]) for s in states]
     assert lateral[0] == pytest.approx(0.1, rel=1e-12)
-    assert lateral[1] == pytest.approx(0.1 * math.exp(-t_end / tau), rel=1e-8)
+    assert lateral[1] == pytest.approx(0.1 * math.exp(-c * t_end), rel=1e-8)
     forward = damped.state[3] * math.cos(0.3) + damped.state[4] * math.sin(0.3)
     assert forward == pytest.approx(0.2, rel=1e-12)      # the friction is lateral only
-    push = UnicycleRobot(0.0, 0.0, 0.0, slip_time=tau,
+    push = UnicycleRobot(0.0, 0.0, 0.0, slip_damping=c,
                          disturbance=Disturbance(offset=(0.0, 0.2, 0.0)))
-    push.step((0.0, 0.0), 0.0, 20 * tau, 1000)
-    assert push.state[4] == pytest.approx(tau * 0.2, rel=1e-6)
+    push.step((0.0, 0.0), 0.0, 20 / c, 1000)
+    assert push.state[4] == pytest.approx(0.2 / c, rel=1e-6)
 
 
-def test_paper_followers_keep_their_heading_and_bodies_apart_beyond_30_s():
+@pytest.mark.parametrize('damping', [0.0, 2.0])
+def test_paper_followers_beyond_30_s_turn_round_without_lateral_friction(damping):
     # The followers' heading is the formation's internal dynamics; it has an equilibrium only
     # while the slip speed stays inside ±(speed of the reference point) (doc/derivation.md
-    # §4: robot3 −0.29 to +0.19 m/s). Without lateral friction v⊥ integrates the paper's
-    # sideways disturbance, reaches 0.55 m/s, the followers turn round and robot2's and
-    # robot3's bodies touch (centres 0.040 m apart at 50-60 s, 0.030 m at 109 s; offline,
-    # so with no load at all). With the default slip_time the slip is bounded by τ max|π⊥|.
+    # §4: robot3 −0.29 to +0.19 m/s). Eq. (2) (slip_damping 0, the default) has no lateral
+    # friction: v⊥ integrates the paper's sideways disturbance, the followers turn round
+    # and robot2's and robot3's bodies touch, offline, so with no load at all. With
+    # c = 2 /s the slip is bounded by max|π⊥| / c = 0.14 m/s and neither happens.
     from formation_control.core.closed_loop import simulate
-    sc = parse_scenario(dict(_paper_data(), duration=60.0))
-    assert sc.slip_time == limits.DEFAULT_SLIP_TIME
+    data = dict(_paper_data(), duration=60.0)
+    if damping:
+        data['slip_damping'] = damping
+    sc = parse_scenario(data)
+    assert sc.slip_damping == damping
     run = simulate(sc)
     t = np.arange(sc.steps + 1) * sc.control_period
     leader_heading = run.states['robot1'][:, 2]
     bodies = 2 * limits.DEFAULT_BODY_RADIUS
+    turned = {}
     for name in sc.followers:
         st = run.states[name]
         slip = np.abs(-st[:, 3] * np.sin(st[:, 2]) + st[:, 4] * np.cos(st[:, 2]))
         amplitude = np.hypot(*sc.robots[name].disturbance['amplitude'][:2])
-        assert slip.max() <= sc.slip_time * amplitude, name     # |v⊥| ≤ τ max|π⊥|
-        turned = np.abs(np.angle(np.exp(1j * (st[:, 2] - leader_heading))))[t > 5.0]
-        assert turned.max() < math.pi / 2, name                  # never turned round
-    pairs = [(a, b) for i, a in enumerate(sc.robots) for b in list(sc.robots)[i + 1:]]
-    for a, b in pairs:
-        gap = np.hypot(*(run.states[a][:, :2] - run.states[b][:, :2]).T)
-        assert gap.min() > bodies, (a, b, gap.min())
+        if damping:
+            assert slip.max() <= amplitude / damping, name     # |v⊥| ≤ max|π⊥| / c
+        heading = np.abs(np.angle(np.exp(1j * (st[:, 2] - leader_heading))))[t > 5.0]
+        turned[name] = heading.max() > math.pi / 2
+    gaps = [np.hypot(*(run.states[a][:, :2] - run.states[b][:, :2]).T).min()
+            for i, a in enumerate(sc.robots) for b in list(sc.robots)[i + 1:]]
+    if damping:
+        assert not any(turned.values()), turned
+        assert min(gaps) > bodies, gaps
+    else:
+        assert all(turned.values()), turned
+        assert min(gaps) < bodies, gaps
 
 
 def _late_slow_loop(sc, period, latency, seconds):
@@ -350,7 +360,23 @@ def _busy_cores(n=2):
     return [subprocess.Popen([sys.executable, '-c', 'while True: pass']) for _ in range(n)]
 
 
-def _loaded_realtime_run(launcher, tmp_path, duration, domain, scenario=PAPER):
+def _offline_contact(scenario, duration):
+    """Return the offline loop's closest approach of robot centres and the bodies' sum (m)."""
+    from formation_control.core.closed_loop import min_distance, simulate
+    from formation_control.core.scenario import load_scenario
+    sc = load_scenario(scenario)
+    sc.duration = float(duration)
+    return min_distance(simulate(sc)), 2 * limits.DEFAULT_BODY_RADIUS
+
+
+def _loaded_realtime_run(launcher, tmp_path, duration, domain, scenario=PAPER,
+                         model_contact=False):
+    """Run ``scenario`` in realtime beside two busy loops; assert it stays bounded and converged.
+
+    With ``model_contact`` the run may exit 3 for touching bodies, and only if the offline loop
+    of the same scenario and duration (no load, no timing at all) has them touch too: then the
+    contact is the model's own (eq. (2)'s lateral slip, doc/realtime_safety.md), not real time's.
+    """
     busy = _busy_cores()
     try:
         orch = launcher([scenario, '--mode', 'realtime', '--duration', duration,
@@ -360,10 +386,17 @@ def _loaded_realtime_run(launcher, tmp_path, duration, domain, scenario=PAPER):
         for p in busy:
             p.kill()
             p.wait()
-    assert code == 0 and 'UNSAFE' not in out, (code, out, err)
+    unsafe = [line for line in out.splitlines() if line.startswith('UNSAFE: ')]
     from formation_control.analysis import runs as run_analysis
     run = run_analysis.load_run(orch.run_dir() / 'bag')
-    assert not run.unsafe, run.unsafe
+    if model_contact and code == 3:
+        assert unsafe and all('closer than their bodies allow' in u for u in unsafe), (out, err)
+        offline, bodies = _offline_contact(scenario, duration)
+        print(f'contact in realtime ({unsafe}); offline closest approach {offline:.4f} m')
+        assert offline < bodies, (offline, unsafe)
+    else:
+        assert code == 0 and not unsafe, (code, out, err)
+        assert not run.unsafe, run.unsafe
     sim_log = (orch.run_dir() / 'logs' / 'unicycle_sim.log').read_text()
     assert '0 robot faults' in sim_log
     stalls = re.search(r'(\d+) stalls', sim_log)
@@ -448,7 +481,19 @@ def test_realtime_paper_run_with_both_cores_loaded_stays_bounded(launcher, tmp_p
 
 @SOAK
 def test_soak_realtime_paper_run_120_s_with_both_cores_loaded(launcher, tmp_path, domain_id):
-    _loaded_realtime_run(launcher, tmp_path, 120, domain_id)
+    # eq. (2) literally (the default): beyond ~45 s the followers may turn round and touch, as
+    # they do offline; real time must add no divergence and no contact of its own
+    _loaded_realtime_run(launcher, tmp_path, 120, domain_id, model_contact=True)
+
+
+@SOAK
+def test_soak_realtime_paper_run_120_s_with_tyre_friction_never_touches(launcher, tmp_path,
+                                                                        domain_id):
+    # with the tyres' lateral friction (slip_damping 2 /s) the slip stays below 0.14 m/s,
+    # the followers keep their heading and the run exits 0
+    scenario = tmp_path / 'paper_friction.yaml'
+    scenario.write_text(PAPER.read_text() + '\nslip_damping: 2.0\n')
+    _loaded_realtime_run(launcher, tmp_path, 120, domain_id, scenario=scenario)
 
 
 @SOAK
