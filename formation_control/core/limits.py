@@ -184,6 +184,7 @@ RANGES = {
     'a_max': (0.0, 1000.0, 'm/s^2'),
     'beta_max': (0.0, 1e5, 'rad/s^2'),
     'accel_time': (1e-3, 60.0, 's'),
+    'slip_damping': (0.0, 1e3, '1/s'),        # 0: eq. (2)'s frictionless slip
     'l_min': (0.0, 10.0, 'm'),
     'cmd_timeout': (1e-3, 60.0, 's'),
     'step_timeout': (1e-3, 3600.0, 's'),

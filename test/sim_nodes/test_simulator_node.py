@@ -92,7 +92,8 @@ def offline_robot(params, name, model='dynamic'):
                                                  p['disturbance_frequency'],
                                                  p['disturbance_phase'],
                                                  p['disturbance_offset']),
-                         slip=params.get('slip', True), model=model)
+                         slip=params.get('slip', True), model=model,
+                         slip_damping=params.get('slip_damping', 0.0))
 
 
 # --- in-process checks of the raw message paths -------------------------------------------------
