@@ -104,9 +104,9 @@ class SimulatorParameters:
                                    lo=0.0, hi=0.99)
         self.slip = d('slip', True, 'model lateral slip (eq. (2) literally); false: rolling '
                       'constraint, planar disturbance projected on the heading')
-        self.slip_damping = d('slip_damping', 0.0, 'lateral friction rate of the tyres (1/s): '
+        self.slip_damping = r('slip_damping', 0.0, 'lateral friction rate of the tyres (1/s): '
                               'the slip speed decays as d(v_lat)/dt = -slip_damping * v_lat; 0: '
-                              'eq. (2) literally', fp_range=limits.RANGES['slip_damping'][:2])
+                              'eq. (2) literally', inclusive_low=True)
         self.velocity_lag = d('velocity_lag', 0.0, 'kinematic robots: time constant of the '
                               'first-order lag from the commanded to the actual (v, omega) '
                               '(s, 0: ideal)', lo=0.0, hi=1e6)
