@@ -472,10 +472,11 @@ def index_at(src_stamps, stamps, exact):
 def align(src_stamps, src_values, stamps):
     """Return the rows of ``src_values`` at exactly ``stamps`` (NaN where there is none).
 
-    When the source has exactly these stamps its values are returned as they are (no copy).
+    When the source's stamps begin with exactly these (a lockstep bag's commands and
+    formation topics have one stamp more, t_N) its values are returned as a view (no copy).
     """
-    if len(src_stamps) == len(stamps) and np.array_equal(src_stamps, stamps):
-        return src_values
+    if len(src_stamps) >= len(stamps) and np.array_equal(src_stamps[:len(stamps)], stamps):
+        return src_values[:len(stamps)]
     out = np.full((len(stamps), src_values.shape[1]), np.nan)
     idx, ok = index_at(src_stamps, stamps, exact=True)
     out[ok] = src_values[idx[ok]]
@@ -514,10 +515,9 @@ def _build(run, sinks, robots, followers):
                                               logs)
     for f, leader in followers.items():
         stamps, logs, _, _ = tables.get(f'/{f}/formation/error', _empty(2))
-        if run.end_ns is not None:
-            keep = stamps - origin < run.end_ns
-            if not keep.all():
-                stamps, logs = stamps[keep], logs[keep]
+        if run.end_ns is not None:    # stamps increase: the kept ones are a prefix (views)
+            kept = int(np.searchsorted(stamps - origin, run.end_ns, side='left'))
+            stamps, logs = stamps[:kept], logs[:kept]
         fields = {}
         sources = {f'/{f}/formation/{name}': names for name, names in FORMATION_TOPICS.items()}
         sources[f'/{f}/cmd_accel'] = ('a', 'beta')

@@ -51,6 +51,8 @@ import sys
 import time
 
 from formation_control.core import node_params
+from formation_control.core.scenario import ScenarioError
+from formation_control.core.scenario_overrides import effective_scenario, scenario_file_text
 from formation_control.orchestration import hosts
 from formation_control.orchestration import capacity
 from formation_control.orchestration import domains
@@ -60,8 +62,7 @@ from formation_control.orchestration import stop_signals
 from formation_control.controllers import CONTROLLERS
 from formation_control.orchestration.errors import (
     EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_UNSAFE, EXIT_USAGE, PROG, RunError, UsageError)
-from formation_control.orchestration.run_setup import (
-    effective_scenario, make_run_dir, scenario_file_text)
+from formation_control.orchestration.run_setup import make_run_dir
 from formation_control.orchestration.processes import (
     describe_exit, kill_all, NodeProcess, stop_processes, STOP_TIMEOUTS)
 from formation_control.orchestration.graph import Monitor
@@ -584,7 +585,7 @@ def main(argv=None):
             lease = domains.acquire(args.domain_id)
         except (domains.DomainInUse, ValueError) as exc:
             raise UsageError(str(exc)) from None
-    except UsageError as exc:
+    except (UsageError, ScenarioError) as exc:
         print(f'{PROG}: error: {exc}', file=sys.stderr)
         return EXIT_USAGE
     if args.offline:

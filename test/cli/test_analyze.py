@@ -31,7 +31,7 @@ from formation_control.core import closed_loop
 from formation_control.analysis import export, offline_bag
 from formation_control.bag import BagWriter, message_definition, open_bag
 from formation_control.bench import analysis as bench_analysis
-from formation_control.orchestration.run_setup import effective_scenario
+from formation_control.core.scenario_overrides import effective_scenario
 
 from support.metrics import assert_metrics_equal
 from support.analyze import cli, LOCKSTEP_DURATION
@@ -57,7 +57,8 @@ def offline_run(tmp_path_factory):
     scenario, bag, count = offline_bag.write_offline_bag(
         run_dir, PAPER, duration=OFFLINE_DURATION, chunk_size=32 * 1024)
     return {'dir': run_dir, 'bag': bag, 'count': count, 'scenario': scenario,
-            'sim': closed_loop.simulate(scenario)}
+            'sim': closed_loop.simulate(scenario),
+            'answered': offline_bag.simulate_with_final_answer(scenario)}
 
 
 def mcap_chunks(path):
@@ -198,12 +199,17 @@ def chunk_stamps(path, topic):
     return chunks
 
 
-def _surviving(mcap, followers, lost):
-    """Return {follower: log times of its error messages in the chunks not in ``lost``}."""
+def _surviving(mcap, scenario, lost):
+    """Return {follower: log times of its error samples in the chunks not in ``lost``}.
+
+    The error at t_N (the answer to the final state, as a lockstep run records it) is not a
+    sample: the metrics cover t_0..t_(N-1).
+    """
     out = {}
-    for f in followers:
+    end_ns = scenario.steps * scenario.period_ns
+    for f in scenario.followers:
         per_chunk = chunk_stamps(mcap, f'/{f}/formation/error')
-        out[f] = [t for i, c in enumerate(per_chunk) if i not in lost for t in c]
+        out[f] = [t for i, c in enumerate(per_chunk) if i not in lost for t in c if t < end_ns]
     return out
 
 
@@ -221,7 +227,7 @@ def test_bag_cut_mid_chunk(offline_run, tmp_path):
     cut = len(chunks) // 2
     offset, length, _, _ = chunks[cut]
     assert len(chunk_stamps(mcap, '/robot2/formation/error')) == len(chunks)
-    surviving = _surviving(mcap, offline_run['scenario'].followers, range(cut, len(chunks)))
+    surviving = _surviving(mcap, offline_run['scenario'], range(cut, len(chunks)))
     mcap.write_bytes(mcap.read_bytes()[:offset + length // 2])
     code, stdout, stderr = cli('metrics', run_dir / 'bag', '--json', tmp_path / 'm.json')
     assert code == 3
@@ -302,8 +308,7 @@ def test_bag_with_a_corrupted_chunk(offline_run, tmp_path):
         assert code == 3, stderr
         (problem,) = problems(stderr)
         assert problem.startswith(f'bag_0.mcap: chunk at byte {offset} is unreadable ('), problem
-    surviving = _surviving(offline_run['bag'] / 'bag_0.mcap', offline_run['scenario'].followers,
-                           {2})
+    surviving = _surviving(offline_run['bag'] / 'bag_0.mcap', offline_run['scenario'], {2})
     data = _samples(tmp_path / 'm.json', surviving)
     # the control period shows the hole: the chunk's time span without commands
     assert data['robots']['robot2']['control_period_max'] > (end - start) / 1e9
@@ -360,13 +365,19 @@ def test_info_fields_against_the_bag_content(offline_run):
     data = json.loads(out)
     sc = offline_run['scenario']
     n = sc.steps
-    expected = {'/clock': n + 1, '/unicycle_sim/min_distance': 1}
+    # the lockstep layout: steps 0..N, each answered (commands and formation topics too),
+    # the leader's path once, no clipped step (no limits), no logs
+    expected = {'/clock': n + 1, '/unicycle_sim/min_distance': 1, '/rosout': 0,
+                '/parameter_events': 0}
     for r in sc.robots:
         expected[f'/{r}/odom'] = n + 1
-        expected[f'/{r}/cmd_accel'] = n
+        expected[f'/{r}/cmd_accel'] = n + 1
+    for r in sc.leaders:
+        expected[f'/{r}/path'] = 1
     for f in sc.followers:
         for t in ('measured', 'desired', 'error', 'sliding', 'disturbance_estimate'):
-            expected[f'/{f}/formation/{t}'] = n
+            expected[f'/{f}/formation/{t}'] = n + 1
+        expected[f'/{f}/formation/saturation'] = 0
     assert {t['name']: t['count'] for t in data['topics']} == expected
     assert data['messages'] == sum(expected.values()) == offline_run['count']
     assert data['start_ns'] == 0 and data['end_ns'] == n * sc.period_ns
@@ -412,8 +423,10 @@ def test_export_csv_equals_the_series(offline_run, tmp_path):
         assert np.array_equal(col['y'], sim.states[r][:, 1])
         assert np.allclose(col['theta'], np.angle(np.exp(1j * sim.states[r][:, 2])),
                            atol=1e-12)
-        assert np.array_equal(col['a'][:-1], sim.commands[r][:, 0])
-        assert np.isnan(col['a'][-1])          # no command at the final odometry
+        # the command at the final odometry too: the bag has the answer at t_N
+        answered = offline_run['answered'].commands[r][:, 0]
+        assert len(answered) == sc.steps + 1
+        assert np.array_equal(col['a'], answered)
     for f in sc.followers:
         header, rows = _read_csv(tmp_path / f'follower_{f}.csv')
         assert tuple(header) == export.FOLLOWER_COLUMNS
@@ -490,7 +503,9 @@ def test_bench_rows_have_the_formation_bench_shape():
     assert len(rows) == 1
     assert set(rows[0]) == set(row('x', 1.0, 'u', 'b', 1.0))
     assert rows[0]['unit'] == 'msg/s' and rows[0]['value'] > 0 and rows[0]['baseline_value'] > 0
-    assert '1705 messages' in rows[0]['row']
+    # 101 steps of /clock, 3 odometries, 3 commands, 2 × 5 formation topics; the path, the
+    # minimum distance
+    assert f'{101 * (1 + 3 + 3 + 10) + 2} messages' in rows[0]['row']
 
 
 # --- the Foxglove layout ----------------------------------------------------------------------

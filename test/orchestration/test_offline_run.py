@@ -20,7 +20,7 @@ import pytest
 import yaml
 
 from formation_control.core import closed_loop
-from formation_control.orchestration import offline_run
+from formation_control.analysis import offline_bag
 from formation_control.bag import open_bag
 from formation_control.orchestration.graph import recorder_topics
 from formation_control.core.scenario import load_scenario, parse_scenario
@@ -60,7 +60,7 @@ def test_offline_run_directory_without_dds(tmp_path):
     sc = load_scenario(run_dir / 'scenario.yaml')
     assert sc.duration == 1.0
     want, _ = recorder_topics(sc, 'lockstep')
-    assert set(bag_types(run_dir / 'bag')) == set(want) | set(offline_run.ROSOUT)
+    assert set(bag_types(run_dir / 'bag')) == set(want) | set(offline_bag.ROSOUT)
     # metrics of the offline loop itself (the bag is a faithful record of it)
     sim = closed_loop.simulate(sc).metrics()
     for follower, metrics in sim.items():
@@ -74,11 +74,11 @@ def test_saturation_messages_count_the_clipped_steps(tmp_path):
     data['duration'] = 2.0
     data['robots']['robot2']['limits'] = {'a_max': 3.0, 'beta_max': 40.0}
     sc = parse_scenario(data)
-    run = offline_run.simulate_with_final_answer(sc)
+    run = offline_bag.simulate_with_final_answer(sc)
     clipped = run.followers['robot2']['saturation_count']
     assert clipped > 0
     bag = tmp_path / 'bag'
-    offline_run.write_bag(bag, sc, run)
+    offline_bag.write_bag(bag, sc, run)
     with open_bag(bag) as reader:
         counts = {info.name: info.count for info in reader.topics()}
     assert counts['/robot2/formation/saturation'] == clipped

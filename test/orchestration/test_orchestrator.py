@@ -31,11 +31,11 @@ import yaml
 from formation_control.core import closed_loop
 from formation_control.orchestration import orchestrator
 from formation_control.orchestration import summary
-from formation_control.orchestration import run_setup
 from formation_control.orchestration import errors
 from formation_control.orchestration import dds_env
 from formation_control.core.metrics import METRIC_KEYS
-from formation_control.core.scenario import load_scenario
+from formation_control.core import scenario_overrides
+from formation_control.core.scenario import load_scenario, ScenarioError
 
 from support.runs import (assert_nothing_left, ClockWatch, Orchestrator, pid_of, run_env,
                           run_processes, UDP_ONLY)
@@ -86,12 +86,12 @@ def test_a_teardown_hang_is_a_warning_and_other_unclean_stops_are_problems():
 
 
 def test_overrides_are_validated_and_written(tmp_path):
-    sc, data, overrides = run_setup.effective_scenario(PAPER, 'realtime', 2.5, 'smc')
+    sc, data, overrides = scenario_overrides.effective_scenario(PAPER, 'realtime', 2.5, 'smc')
     assert overrides == {'time_mode': 'realtime', 'duration': 2.5, 'controller': 'smc'}
     assert sc.time_mode == 'realtime' and sc.duration == 2.5
     assert {sc.robots[f].controller for f in sc.followers} == {'smc'}
     path = tmp_path / 'scenario.yaml'
-    path.write_text(run_setup.scenario_file_text(PAPER, data, overrides))
+    path.write_text(scenario_overrides.scenario_file_text(PAPER, data, overrides))
     again = load_scenario(path)
     reference = load_scenario(PAPER).with_controller('smc')
     for f in sc.followers:
@@ -100,13 +100,13 @@ def test_overrides_are_validated_and_written(tmp_path):
     assert again.duration == 2.5 and again.time_mode == 'realtime'
     assert PAPER.read_text().splitlines()[0] in path.read_text()   # the input, quoted
     same = tmp_path / 'same.yaml'
-    _, data, none = run_setup.effective_scenario(PAPER)
-    same.write_text(run_setup.scenario_file_text(PAPER, data, none))
+    _, data, none = scenario_overrides.effective_scenario(PAPER)
+    same.write_text(scenario_overrides.scenario_file_text(PAPER, data, none))
     assert none == {} and same.read_text().endswith(PAPER.read_text())
-    with pytest.raises(errors.UsageError, match='duration'):
-        run_setup.effective_scenario(PAPER, duration=0.001)
-    with pytest.raises(errors.UsageError, match='unknown controller'):
-        run_setup.effective_scenario(PAPER, controller='pid')
+    with pytest.raises(ScenarioError, match='duration'):
+        scenario_overrides.effective_scenario(PAPER, duration=0.001)
+    with pytest.raises(ScenarioError, match='unknown controller'):
+        scenario_overrides.effective_scenario(PAPER, controller='pid')
 
 
 def test_params_files_read_back_exactly_through_rcl(tmp_path, domain_id):
