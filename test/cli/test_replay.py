@@ -31,7 +31,8 @@ import pytest
 from formation_control.analysis import offline_bag
 from formation_control.bag import BagWriter
 
-from support.replay import messages, record_replay, replay_cmd, replay_env, RT
+from support.replay import (messages, OWN_TOPICS, record_replay, replay_cmd, replay_env,
+                            RT)
 
 pytest.importorskip('rclpy', reason='the replay tests need rclpy')
 
@@ -56,7 +57,10 @@ def _by_topic(msgs):
 
 def test_replay_at_rate_1_is_recorded_as_the_original(source, tmp_path, domain_id):
     original = messages(source)
-    result, recorded = record_replay(source, tmp_path / 'again', domain_id)
+    # the bag's declared /rosout and /parameter_events (empty) are the recorder's own topics:
+    # not replayed, as for a lockstep bag
+    topics = sorted({t for t, _, _ in original} - OWN_TOPICS)
+    result, recorded = record_replay(source, tmp_path / 'again', domain_id, '--topics', *topics)
     # the same messages, byte for byte, in the same order on every topic
     assert len(recorded) == len(original)
     assert _by_topic(recorded) == _by_topic(original)
