@@ -512,9 +512,8 @@ class Orchestrator:
         """Stop the controllers, then the simulator (and a discovery server), then the recorder.
 
         Each stage's exit flush waits for its readers' acknowledgements, so the readers must
-        still be there: stopped together with the simulator, every follower's cmd_accel flush
-        of a 10-follower lockstep run over UDP timed out (8 of 8 runs), in this order none did
-        (3 runs).
+        still be there: a follower stopped together with the simulator loses its reader and
+        its cmd_accel flush times out.
         """
         controllers = [p for p in self.procs if p.spec.role in ('leader', 'follower')]
         recorder = [p for p in self.procs if p.spec.role == 'recorder']

@@ -151,11 +151,11 @@ def lockstep_gaps(run, sc, restarted=(), published=None):
     them), so a missing or partial step was lost between the nodes and the recorder: a
     problem. For a follower in ``restarted`` a gap is expected, a note: its killed process may
     have answered a step without publishing all of it, and the recorder matches the new
-    process's writers one by one while the run goes on (measured: up to about 800 steps of its
-    formation topics missing, its cmd_accel complete, in 5 of 9 runs of
-    test_respawn_keeps_the_run_going). A follower whose node's exit report (``published``:
-    {topic: messages}) says every message it published is in the bag lost nothing: its steps
-    did not run (the run was interrupted, the follower braked, the simulator stalled), a note.
+    process's writers one by one while the run goes on (so hundreds of steps of its formation
+    topics can be missing while its cmd_accel is complete). A follower whose node's exit
+    report (``published``: {topic: messages}) says every message it published is in the bag
+    lost nothing: its steps did not run (the run was interrupted, the follower braked, the
+    simulator stalled), a note.
     """
     import numpy as np
     problems, notes = [], []

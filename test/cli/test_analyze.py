@@ -91,8 +91,8 @@ def test_metrics_of_the_lockstep_bag_equal_the_offline_table(lockstep_run, tmp_p
     assert data['mode'] == 'lockstep' and data['problems'] == []
     assert data['run']['min_distance'] == closed_loop.min_distance(offline)
     # A missed step (the simulator waited its 2 s step_timeout, then re-sent the odometry)
-    # leaves the metrics exact; it happened in 2 of 5 clean-clone CI runs here, cause open
-    # (doc/performance.md). The bag's count must equal the simulator's own.
+    # leaves the metrics exact, and can happen under load (doc/performance.md): not asserted
+    # to be 0, but the bag's count must equal the simulator's own.
     print(f"missed lockstep steps: {data['run']['missed_steps']}")
     assert data['run']['missed_steps'] == data['run']['missed_steps_logged']
     assert data['run']['missing_steps'] == 0

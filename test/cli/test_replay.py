@@ -6,9 +6,8 @@
   and within 100 ms for all (SCHED_FIFO for the player and the recorder, as
   ``--rt-priority``, where the machine allows it). These bounds tell paced from unpaced or
   mis-scaled playback (off by up to the bag's 2 s); the figures themselves are printed and
-  belong to formation-bench. Measured on the loaded 2-core development machine (13 runs,
-  SCHED_FIFO): p99 0.3-2.4 ms, max 0.5-4.7 ms, twice 5.2 and 7.9 ms (the reason an earlier
-  5 ms bound failed in clean-clone CI).
+  belong to formation-bench. On a loaded 2-core machine (SCHED_FIFO) p99 is 0.3-2.4 ms and the
+  maximum up to 8 ms: a tighter bound would fail from load, not from pacing.
 * ``--clock`` publishes /clock with the bag's time (checked against the recorder's receipt
   times: bag time = rate × wall time + const), ``--topics`` replays only those, ``--rate``
   scales the timing.

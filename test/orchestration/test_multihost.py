@@ -447,8 +447,8 @@ def test_realtime_one_host_against_three_hosts(launcher, offline):
         run_data = run_analysis.load_run(Path(result['bag']))
         for f, series in run_data.followers.items():
             # converged by the end: under load a pause of a node (held command, sign-law
-            # chattering) kicks the errors by centimetres (clean-clone CI: 28 mm 2 s before the
-            # end, 0.2 mm at it), and they settle again within about a second
+            # chattering) kicks the errors by centimetres, and they settle again within about
+            # a second
             late = series.t >= series.t[-1] - 1.0
             assert np.nanmax(np.abs(series.e_l[late])) < 0.02, (name, f)
             assert np.nanmax(np.abs(series.e_psi[late])) < 0.1, (name, f)
