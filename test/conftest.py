@@ -51,10 +51,17 @@ def nodes(tmp_path):
 
 
 @pytest.fixture
-def ros_factory(monkeypatch):
+def ros_env():
+    """Return the DDS environment of the test-side nodes (test/sim_nodes overrides it)."""
+    return {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST', 'FASTDDS_BUILTIN_TRANSPORTS': 'UDPv4'}
+
+
+@pytest.fixture
+def ros_factory(monkeypatch, ros_env):
+    """Yield make(domain): a test-side support.nodes.Ros on it; all are closed at teardown."""
     from support.nodes import Ros
-    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    monkeypatch.setenv('FASTDDS_BUILTIN_TRANSPORTS', 'UDPv4')
+    for key, value in ros_env.items():
+        monkeypatch.setenv(key, value)
     made = []
 
     def make(domain):

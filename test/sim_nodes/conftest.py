@@ -1,7 +1,7 @@
-"""Fixtures of the unicycle_sim tests: simulator processes and a test-side ROS node.
+"""Fixtures of the simulator tests: simulator processes; their test-side nodes' DDS settings.
 
-``ros_factory`` here overrides test/conftest.py's: the simulator tests drive the simulator
-with support.sim.Ros (EventsExecutor, LOCALHOST discovery, the default transports).
+The simulators run with LOCALHOST discovery and the default transports (support.sim.SIM_ENV);
+``ros_env`` gives test/conftest.py's ``ros_factory`` the same.
 """
 
 import pytest
@@ -10,12 +10,12 @@ import pytest
 @pytest.fixture
 def sims():
     """Start simulators with sims.start(...); all are stopped at teardown, also on failure."""
-    from support.sim import Sim
+    from support.sim import start_sim
     started = []
 
     class Factory:
         def start(self, *args, **kwargs):
-            sim = Sim(*args, **kwargs)
+            sim = start_sim(*args, **kwargs)
             started.append(sim)
             return sim
 
@@ -28,15 +28,7 @@ def sims():
 
 
 @pytest.fixture
-def ros_factory(monkeypatch):
-    from support.sim import Ros
-    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    made = []
-
-    def make(domain):
-        ros = Ros(domain)
-        made.append(ros)
-        return ros
-    yield make
-    for ros in made:
-        ros.close()
+def ros_env():
+    """Return the simulators' DDS environment for the test-side nodes."""
+    from support.sim import SIM_ENV
+    return SIM_ENV

@@ -11,9 +11,6 @@ last good one is held); in realtime a base whose commands stop is brought to res
 """
 
 import math
-import os
-import subprocess
-import sys
 import time
 
 import pytest
@@ -102,29 +99,14 @@ from geometry_msgs.msg import TwistStamped  # noqa: E402
 
 from sim_nodes.unicycle import odom_fields  # noqa: E402
 
-from support.paths import ROOT  # noqa: E402
-from support.sim import OdomLog, QOS, Sim, wait_matched  # noqa: E402
+from support.sim import OdomLog, QOS, start_sim, wait_matched  # noqa: E402
 
 NS = 1_000_000_000
 
 
-class MujocoSim(Sim):
-    """mujoco_sim as a child process (Sim with another module)."""
-
-    def __init__(self, tmp_path, params, domain, name='mujoco_sim'):
-        import yaml
-        self.params_file = tmp_path / f'{name}.yaml'
-        self.params_file.write_text(yaml.safe_dump({'/**': {'ros__parameters': params}}))
-        env = dict(os.environ, ROS_DOMAIN_ID=str(domain),
-                   ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', PYTHONUNBUFFERED='1')
-        self.out_path = tmp_path / f'{name}.out'
-        self.err_path = tmp_path / f'{name}.err'
-        with open(self.out_path, 'w') as out, open(self.err_path, 'w') as err:
-            self.proc = subprocess.Popen(
-                [sys.executable, '-m', 'sim_nodes.mujoco_node', '--ros-args',
-                 '--params-file', str(self.params_file)],
-                cwd=ROOT, env=env, stdout=out, stderr=err, stdin=subprocess.DEVNULL,
-                start_new_session=True)
+def mujoco_sim(tmp_path, params, domain):
+    """Start mujoco_sim as a child process (support.sim.start_sim with its module)."""
+    return start_sim(tmp_path, params, domain, name='mujoco_sim', module='sim_nodes.mujoco_node')
 
 
 def twist(stamp, v, w, frame='robot1/base_link'):
@@ -154,7 +136,7 @@ def test_lockstep_twist_stamped_reproduces_the_physics_and_refuses_bad_commands(
             n = entry[0] // period_ns
             pub.publish(twist(entry[0], *command(n)[:2], frame=command(n)[2]))
     odom = OdomLog(ros, ['robot1'], answer)
-    sim = MujocoSim(tmp_path, params, domain_id)
+    sim = mujoco_sim(tmp_path, params, domain_id)
     try:
         wait_matched(ros, sim, [pub], odom.subs)
         enabled.append(True)
@@ -186,7 +168,7 @@ def test_realtime_base_stops_when_commands_stop(tmp_path, ros_factory, domain_id
     ros = ros_factory(domain_id)
     pub = ros.node.create_publisher(TwistStamped, '/robot1/cmd_vel', QOS)
     odom = OdomLog(ros, ['robot1'])
-    sim = MujocoSim(tmp_path, params, domain_id)
+    sim = mujoco_sim(tmp_path, params, domain_id)
     try:
         wait_matched(ros, sim, [pub], odom.subs)
         ros.spin_until(lambda: odom.log['robot1'], 30.0, 'odometry', sim)
@@ -214,7 +196,7 @@ def test_realtime_base_stops_when_commands_stop(tmp_path, ros_factory, domain_id
 def test_bad_parameters_exit_2_naming_the_parameter(tmp_path, bad, name, domain_id):
     params = {'robots': ['robot1']}
     params.update(bad)
-    sim = MujocoSim(tmp_path, params, domain_id)
+    sim = mujoco_sim(tmp_path, params, domain_id)
     try:
         assert sim.wait(60.0) == 2
     finally:

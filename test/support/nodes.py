@@ -80,15 +80,21 @@ def native_stacks(pid):
 
 
 class NodeProcess:
-    """A node module run as ``python -m`` in its own session."""
+    """A node module run as ``python -m`` in its own session.
 
-    def __init__(self, tmp_path, module, namespace, params, domain, name, extra=()):
+    ``params`` is the node's parameters (under ``/**``) when ``namespace`` is given, else
+    {node key: parameters} as in a params file; ``env`` the DDS environment (default UDP
+    only, so a killed node leaves nothing in /dev/shm).
+    """
+
+    def __init__(self, tmp_path, module, namespace, params, domain, name, extra=(),
+                 env=UDP_ONLY):
         self.params_file = tmp_path / f'{name}.yaml'
         sections = params if namespace is None else {'/**': params}
         self.params_file.write_text(yaml.dump(
             {key: {'ros__parameters': value} for key, value in sections.items()},
             Dumper=NoAliasDumper))
-        env = dict(os.environ, ROS_DOMAIN_ID=str(domain), **UDP_ONLY,
+        env = dict(os.environ, ROS_DOMAIN_ID=str(domain), **env,
                    PYTHONUNBUFFERED='1', PYTHONPATH=os.pathsep.join(
                        [str(ROOT)] + [p for p in [os.environ.get('PYTHONPATH')] if p]))
         self.out_path = tmp_path / f'{name}.out'
@@ -137,25 +143,35 @@ class NodeProcess:
 
 
 class Ros:
-    """A test-side rclpy context, node and EventsExecutor on one domain."""
+    """A test-side rclpy context, node and EventsExecutor on one domain.
 
-    def __init__(self, domain):
+    ``watch`` holds the NodeProcesses whose exit ends a wait with their output.
+    """
+
+    def __init__(self, domain, name='node_test'):
         self.context = rclpy.Context()
         rclpy.init(context=self.context, domain_id=domain)
-        self.node = rclpy.create_node('node_test', context=self.context)
+        self.node = rclpy.create_node(name, context=self.context)
         self.executor = EventsExecutor(context=self.context)
         self.executor.add_node(self.node)
         self.watch = []
 
-    def spin_until(self, predicate, timeout=20.0, what='condition'):
+    def spin_for(self, seconds):
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.executor.spin_once(timeout_sec=min(0.05, max(0.0, end - time.monotonic())))
+
+    def spin_until(self, predicate, timeout=20.0, what='condition', proc=None):
+        """Spin until ``predicate()``; fail on timeout or when a watched node or ``proc`` exits."""
+        watched = self.watch + ([proc] if proc is not None else [])
         end = time.monotonic() + timeout
         while not predicate():
-            for proc in self.watch:
-                if not proc.alive():
-                    raise AssertionError(f'a node exited while waiting for {what}:\n'
-                                         + proc.output())
+            for p in watched:
+                if not p.alive():
+                    raise AssertionError(f'{p.proc.args[2]} exited while waiting for {what}:\n'
+                                         + p.output())
             if time.monotonic() > end:
-                detail = ''.join('\n' + p.output() for p in self.watch)
+                detail = ''.join('\n' + p.output() for p in watched)
                 raise AssertionError(f'timed out after {timeout} s waiting for {what}{detail}')
             self.executor.spin_once(timeout_sec=0.02)
 

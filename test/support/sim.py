@@ -1,100 +1,25 @@
-"""The unicycle_sim node as a child process and a test-side rclpy node to drive it."""
-
-import os
-import signal
-import subprocess
-import sys
-import time
+"""The simulator nodes as child processes (support.nodes.NodeProcess) and their odometry."""
 
 import pytest
 
 rclpy = pytest.importorskip('rclpy')
-yaml = pytest.importorskip('yaml')
 
 from nav_msgs.msg import Odometry  # noqa: E402
-from rclpy.experimental import EventsExecutor  # noqa: E402
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
 
-from support.paths import ROOT  # noqa: E402
+from support.nodes import NodeProcess  # noqa: E402
 
 NS = 1_000_000_000
 QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
                  reliability=ReliabilityPolicy.RELIABLE)
 
 
-class Sim:
-    """The simulator as a child process in its own session."""
-
-    def __init__(self, tmp_path, params, domain, key='/**', name='sim'):
-        self.params_file = tmp_path / f'{name}.yaml'
-        self.params_file.write_text(yaml.safe_dump({key: {'ros__parameters': params}}))
-        env = dict(os.environ, ROS_DOMAIN_ID=str(domain),
-                   ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', PYTHONUNBUFFERED='1',
-                   PYTHONPATH=os.pathsep.join(
-                       [str(ROOT)] + [p for p in [os.environ.get('PYTHONPATH')] if p]))
-        self.out_path = tmp_path / f'{name}.out'
-        self.err_path = tmp_path / f'{name}.err'
-        with open(self.out_path, 'w') as out, open(self.err_path, 'w') as err:
-            self.proc = subprocess.Popen(
-                [sys.executable, '-m', 'sim_nodes.simulator_node', '--ros-args',
-                 '--params-file', str(self.params_file)],
-                cwd=ROOT, env=env, stdout=out, stderr=err, stdin=subprocess.DEVNULL,
-                start_new_session=True)
-
-    def alive(self):
-        return self.proc.poll() is None
-
-    def wait(self, timeout):
-        return self.proc.wait(timeout=timeout)
-
-    def stop(self, timeout=15.0):
-        """SIGINT the process group, SIGKILL it if it does not exit; return the exit code."""
-        if self.proc.poll() is None:
-            try:
-                os.killpg(self.proc.pid, signal.SIGINT)
-                return self.proc.wait(timeout=timeout)
-            except subprocess.TimeoutExpired:
-                os.killpg(self.proc.pid, signal.SIGKILL)
-                self.proc.wait(timeout=timeout)
-                raise
-            except ProcessLookupError:
-                pass
-        return self.proc.wait(timeout=timeout)
-
-    def output(self):
-        return self.out_path.read_text() + self.err_path.read_text()
+SIM_ENV = {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}   # and the default transports
 
 
-class Ros:
-    """A test-side rclpy context, node and EventsExecutor on one domain."""
-
-    def __init__(self, domain):
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context, domain_id=domain)
-        self.node = rclpy.create_node('sim_test', context=self.context)
-        self.executor = EventsExecutor(context=self.context)
-        self.executor.add_node(self.node)
-
-    def spin_for(self, seconds):
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            self.executor.spin_once(timeout_sec=min(0.05, max(0.0, end - time.monotonic())))
-
-    def spin_until(self, predicate, timeout, what='condition', sim=None):
-        end = time.monotonic() + timeout
-        while not predicate():
-            if sim is not None and not sim.alive():
-                raise AssertionError(f'the simulator exited while waiting for {what}:\n'
-                                     + sim.output())
-            if time.monotonic() > end:
-                detail = '\n' + sim.output() if sim is not None else ''
-                raise AssertionError(f'timed out after {timeout} s waiting for {what}{detail}')
-            self.executor.spin_once(timeout_sec=0.02)
-
-    def close(self):
-        self.executor.remove_node(self.node)
-        self.node.destroy_node()
-        self.context.try_shutdown()
+def start_sim(tmp_path, params, domain, key='/**', name='sim', module='sim_nodes.simulator_node'):
+    """Start simulator node ``module`` with ``params`` under ``key``; return its NodeProcess."""
+    return NodeProcess(tmp_path, module, None, {key: params}, domain, name, env=SIM_ENV)
 
 
 def stamp_ns(stamp):

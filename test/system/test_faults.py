@@ -139,7 +139,7 @@ def all_finite(run):
 # --- 1. a follower killed and respawned ----------------------------------------------------------
 
 @pytest.fixture(scope='module')
-def respawn_run(tmp_path_factory):
+def respawn_run(tmp_path_factory, domain_pool):
     """Run the paper scenario in realtime, SIGKILL robot3's follower at 7 s (respawned)."""
     tmp_path = tmp_path_factory.mktemp('respawn')
     started = []
@@ -149,13 +149,14 @@ def respawn_run(tmp_path_factory):
         return started[-1]
     scenario = realtime_scenario(tmp_path, 'respawn',
                                  [('  robot3:\n', '  robot3:\n    respawn: true\n')])
-    try:
-        orch, killed_at = start_and_kill(start, scenario, 120, 'robot3_follower_controller',
-                                         7.0, duration=23.0)
-        code, out, err = orch.wait(timeout=150)
-    finally:
-        for orch in started:
-            orch.kill()
+    with domain_pool.lease() as domain:
+        try:
+            orch, killed_at = start_and_kill(start, scenario, domain,
+                                             'robot3_follower_controller', 7.0, duration=23.0)
+            code, out, err = orch.wait(timeout=150)
+        finally:
+            for orch in started:
+                orch.kill()
     # the killed follower's robot drifts while it is down: bodies may touch (exit 3, said so)
     assert_completed(code, out, err, collisions_may_happen=True)
     assert_nothing_left(orch.out_dir)
@@ -221,13 +222,13 @@ def test_a_killed_follower_leaves_the_others_unaffected(respawn_run):
     print('robot2 max |e| before the kill / after it: '
           + ', '.join(f'{k} {b:.4f} / {a:.4f}' for k, (b, a) in worst.items())
           + f'; largest stamp gap of its commands {stamp_gaps(run.commands["robot2"], end):.3f} s')
-    # No other process paused as a SIGKILLed peer's shared-memory ports made the simulator, the
-    # leader or robot2 pause, for 0.33-1 s (support.runs.UDP_ONLY). Over UDP the longest
-    # pauses seen were 77 ms (the machine's own scheduling; the paper's sign law turns it into
-    # up to 40 mm of e_l, so the error during the run is printed, not bounded) and, once in
-    # clean-clone CI, 0.21 s of the simulator 0.39 s after the kill (cause open; robot2's
-    # |e_psi| reached 0.32 rad). robot2 ends the run settled: inside the 5 % band of its
-    # initial error whose last exit is its settling time.
+    # No other process pauses: a SIGKILLed peer's shared-memory ports would make the
+    # simulator, the leader or robot2 pause for up to a second, hence UDP only
+    # (support.runs.UDP_ONLY). The machine's own scheduling still pauses a node for tens of ms
+    # (the paper's sign law turns that into centimetres of e_l, so the error during the run is
+    # printed, not bounded), and a loaded machine can pause the simulator for 0.2 s: the bound
+    # is 0.3 s. robot2 ends the run settled: inside the 5 % band of its initial error whose
+    # last exit is its settling time.
     pause = 0.3
     for name in ('robot1', 'robot2', 'robot3'):
         assert stamp_gaps(run.robots[name], end) < pause, name
@@ -259,10 +260,11 @@ def braking_from(run, robot, start_ns):
     return stamps, brake
 
 
-def test_leader_killed_followers_brake_and_the_run_says_who_and_when(launcher, tmp_path):
+def test_leader_killed_followers_brake_and_the_run_says_who_and_when(launcher, tmp_path,
+                                                                     domain_id):
     scenario = realtime_scenario(tmp_path, 'leader_dies')
     timeout = load_scenario(scenario).robots['robot2'].odom_timeout
-    orch, killed_at = start_and_kill(launcher, scenario, 121, 'robot1_leader_trajectory',
+    orch, killed_at = start_and_kill(launcher, scenario, domain_id, 'robot1_leader_trajectory',
                                      5.0, duration=20.0)
     code, out, err = orch.wait(timeout=120)
     assert code == 1, f'{out}\n{err}'
@@ -308,11 +310,11 @@ def test_leader_killed_followers_brake_and_the_run_says_who_and_when(launcher, t
 
 # --- 3. the simulator killed ---------------------------------------------------------------------
 
-def test_simulator_killed_controllers_stop_commanding(launcher, tmp_path):
+def test_simulator_killed_controllers_stop_commanding(launcher, tmp_path, domain_id):
     from formation_control.ros.conversions import BRAKE_GAIN
     scenario = realtime_scenario(tmp_path, 'sim_dies')
     timeout = load_scenario(scenario).robots['robot2'].odom_timeout
-    orch, killed_at = start_and_kill(launcher, scenario, 122, 'unicycle_sim', 5.0,
+    orch, killed_at = start_and_kill(launcher, scenario, domain_id, 'unicycle_sim', 5.0,
                                      duration=20.0)
     code, out, err = orch.wait(timeout=120)
     assert code == 1, f'{out}\n{err}'
@@ -350,10 +352,10 @@ def test_simulator_killed_controllers_stop_commanding(launcher, tmp_path):
 
 # --- 4. the recorder killed ----------------------------------------------------------------------
 
-def test_recorder_killed_bag_reads_up_to_its_last_chunk(launcher, tmp_path):
+def test_recorder_killed_bag_reads_up_to_its_last_chunk(launcher, tmp_path, domain_id):
     import re
     scenario = realtime_scenario(tmp_path, 'recorder_dies')
-    orch, killed_at = start_and_kill(launcher, scenario, 123, 'recorder', 6.0, duration=20.0)
+    orch, killed_at = start_and_kill(launcher, scenario, domain_id, 'recorder', 6.0, duration=20.0)
     code, out, err = orch.wait(timeout=120)
     assert code == 1, f'{out}\n{err}'
     assert_nothing_left(orch.out_dir)
