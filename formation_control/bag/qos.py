@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Dict, List, Sequence
+from typing import Dict, List, Sequence, Union
 
 import yaml
 
@@ -30,9 +30,19 @@ def qos_profile(history: str = 'unknown', depth: int = 0, reliability: str = 're
                 avoid_ros_namespace_conventions: bool = False) -> Dict[str, object]:
     """Return one offered-QoS entry in rosbag2's layout (policy names as rmw spells them).
 
-    Durations are nanoseconds (None: infinite) or ``{'sec': s, 'nsec': ns}``. The defaults are
-    what a publisher with the default reliable, volatile QoS reports through the graph
-    (history is not part of what a publisher offers: ``unknown``, depth 0).
+    The defaults are what a publisher with the default reliable, volatile QoS reports through
+    the graph (history is not part of what a publisher offers: ``unknown``, depth 0).
+
+    Args:
+        history, reliability, durability, liveliness: policy names ('keep_last', 'reliable',
+            'transient_local', 'automatic', ...).
+        depth: history depth (messages).
+        deadline, lifespan, liveliness_lease_duration: durations in ns (None: infinite) or
+            ``{'sec': s, 'nsec': ns}``.
+        avoid_ros_namespace_conventions: as the rmw QoS field.
+
+    Returns:
+        {field: value}, durations as {'sec', 'nsec'}.
     """
     return {
         'history': str(history), 'depth': int(depth), 'reliability': str(reliability),
@@ -58,7 +68,8 @@ def qos_profiles_yaml(profiles: Sequence[Dict[str, object]]) -> str:
     return '\n'.join(lines)
 
 
-def parse_qos_profiles(text) -> List[Dict[str, object]]:
+def parse_qos_profiles(text: Union[str, List[Dict[str, object]], None]
+                       ) -> List[Dict[str, object]]:
     """Parse ``offered_qos_profiles`` (YAML text or an already parsed list) to a list of dicts.
 
     Anything unparsable gives an empty list.

@@ -10,7 +10,7 @@ import heapq
 import operator
 from pathlib import Path
 import re
-from typing import Dict, Iterable, Iterator, List, NamedTuple, Optional
+from typing import Dict, Iterable, Iterator, List, NamedTuple, Optional, Union
 
 from formation_control.bag.errors import BagError
 from formation_control.bag.mcap_reader import BagMessage, McapFile
@@ -172,7 +172,7 @@ def _file_order(path: Path):
     return (int(match.group(1)) if match else -1, path.name)
 
 
-def open_bag(path) -> BagReader:
+def open_bag(path: Union[str, Path]) -> BagReader:
     """Open a bag for reading: a rosbag2 directory (with or without metadata.yaml) or a .mcap.
 
     Raises BagError when there is no readable bag there. A file that was cut off opens: see

@@ -23,12 +23,23 @@ from formation_control.controllers.base import FormationController, ParameterErr
 from formation_control.core.observer import SampledNDOB
 
 
-def settling_estimate(e0, gamma, lam, a2, level=0.02):
+def settling_estimate(e0: float, gamma: float, lam: float, a2: float,
+                      level: float = 0.02) -> float:
     """Return the time for |e0| to reach ``level``·|e0(0)| from rest on the DIT surface.
 
     During stage 1, e1 follows ė1 = −λ^{a2} sig^{a2}(e1) down to zero and e0 tracks e1/γ, so
     the error reaches the level near t1 (1 − level^{1−a2}), with
     t1 = |e1(0)|^{1−a2} / (λ (1 − a2)) and e1(0) = γ e0(0) (doc/derivation.md §5; ė0(0) = 0).
+
+    Args:
+        e0: initial error e0(0) of the channel (m or rad).
+        gamma: the channel's entry γ of Γ.
+        lam: the channel's entry λ of Λ.
+        a2: the channel's exponent a2 = q2/p2, in (0, 1).
+        level: the fraction of |e0(0)| to reach.
+
+    Returns:
+        The estimated settling time (s).
     """
     e1 = abs(gamma * e0)
     t1 = e1 ** (1.0 - a2) / (lam * (1.0 - a2))

@@ -23,6 +23,7 @@ Times are computed from integer nanoseconds, t_n = n·T_ns / 1e9, as the nodes d
 
 import math
 from math import atan2, cos, sin
+from typing import Dict, Optional, Sequence, Tuple, TYPE_CHECKING
 
 import numpy as np
 
@@ -35,8 +36,11 @@ from formation_control.core.velocity_command import VELOCITY_INTERFACES, Velocit
 from sim_nodes.base_guard import BaseGuard
 from sim_nodes.unicycle import Disturbance, draw_fluctuation, UnicycleRobot
 
+if TYPE_CHECKING:     # core.scenario imports this module's builders lazily: no import cycle
+    from formation_control.core.scenario import Scenario
 
-def build_robot(scenario, name):
+
+def build_robot(scenario: 'Scenario', name: str):
     """Return the robot of ``name`` with its start state, Δ and π from the scenario.
 
     A UnicycleRobot, or a ``mujoco_base.MujocoBase`` for ``plant: mujoco`` (as mujoco_sim
@@ -64,7 +68,7 @@ def build_robot(scenario, name):
                          velocity_lag=getattr(scenario, 'velocity_lag', 0.0))
 
 
-def build_integrator(scenario, name):
+def build_integrator(scenario: 'Scenario', name: str) -> Optional[VelocityIntegrator]:
     """Return the VelocityIntegrator of a velocity-commanded robot, or None (accel)."""
     spec = scenario.robots[name]
     if getattr(spec, 'command_interface', 'accel') not in VELOCITY_INTERFACES:
@@ -74,7 +78,8 @@ def build_integrator(scenario, name):
                               spec.limits[1])
 
 
-def build_trajectory(kind, params, pose):
+def build_trajectory(kind: str, params: Dict[str, float],
+                     pose: Sequence[float]):
     """Return the Trajectory ``kind`` with ``params``; circle and line start at ``pose``."""
     cls = TRAJECTORIES[kind]
     if kind in ('circle', 'line'):
@@ -82,14 +87,14 @@ def build_trajectory(kind, params, pose):
     return cls(**params)
 
 
-def build_leader(scenario, name):
+def build_leader(scenario: 'Scenario', name: str) -> LeaderController:
     """Return the LeaderController of a leader robot."""
     spec = scenario.robots[name]
     kind, params = spec.trajectory
     return LeaderController(build_trajectory(kind, params, spec.pose), **spec.tracking_gains)
 
 
-def build_follower(scenario, name):
+def build_follower(scenario: 'Scenario', name: str) -> Follower:
     """Return the Follower (controller + reference + safety checks) of a follower robot."""
     spec = scenario.robots[name]
     ctrl = make_controller(spec.controller, scenario.period_ns / 1e9, scenario.robot_radius,
@@ -99,7 +104,7 @@ def build_follower(scenario, name):
                     schedule=spec.schedule)
 
 
-def measure(state):
+def measure(state: Sequence[float]) -> RobotMeasurement:
     """Return what a controller sees of ``state``: the Odometry round trip.
 
     ``RobotMeasurement.from_odom_fields(*odom_fields(state))`` with the same operations in
@@ -112,11 +117,21 @@ def measure(state):
                             vx * c + vy * s, -vx * s + vy * c, w)
 
 
-def lumped_disturbance(fs, u_k, u_i, robot_k, robot_i, t):
+def lumped_disturbance(fs, u_k: Tuple[float, float], u_i: Tuple[float, float], robot_k,
+                       robot_i, t: float) -> Tuple[float, float]:
     """Return the true d_ℓ = ÿ − G u_k = G Δ_k u_k + L̃ ũ_i + F + P at t (doc/derivation.md §7).
 
     ``fs.output_acceleration(ũ_k, ũ_i, π_i(t), π_k(t)) − fs.apply_decoupling(*u_k)``, inlined
     with the same operations in the same order (bit-identical; the offline loop's hot path).
+
+    Args:
+        fs: the follower's FormationState at t (geometry.FormationState).
+        u_k, u_i: commands (a m/s², β rad/s²) of the follower k and its leader i.
+        robot_k, robot_i: their robots (fluctuation Δ, disturbance π(t)).
+        t: time (s).
+
+    Returns:
+        (d_ℓ in m/s², d_ψ in rad/s²).
     """
     ek, fk = robot_k.fluctuation
     ei = robot_i.fluctuation[0]
@@ -177,8 +192,17 @@ class Run:
         return out
 
 
-def simulate(scenario, steps=None):
-    """Run ``scenario`` offline for ``steps`` control periods (default: its duration)."""
+def simulate(scenario: 'Scenario', steps: Optional[int] = None) -> 'Run':
+    """Run ``scenario`` offline for ``steps`` control periods (default: its duration).
+
+    Args:
+        scenario: the validated scenario.
+        steps: number N of control periods T (default duration / T).
+
+    Returns:
+        The Run: t_n = n T for n < N, the states at t_0..t_N, the commands and the followers'
+        series at t_0..t_(N-1).
+    """
     steps = scenario.steps if steps is None else steps
     period_ns = scenario.period_ns
     period = period_ns / 1e9
@@ -266,8 +290,8 @@ def simulate(scenario, steps=None):
                {n: np.asarray(v, dtype=float) for n, v in commands.items()}, fol_arrays)
 
 
-def min_distance(run):
-    """Return the minimum distance between robot centres over the run (m)."""
+def min_distance(run: 'Run') -> float:
+    """Return the minimum distance between robot centres over the run's states (m)."""
     names = list(run.states)
     best = math.inf
     for i, a in enumerate(names):

@@ -18,13 +18,21 @@ disturbance term. Units: m, rad, s.
 """
 
 import math
+from typing import Tuple
 
 PI = math.pi
 TWO_PI = 2.0 * math.pi
 
 
-def wrap_angle(a):
-    """Wrap an angle to (−π, π]."""
+def wrap_angle(a: float) -> float:
+    """Wrap an angle to (−π, π].
+
+    Args:
+        a: angle (rad), finite.
+
+    Returns:
+        a + 2πk (rad) in (−π, π], k an integer.
+    """
     a = math.fmod(a + PI, TWO_PI)
     if a <= 0.0:
         a += TWO_PI
@@ -163,10 +171,23 @@ class FormationState:
                 g2 + l21 * u_leader[0] + l22 * u_leader[1] + f2 + p2)
 
 
-def place_follower(leader_x, leader_y, leader_theta, l, psi, theta, r):
+def place_follower(leader_x: float, leader_y: float, leader_theta: float, l: float,
+                   psi: float, theta: float, r: float) -> Tuple[float, float]:
     """Return the follower centre (x, y) that puts its reference point at (l, ψ) from the leader.
 
-    p̄_k = p_i + l e(ψ + θ_i),  p_k = p̄_k − r e(θ_k).
+    p̄_k = p_i + l e(ψ + θ_i),  p_k = p̄_k − r e(θ_k), with e(a) = (cos a, sin a)
+    (doc/derivation.md §2).
+
+    Args:
+        leader_x, leader_y: leader centre p_i (m).
+        leader_theta: leader heading θ_i (rad).
+        l: formation distance ℓ (m).
+        psi: formation bearing ψ (rad), from the leader's heading.
+        theta: follower heading θ_k (rad).
+        r: reference-point offset r (m).
+
+    Returns:
+        The follower centre p_k = (x, y) (m).
     """
     a = psi + leader_theta
     return (leader_x + l * math.cos(a) - r * math.cos(theta),

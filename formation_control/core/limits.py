@@ -21,6 +21,7 @@ The paper scenario's lockstep runs peak at |a| = 13 m/s² and |β| = 214 rad/s²
 """
 
 import math
+from typing import Tuple
 
 DEFAULT_V_MAX = 2.0          # m/s
 DEFAULT_ACCEL_TIME = 0.1     # s from rest to v_max at full acceleration
@@ -157,10 +158,21 @@ def stamp_problem(stamp_ns, now_ns, ahead=MAX_STAMP_AHEAD):
     return None
 
 
-def brake_command(v, omega, gain, limits_a, limits_b):
+def brake_command(v: float, omega: float, gain: float, limits_a: float,
+                  limits_b: float) -> Tuple[float, float]:
     """Return the braking command (a, β) = (−k v, −k ω) clipped to ±limits; 0 if non-finite.
 
     It opposes the velocity, so it decelerates the robot and never speeds it up.
+
+    Args:
+        v: measured forward speed (m/s).
+        omega: measured yaw rate ω (rad/s).
+        gain: braking gain k (1/s).
+        limits_a: linear acceleration limit a_max (m/s²).
+        limits_b: angular acceleration limit β_max (rad/s²).
+
+    Returns:
+        (a in m/s², β in rad/s²); a component whose velocity is not finite is 0.
     """
     a = -gain * v if math.isfinite(v) else 0.0
     b = -gain * omega if math.isfinite(omega) else 0.0

@@ -14,16 +14,30 @@ observer, the estimation error e_d(t) = d_ℓ − d̂ (two channels):
 """
 
 import math
+from typing import Dict, Optional
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 METRIC_KEYS = ('settling_time_2pct', 'settling_time_5pct', 'rms_l', 'rms_psi', 'max_l',
                'max_psi', 'tv_a', 'tv_beta', 'peak_a', 'peak_beta', 'ndob_error_0',
                'ndob_error_rms')
 
 
-def settling_time(t, e_l, e_psi, fraction):
-    """Return the last time |e| is outside ``fraction``·|e(0)| on either channel, or None."""
+def settling_time(t: ArrayLike, e_l: ArrayLike, e_psi: ArrayLike,
+                  fraction: float) -> Optional[float]:
+    """Return the last time |e| is outside ``fraction``·|e(0)| on either channel, or None.
+
+    Args:
+        t: sample times (s), increasing.
+        e_l: distance error e_ℓ per sample (m).
+        e_psi: bearing error e_ψ per sample (rad).
+        fraction: band as a fraction of each channel's initial |error| (0.02 for 2 %).
+
+    Returns:
+        The time (s) of the last sample outside the band (t[0] if none is), or None when
+        the last sample is outside (not settled within the run).
+    """
     outside = np.zeros(len(t), dtype=bool)
     for e in (e_l, e_psi):
         band = fraction * abs(e[0])
@@ -35,8 +49,25 @@ def settling_time(t, e_l, e_psi, fraction):
     return float(t[idx[-1]]) if len(idx) else float(t[0])
 
 
-def follower_metrics(t, e_l, e_psi, a, beta, ed_l=None, ed_psi=None):
-    """Return the metric dict (METRIC_KEYS) of one follower's time series."""
+def follower_metrics(t: ArrayLike, e_l: ArrayLike, e_psi: ArrayLike, a: ArrayLike,
+                     beta: ArrayLike, ed_l: Optional[ArrayLike] = None,
+                     ed_psi: Optional[ArrayLike] = None) -> Dict[str, Optional[float]]:
+    """Return the metric dict (METRIC_KEYS) of one follower's time series.
+
+    RMS and max errors are over the last third of the run; total variation TV(u) =
+    Σ|u_{n+1} − u_n| / (t_end − t_0).
+
+    Args:
+        t: sample times (s).
+        e_l, e_psi: formation errors e_ℓ (m) and e_ψ (rad) per sample.
+        a, beta: commands a (m/s²) and β (rad/s²) per sample.
+        ed_l, ed_psi: NDOB estimation error d_ℓ − d̂ per channel, or None without observer.
+
+    Returns:
+        {key: value}: settling times (s), rms/max of e_ℓ (m) and e_ψ (rad), tv_a (m/s³),
+        tv_beta (rad/s³), peak_a (m/s²), peak_beta (rad/s²), NDOB error at t_0 and its rms
+        (None without observer).
+    """
     t = np.asarray(t, dtype=float)
     e_l, e_psi = np.asarray(e_l, dtype=float), np.asarray(e_psi, dtype=float)
     a, beta = np.asarray(a, dtype=float), np.asarray(beta, dtype=float)
@@ -63,10 +94,15 @@ def follower_metrics(t, e_l, e_psi, a, beta, ed_l=None, ed_psi=None):
     return out
 
 
-def format_metric(value, scale=1.0, none='—'):
+def format_metric(value: Optional[float], scale: float = 1.0, none: str = '—') -> str:
     """Format a metric for a table: 3 significant digits in plain notation, ``none`` for None.
 
     Beyond 10⁶ (a diverged run) it is written as 1.23e+256, not in 257 digits.
+
+    Args:
+        value: the metric, or None.
+        scale: factor applied first (e.g. 1000 for m -> mm).
+        none: the text for None.
     """
     if value is None:
         return none

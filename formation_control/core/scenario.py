@@ -63,6 +63,8 @@ import ast
 import ipaddress
 import math
 import operator
+from pathlib import Path
+from typing import Any, Dict, Union
 
 import yaml
 
@@ -298,7 +300,7 @@ def _parse_body(d, key, default, robot_radius):
                               body.get('beta_max', beta_max), body['radius'])
 
 
-def load_scenario(path):
+def load_scenario(path: Union[str, Path]) -> Scenario:
     """Read and validate a scenario file; raise ScenarioError with the key and reason."""
     try:
         text = read_limited_text(path)
@@ -329,7 +331,7 @@ def load_scenario(path):
     return scenario
 
 
-def parse_scenario(data):
+def parse_scenario(data: Dict[str, Any]) -> Scenario:
     """Validate scenario data (already parsed YAML) and return a Scenario."""
     if not isinstance(data, dict):
         raise ScenarioError('', 'a scenario must be a YAML mapping at the top level')
