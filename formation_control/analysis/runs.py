@@ -38,6 +38,7 @@ from array import array
 from pathlib import Path
 import struct
 import sys
+from typing import Tuple, Union
 
 import numpy as np
 
@@ -365,11 +366,19 @@ def bag_problems(reader):
     return problems
 
 
-def load_run(bag_path, scenario=None):
-    """Read a run's bag; ``scenario`` is a Scenario, a path, or None (scenario.yaml if found).
+def load_run(bag_path: Union[str, Path], scenario=None) -> 'RunData':
+    """Read a run's bag into time series.
 
-    Raises formation_control.bag.BagError when there is no readable bag at ``bag_path``; a
-    damaged bag loads what can be read and says what could not in ``problems``.
+    Args:
+        bag_path: a rosbag2 directory or an .mcap file.
+        scenario: a Scenario, a scenario file, or None (the run's scenario.yaml if found).
+
+    Returns:
+        The RunData; a damaged bag loads what can be read and says what could not in
+        ``problems``.
+
+    Raises:
+        formation_control.bag.BagError: there is no readable bag at ``bag_path``.
     """
     from formation_control.core.scenario import load_scenario
     if scenario is None:
@@ -455,10 +464,14 @@ def _empty(width):
     return (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros((0, width)), 0)
 
 
-def index_at(src_stamps, stamps, exact):
+def index_at(src_stamps: np.ndarray, stamps: np.ndarray,
+             exact: bool) -> Tuple[np.ndarray, np.ndarray]:
     """Return (row index, found mask) of each of ``stamps`` in the sorted ``src_stamps``.
 
-    The row is the one with that stamp (``exact``), or the latest at or before it.
+    Args:
+        src_stamps: the source's stamps (int64 ns), increasing.
+        stamps: the stamps to look up (int64 ns).
+        exact: find the row with that stamp (True) or the latest at or before it (False).
     """
     if not len(src_stamps):
         return np.zeros(len(stamps), dtype=np.intp), np.zeros(len(stamps), dtype=bool)
@@ -469,9 +482,10 @@ def index_at(src_stamps, stamps, exact):
     return np.maximum(idx, 0), idx >= 0
 
 
-def align(src_stamps, src_values, stamps):
+def align(src_stamps: np.ndarray, src_values: np.ndarray, stamps: np.ndarray) -> np.ndarray:
     """Return the rows of ``src_values`` at exactly ``stamps`` (NaN where there is none).
 
+    ``src_stamps`` (int64 ns, increasing) are the stamps of the rows of ``src_values`` (n, k).
     When the source's stamps begin with exactly these (a lockstep bag's commands and
     formation topics have one stamp more, t_N) its values are returned as a view (no copy).
     """
