@@ -145,8 +145,8 @@ rclpy = pytest.importorskip('rclpy', reason='the DDS tests need rclpy')
 from rcl_interfaces.srv import SetParameters  # noqa: E402
 
 from support.faults import drive_phases, Recorder, REALTIME_FOLLOWER  # noqa: E402
-from support.nodes import (FOLLOWER_MODULE, Robot, set_params, start_pair,  # noqa: E402
-                           wait_matched)
+from support.nodes import (FOLLOWER_MODULE, LEADER, LEADER_MODULE, Robot,  # noqa: E402
+                           set_params, start_pair, wait_matched)
 from support.paths import PAPER  # noqa: E402
 from support.runs import run_env  # noqa: E402
 
@@ -210,6 +210,30 @@ def test_forged_stamps_absurd_odometry_and_absurd_parameters_are_refused(
     out = proc.output()
     assert 'ahead of this node' in out and 'implausible odometry' in out
     assert 'Traceback' not in out
+
+
+@pytest.mark.parametrize('role', ['leader', 'simulator'])
+def test_use_sim_time_cannot_change_on_a_running_leader_or_simulator(
+        role, nodes, ros_factory, domain_id):
+    # issue 11: use_sim_time = true set on the realtime leader silenced it for good (it
+    # waited for a /clock nobody publishes); the follower's case is the test above
+    ros = ros_factory(domain_id)
+    if role == 'leader':
+        params = dict(LEADER, use_sim_time=False, mode='realtime', odom_timeout=0.3)
+        proc = nodes.start(LEADER_MODULE, '/robot1', params, domain_id, 'l')
+        service = '/robot1/leader_trajectory/set_parameters'
+    else:
+        params = {'robots': ['robot1'], 'mode': 'realtime', 'robot1.pose': [0.0, 0.0, 0.0]}
+        proc = nodes.start('sim_nodes.simulator_node', None, {'/**': params}, domain_id, 'sim')
+        service = '/unicycle_sim/set_parameters'
+    ros.watch.append(proc)
+    setter = ros.node.create_client(SetParameters, service)
+    result = set_params(ros, setter, use_sim_time=True)[0]
+    assert not result.successful, role
+    assert 'use_sim_time' in result.reason and '\n' not in result.reason, result.reason
+    assert proc.alive(), role
+    assert proc.stop() == 0, proc.output()
+    assert 'Traceback' not in proc.output()
 
 
 # --- formation-run: a diverged robot, a loaded machine -----------------------------------------
