@@ -84,6 +84,36 @@ def test_dit_smc_step_matches_the_numpy_reference_on_random_states():
         np.testing.assert_allclose(ctrl.s, ref_ctrl.s, rtol=1e-9, atol=1e-12)
 
 
+def test_integrals_use_the_measured_period():
+    # issue 11: in realtime the step's period is the measured one (dt), not the nominal T.
+    # Super-twisting: w_1 = w_0 - dt k2 sign(s), w_0 = 0 (independent of the code's form).
+    # DIT-SMC: e_I,1 = e_I,0 + dt sig^{a2}(e1), so e_I is affine in dt: the increment at
+    # 3T is three times the one at T. dt=None is the nominal period bit for bit.
+    rng = np.random.default_rng(5)
+    ref = (0.13, math.pi / 2, 0.0, 0.0, 0.1, -0.2)
+    period = 0.01
+    for _ in range(10):
+        fs = measurement_pair(rng)
+        for dt in (0.005, 0.03):
+            st = make_controller('super_twisting', period, 0.05)
+            st.step(fs, ref, dt=dt)
+            k2 = st.params['k2']
+            assert st.w == pytest.approx(
+                tuple(-dt * k * math.copysign(1.0, s) for k, s in zip(k2, st.s)), abs=1e-15)
+        integral = {}
+        for dt in (None, period, 3 * period):
+            dit = make_controller('dit_smc', period, 0.05)
+            dit.step(fs, ref, dt=dt)
+            integral[dt] = np.array(dit.e_integral)
+        start = make_controller('dit_smc', period, 0.05)
+        start.step(fs, ref, dt=0.0)                     # e_I,0: the initial value alone
+        e0 = np.array(start.e_integral)
+        assert tuple(integral[None]) == tuple(integral[period])
+        assert np.all(integral[period] != e0)
+        np.testing.assert_allclose(integral[3 * period] - e0, 3 * (integral[period] - e0),
+                                   rtol=1e-12)
+
+
 def test_sliding_variable_starts_at_zero_in_the_paper_scenario(paper):
     run = simulate(paper, steps=2)
     for name in paper.followers:
