@@ -237,6 +237,47 @@ def test_follower_brakes_on_bad_odometry(nodes, ros_factory, domain_id):
     assert proc.stop() == 0
 
 
+@pytest.mark.xfail(strict=True, reason='open: _on_leader_lockstep drops the leader stamps behind '
+                   'the forged step, so the MAX_BACKWARDS match never happens (issue 11)')
+def test_lockstep_follower_recovers_by_itself_from_a_forged_step(nodes, ros_factory, domain_id):
+    # issue 11: a forged stamp must not become "the last stamp" for good. A pair stamped
+    # 0.5 s ahead (within the 1 s window, so it is stepped) is followed by the real steps
+    # 1, 2, ...: the follower brakes on those (behind its last step) until MAX_BACKWARDS of
+    # them agree with the leader's, then forgets the forged step and steps the law again.
+    from formation_control.nodes.follower_controller import MAX_BACKWARDS
+    ros = ros_factory(domain_id)
+    proc = nodes.start(FOLLOWER_MODULE, '/robot2', FOLLOWER, domain_id, 'f')
+    ros.watch.append(proc)
+    lead, fol = Robot(ros, 'robot1'), Robot(ros, 'robot2', formation=True)
+    wait_matched(ros, [lead, fol], {'robot1': 1, 'robot2': 1, 'controlled': ('robot2',)})
+    leader, follower, _ = start_pair()
+    good = odom_fields(follower.state)
+    v, w = good[4], good[6]
+
+    def step(n):
+        stamp = n * PERIOD_NS
+        lead.publish(stamp, fields=odom_fields(leader.state))
+        fol.publish(stamp, fields=good)
+        ros.spin_until(lambda: fol.command_for(stamp), what=f'command {n}')
+        return fol.command_for(stamp)[-1]
+
+    def stepped(n):
+        return any(stamp_of(m) == n * PERIOD_NS for m in fol.formation['error'])
+
+    step(0)
+    step(50)                                       # the forged pair: stepped
+    ros.spin_until(lambda: stepped(50), what='formation topics of the forged step')
+    for n in range(1, MAX_BACKWARDS):
+        assert step(n) == (-2.0 * v, -2.0 * w), n  # behind the last step: braking
+    for n in range(MAX_BACKWARDS, MAX_BACKWARDS + 3):
+        step(n)
+        # the formation topics go out with the step's command: 2 s is ample
+        ros.spin_until(lambda: stepped(n), 2.0, f'formation topics of step {n}')
+    assert not any(stepped(n) for n in range(1, MAX_BACKWARDS))
+    assert f'{MAX_BACKWARDS} odometry stamps agree on t = ' in proc.output()
+    assert proc.stop() == 0
+
+
 def test_follower_realtime_brakes_on_stale_and_invalid_odometry(nodes, ros_factory, domain_id):
     domain = domain_id
     ros = ros_factory(domain)
