@@ -142,11 +142,11 @@ def test_default_limits_follow_from_the_robot_and_the_paper_peaks_fit():
 # --- DDS: a live follower under attack ----------------------------------------------------------
 
 rclpy = pytest.importorskip('rclpy', reason='the DDS tests need rclpy')
-from rcl_interfaces.srv import SetParameters  # noqa: E402
+from rcl_interfaces.srv import GetParameters, SetParameters  # noqa: E402
 
 from support.faults import drive_phases, Recorder, REALTIME_FOLLOWER  # noqa: E402
-from support.nodes import (FOLLOWER_MODULE, LEADER, LEADER_MODULE, Robot,  # noqa: E402
-                           set_params, start_pair, wait_matched)
+from support.nodes import (FOLLOWER, FOLLOWER_MODULE, get_params, LEADER,  # noqa: E402
+                           LEADER_MODULE, Robot, set_params, start_pair, wait_matched)
 from support.paths import PAPER  # noqa: E402
 from support.runs import run_env  # noqa: E402
 
@@ -210,6 +210,21 @@ def test_forged_stamps_absurd_odometry_and_absurd_parameters_are_refused(
     out = proc.output()
     assert 'ahead of this node' in out and 'implausible odometry' in out
     assert 'Traceback' not in out
+
+
+def test_a_follower_started_by_hand_has_finite_input_limits(nodes, ros_factory, domain_id):
+    # issue 11: nodes started by hand (`ros2 run`, no a_max/beta_max) had a = beta = inf, and a
+    # valid static pose already gave a = 209 m/s^2. Now 4x the default body's: 4 x v_max /
+    # accel_time = 4 x 2 / 0.1 m/s^2, and beta 4 x that / robot_radius (0.05 m)
+    params = {k: v for k, v in FOLLOWER.items() if k not in ('a_max', 'beta_max')}
+    ros = ros_factory(domain_id)
+    proc = nodes.start(FOLLOWER_MODULE, '/robot2', params, domain_id, 'f')
+    ros.watch.append(proc)
+    getter = ros.node.create_client(GetParameters, '/robot2/follower_controller/get_parameters')
+    a_max, beta_max = get_params(ros, getter, 'a_max', 'beta_max')
+    assert a_max == pytest.approx(4 * 2.0 / 0.1)
+    assert beta_max == pytest.approx(4 * 2.0 / 0.1 / params['robot_radius'])
+    assert proc.stop() == 0
 
 
 @pytest.mark.parametrize('role', ['leader', 'simulator'])
