@@ -16,11 +16,18 @@ node treats a missing list parameter as empty.
 import inspect
 import json
 import math
+from pathlib import Path
+from typing import Any, Callable, Dict, Iterable, List, Optional, TYPE_CHECKING, Union
 
 from formation_control.controllers import CONTROLLERS
 from formation_control.core.follower import Follower
 from formation_control.core.trajectories import LeaderController, TRAJECTORIES
 from formation_control.core.interfaces import MODES
+
+if TYPE_CHECKING:
+    from formation_control.core.scenario import Scenario
+
+Params = Dict[str, Any]     # ROS parameter name -> value (bool, int, float, str or a list)
 
 SIM_NODE = 'unicycle_sim'
 LEADER_NODE = 'leader_trajectory'
@@ -46,8 +53,9 @@ class NodeSpec:
     ``respawn`` whether the orchestrator restarts it when it dies.
     """
 
-    def __init__(self, label, role, node_name, params, robot=None, namespace='',
-                 respawn=False, module_key=None):
+    def __init__(self, label: str, role: str, node_name: str, params: Params,
+                 robot: Optional[str] = None, namespace: str = '', respawn: bool = False,
+                 module_key: Optional[str] = None) -> None:
         self.label = label
         self.module_key = module_key or role
         self.role = role
@@ -58,58 +66,81 @@ class NodeSpec:
         self.respawn = respawn
 
     @property
-    def module(self):
+    def module(self) -> str:
         """The Python module run with ``python -m``."""
         return MODULES[self.module_key]
 
     @property
-    def fqn(self):
+    def fqn(self) -> str:
         """The node's fully qualified name, e.g. ``/robot2/follower_controller``."""
         return f'{self.namespace}/{self.node_name}'
 
-    def __repr__(self):
+    def __repr__(self) -> str:
         return f'NodeSpec({self.label!r}, {self.fqn!r})'
 
 
-def _floats(values):
+def _floats(values: Iterable[float]) -> List[float]:
     return [float(v) for v in values]
 
 
-def _defaults(func):
+def _defaults(func: Callable) -> Dict[str, Any]:
     """Return {parameter: default} of a callable's keyword parameters."""
     return {name: p.default for name, p in inspect.signature(func).parameters.items()
             if p.default is not inspect.Parameter.empty}
 
 
-def sim_time_params(mode):
-    """Return the ``use_sim_time`` setting of every node in ``mode``."""
+def sim_time_params(mode: str) -> Params:
+    """Return ``{'use_sim_time': mode == 'lockstep'}``, every node's clock setting.
+
+    Args:
+        mode: ``lockstep`` or ``realtime``.
+
+    Raises:
+        ValueError: ``mode`` is not one of interfaces.MODES.
+    """
     if mode not in MODES:
         raise ValueError(f'mode must be one of {", ".join(MODES)}, got {mode!r}')
     return {'use_sim_time': mode == 'lockstep'}
 
 
-def controller_clock_params(mode):
+def controller_clock_params(mode: str) -> Params:
     """Return the controllers' time settings: in lockstep their clock follows the stamps.
 
     ``clock_from_odom`` replaces a controller's /clock subscription by the odometry stamps
     (which carry the step's /clock value): one received message less per node and step.
+
+    Args:
+        mode: ``lockstep`` or ``realtime``.
+
+    Returns:
+        ``use_sim_time`` and ``clock_from_odom``.
+
+    Raises:
+        ValueError: an unknown mode.
     """
     params = sim_time_params(mode)
     params['clock_from_odom'] = mode == 'lockstep'
     return params
 
 
-def start_subscribers(scenario, mode):
-    """Return {topic: subscriptions} the simulator's writers must match before it starts.
+def start_subscribers(scenario: 'Scenario', mode: str) -> Dict[str, int]:
+    """Return the subscriptions the simulator's writers must match before it starts.
 
     A robot's odometry: its own controller, every follower of the robot and the recorder (if
     it records the topic). /clock in lockstep: the recorder's time source, its recording (if
     recorded) and the orchestrator's monitor. The simulator counts its writers' matches, so
     no first message is published before every reader can receive it.
+
+    Args:
+        scenario: the validated scenario.
+        mode: ``lockstep`` or ``realtime``.
+
+    Returns:
+        {topic: number of subscriptions}.
     """
     recorded = set(scenario.record_topics)
 
-    def recorder(topic):
+    def recorder(topic: str) -> int:
         return 1 if not recorded or topic in recorded else 0
     counts = {}
     for name in scenario.robots:
@@ -121,13 +152,21 @@ def start_subscribers(scenario, mode):
     return counts
 
 
-def sim_node_name(scenario):
+def sim_node_name(scenario: 'Scenario') -> str:
     """Return the simulator node of the scenario's plant: unicycle_sim or mujoco_sim."""
     return MUJOCO_SIM_NODE if getattr(scenario, 'plant', 'unicycle') == 'mujoco' else SIM_NODE
 
 
-def sim_params(scenario, mode):
-    """Return the unicycle_sim parameters (the orchestrator starts it with autostart false)."""
+def sim_params(scenario: 'Scenario', mode: str) -> Params:
+    """Return the simulator's parameters (the orchestrator starts it with autostart false).
+
+    Args:
+        scenario: the validated scenario.
+        mode: ``lockstep`` or ``realtime``.
+
+    Returns:
+        The parameters, per robot under ``<robot>.`` (pose in m and rad, limits in SI units).
+    """
     subscribers = start_subscribers(scenario, mode)
     params = sim_time_params(mode)
     params.update({
@@ -173,11 +212,22 @@ def sim_params(scenario, mode):
     return params
 
 
-def leader_params(scenario, name, mode):
+def leader_params(scenario: 'Scenario', name: str, mode: str) -> Params:
     """Return the leader_trajectory parameters of leader ``name``.
 
     Every trajectory and tracking parameter is written, the ones the scenario leaves out with
     the core's defaults, so the node cannot fall back on defaults of its own.
+
+    Args:
+        scenario: the validated scenario.
+        name: a leader of it.
+        mode: ``lockstep`` or ``realtime``.
+
+    Returns:
+        The node's parameters.
+
+    Raises:
+        ValueError: ``name`` is a follower.
     """
     spec = scenario.robots[name]
     if spec.leader is not None:
@@ -209,8 +259,16 @@ def leader_params(scenario, name, mode):
     return params
 
 
-def command_params(spec, scenario=None):
-    """Return a controller's command_interface, v_max, omega_max (and odom_frames) parameters."""
+def command_params(spec: Any, scenario: Optional['Scenario'] = None) -> Params:
+    """Return a controller's command_interface, v_max, omega_max (and odom_frames) parameters.
+
+    Args:
+        spec: the robot's scenario.RobotSpec.
+        scenario: its scenario, for ``odom_frames`` (None: none).
+
+    Returns:
+        The parameters (v_max in m/s, omega_max in rad/s, frame offsets in m and rad).
+    """
     params = {'command_interface': spec.command_interface,
               'v_max': float(spec.velocity_limits[0]),
               'omega_max': float(spec.velocity_limits[1])}
@@ -221,10 +279,20 @@ def command_params(spec, scenario=None):
     return params
 
 
-def gain_params(kind, gains):
+def gain_params(kind: str, gains: Dict[str, Any]) -> Params:
     """Return ``gains.<name>`` ROS parameters for a controller's full, validated gain set.
 
     Pairs become double arrays, odd pairs integer arrays, floats doubles, bools bools.
+
+    Args:
+        kind: a key of controllers.CONTROLLERS.
+        gains: the scenario's gains for it (missing ones take the defaults).
+
+    Returns:
+        {``gains.<name>``: value} for every gain of the law.
+
+    Raises:
+        ParameterError: a gain is unknown or out of range (the law's ``validate``).
     """
     cls = CONTROLLERS[kind]
     full = cls.validate(gains)
@@ -243,8 +311,20 @@ def gain_params(kind, gains):
     return out
 
 
-def follower_params(scenario, name, mode):
-    """Return the follower_controller parameters of follower ``name``."""
+def follower_params(scenario: 'Scenario', name: str, mode: str) -> Params:
+    """Return the follower_controller parameters of follower ``name``.
+
+    Args:
+        scenario: the validated scenario.
+        name: a follower of it.
+        mode: ``lockstep`` or ``realtime``.
+
+    Returns:
+        The node's parameters (lengths in m, angles in rad, times in s).
+
+    Raises:
+        ValueError: ``name`` is a leader.
+    """
     spec = scenario.robots[name]
     if spec.leader is None:
         raise ValueError(f'{name} is a leader, not a follower')
@@ -276,12 +356,13 @@ def follower_params(scenario, name, mode):
     return params
 
 
-def recorder_topics(scenario):
+def recorder_topics(scenario: 'Scenario') -> List[str]:
     """Return the topics the recorder is told to record ([] = every topic)."""
     return list(scenario.record_topics)
 
 
-def recorder_params(scenario, mode, output, compression=None):
+def recorder_params(scenario: 'Scenario', mode: str, output: Union[str, Path],
+                    compression: Optional[str] = None) -> Params:
     """Return the recorder parameters: bag directory ``output`` and the scenario's topics."""
     params = sim_time_params(mode)
     params['output'] = str(output)
@@ -293,8 +374,19 @@ def recorder_params(scenario, mode, output, compression=None):
     return params
 
 
-def node_plan(scenario, mode, bag_dir, compression=None):
-    """Return the NodeSpecs of a run: simulator, leaders, followers, recorder (start order)."""
+def node_plan(scenario: 'Scenario', mode: str, bag_dir: Union[str, Path],
+              compression: Optional[str] = None) -> List[NodeSpec]:
+    """Return the processes of a run in start order: simulator, leaders, followers, recorder.
+
+    Args:
+        scenario: the validated scenario.
+        mode: ``lockstep`` or ``realtime``.
+        bag_dir: the recorder's output directory.
+        compression: the recorder's chunk compression, or None for its default.
+
+    Returns:
+        One NodeSpec per process.
+    """
     sim = sim_node_name(scenario)
     plan = [NodeSpec(sim, 'sim', sim, sim_params(scenario, mode),
                      module_key='mujoco_sim' if sim == MUJOCO_SIM_NODE else 'sim')]
@@ -313,12 +405,18 @@ def node_plan(scenario, mode, bag_dir, compression=None):
 
 # --- the params file ----------------------------------------------------------------------
 
-def format_float(value):
+def format_float(value: float) -> str:
     """Return ``value`` as YAML text that reads back as exactly the same double.
 
     ``repr`` is the shortest round-tripping form; a dot is added to exponent forms
     (``1e-05`` → ``1.0e-05``) because YAML 1.1 readers (PyYAML) need one, and the special
     values use YAML's spelling (rcl reads ``.inf``, ``-.inf``, ``.nan``).
+
+    Args:
+        value: the number.
+
+    Returns:
+        Its YAML text, e.g. ``1.0e-05``, ``0.1``, ``.inf``.
     """
     value = float(value)
     if math.isnan(value):
@@ -336,8 +434,15 @@ def format_float(value):
     return text
 
 
-def format_value(value):
-    """Return one parameter value as YAML flow text (lists on one line)."""
+def format_value(value: Any) -> str:
+    """Return one parameter value as YAML flow text (lists on one line).
+
+    Args:
+        value: a bool, int, float, str or a list of them.
+
+    Raises:
+        TypeError: a type a ROS parameter cannot have.
+    """
     if isinstance(value, bool):
         return 'true' if value else 'false'
     if isinstance(value, int):
@@ -351,13 +456,13 @@ def format_value(value):
     raise TypeError(f'cannot write a parameter of type {type(value).__name__}')
 
 
-def params_file_dict(params):
+def params_file_dict(params: Params) -> Dict[str, Any]:
     """Return the params file content as a dict: ``{'/**': {'ros__parameters': params}}``."""
     return {'/**': {'ros__parameters': {k: v for k, v in params.items()
                                         if not (isinstance(v, (list, tuple)) and not v)}}}
 
 
-def params_file_text(params, comment=None):
+def params_file_text(params: Params, comment: Optional[str] = None) -> str:
     """Return the text of a ROS 2 parameters file keyed ``/**:`` holding ``params``."""
     lines = []
     if comment:
