@@ -58,6 +58,7 @@ from pathlib import Path
 import signal
 import sys
 import time
+from typing import Any, Dict, List, Optional, Sequence, TextIO, Tuple, Union
 
 import numpy as np
 import yaml
@@ -79,7 +80,7 @@ class UsageError(Exception):
 
 # --- the cases --------------------------------------------------------------------------------
 
-def parse_vary(text):
+def parse_vary(text: str) -> Tuple[str, List[Any]]:
     """Return (key, values) of one ``--vary KEY=A:B:N`` or ``--vary KEY=V1,V2`` argument."""
     key, sep, spec = text.partition('=')
     key = key.strip()
@@ -121,7 +122,7 @@ def parse_vary(text):
     return key, values
 
 
-def set_key(data, key, value):
+def set_key(data: Dict[str, Any], key: str, value: Any) -> None:
     """Set the dotted ``key`` of scenario ``data`` (in place); ``controller``: every follower."""
     if key == CONTROLLER_KEY:
         for robot in (data.get('robots') or {}).values():
@@ -163,14 +164,15 @@ def _list_item(node, part, where):
 class Case:
     """One run of the sweep: its parameters (key → value, in --vary order) and seed."""
 
-    def __init__(self, index, params, seed, data, digest):
+    def __init__(self, index: int, params: Dict[str, Any], seed: Optional[int],
+                 data: Dict[str, Any], digest: str) -> None:
         self.index = index
         self.params = params
         self.seed = seed
         self.data = data          # the case's scenario data (plain YAML types)
         self.digest = digest
 
-    def label(self):
+    def label(self) -> str:
         """Return the case's parameters and seed as ``key=value`` text."""
         return ' '.join(f'{k}={v}' for k, v in list(self.params.items()) + [('seed', self.seed)])
 
@@ -179,7 +181,8 @@ def _canonical(value):
     return json.dumps(value, sort_keys=True, separators=(',', ':'), default=str)
 
 
-def build_cases(base, varies, seeds, tolerances):
+def build_cases(base: Dict[str, Any], varies: Sequence[Tuple[str, List[Any]]],
+                seeds: Optional[int], tolerances: Tuple[float, float]) -> List['Case']:
     """Return the list of Cases; raise UsageError naming the --vary key of a bad case."""
     keys = [k for k, _ in varies]
     if len(set(keys)) != len(keys):
@@ -228,7 +231,8 @@ def _check_case(data, params, checked):
 
 # --- one case (runs in a worker process or on a Dask worker) -----------------------------------
 
-def last_outside(t, e_l, e_psi, tol_l, tol_psi):
+def last_outside(t: np.ndarray, e_l: np.ndarray, e_psi: np.ndarray, tol_l: float,
+                 tol_psi: float) -> Optional[float]:
     """Return the last time either error is outside its band, None if outside at the end."""
     outside = (np.abs(e_l) > tol_l) | (np.abs(e_psi) > tol_psi) | ~np.isfinite(e_l) \
         | ~np.isfinite(e_psi)
@@ -238,7 +242,7 @@ def last_outside(t, e_l, e_psi, tol_l, tol_psi):
     return float(t[idx[-1]]) if len(idx) else float(t[0])
 
 
-def run_case(data, tolerances):
+def run_case(data: Dict[str, Any], tolerances: Tuple[float, float]) -> Dict[str, Any]:
     """Run one case's scenario offline; return its result dict (plain JSON types)."""
     from formation_control.core.closed_loop import min_distance, simulate
     scenario = parse_scenario(copy.deepcopy(data))
@@ -269,7 +273,8 @@ def _run_case_args(args):
 class ProgressBar:
     """A one-line progress bar on stderr (a line per 10 % when stderr is not a terminal)."""
 
-    def __init__(self, total, skipped, quiet, stream=sys.stderr):
+    def __init__(self, total: int, skipped: int, quiet: bool, stream: TextIO = sys.stderr
+                 ) -> None:
         self.total, self.done, self.skipped = total, skipped, skipped
         self.quiet, self.stream = quiet, stream
         self.tty = stream.isatty()
@@ -277,12 +282,12 @@ class ProgressBar:
         self._last_decile = -1
         self.show()
 
-    def step(self):
+    def step(self) -> None:
         """Count one more finished case and redraw."""
         self.done += 1
         self.show()
 
-    def show(self):
+    def show(self) -> None:
         """Draw the bar."""
         if self.quiet or not self.total:
             return
@@ -303,19 +308,19 @@ class ProgressBar:
         self.stream.write(('\r' + line) if self.tty else line + '\n')
         self.stream.flush()
 
-    def close(self):
+    def close(self) -> None:
         """End the bar's line."""
         if not self.quiet and self.tty and self.total:
             self.stream.write('\n')
             self.stream.flush()
 
 
-def case_path(out, case):
+def case_path(out: Path, case: 'Case') -> Path:
     """Return the result file of ``case`` under ``out``."""
     return Path(out) / 'cases' / f'{case.digest}.json'
 
 
-def write_case(out, case, result):
+def write_case(out: Path, case: 'Case', result: Dict[str, Any]) -> None:
     """Write a case's result file atomically (a killed sweep never leaves half a file)."""
     path = case_path(out, case)
     record = {'case': case.digest, 'params': case.params, 'seed': case.seed}
@@ -340,7 +345,8 @@ def _ignore_sigint():
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
-def run_local(todo, out, tolerances, workers, bar):
+def run_local(todo: Sequence['Case'], out: Path, tolerances: Tuple[float, float],
+              workers: int, bar: 'ProgressBar') -> None:
     """Run ``todo`` cases on a local process pool (in this process for one worker)."""
     if workers == 1:
         for case in todo:
@@ -361,7 +367,8 @@ def run_local(todo, out, tolerances, workers, bar):
             raise
 
 
-def run_dask(todo, out, tolerances, address, bar):
+def run_dask(todo: Sequence['Case'], out: Path, tolerances: Tuple[float, float],
+             address: str, bar: 'ProgressBar') -> None:
     """Run ``todo`` cases on the Dask distributed cluster at ``address``."""
     from dask.distributed import as_completed, Client
     try:
@@ -382,7 +389,7 @@ def run_dask(todo, out, tolerances, address, bar):
 
 # --- results ------------------------------------------------------------------------------------
 
-def load_results(out, cases):
+def load_results(out: Path, cases: Sequence['Case']) -> List[Optional[Dict[str, Any]]]:
     """Return the result records of ``cases`` in case order (None where a file is missing)."""
     records = []
     for case in cases:
@@ -399,7 +406,8 @@ def _cell(value):
     return str(value)
 
 
-def results_csv(cases, records, keys):
+def results_csv(cases: Sequence['Case'], records: Sequence[Optional[Dict[str, Any]]],
+                keys: Sequence[str]) -> str:
     """Return results.csv's text: one row per case (see the module docstring)."""
     followers = list(records[0]['followers']) if records else []
     header = ['case'] + keys + ['seed']
@@ -430,7 +438,8 @@ def _stats(values):
             'p5': float(np.percentile(arr, 5)), 'p95': float(np.percentile(arr, 95))}
 
 
-def summary(cases, records, group_keys):
+def summary(cases: Sequence['Case'], records: Sequence[Optional[Dict[str, Any]]],
+            group_keys: Sequence[str]) -> Dict[str, Any]:
     """Return summary.json's content: per group and follower, fraction converged and stats."""
     groups = {}
     for case, rec in zip(cases, records):
@@ -450,7 +459,7 @@ def summary(cases, records, group_keys):
     return {'group_by': group_keys, 'groups': out}
 
 
-def initial_keys(keys, follower):
+def initial_keys(keys: Sequence[str], follower: str) -> List[str]:
     """Return the varied keys that set ``follower``'s initial state, in --vary order."""
     return [k for k in keys if k.split('.')[:2] == ['robots', follower]
             and len(k.split('.')) == 4 and k.split('.')[2] in INITIAL_PARTS]
@@ -460,7 +469,8 @@ def _numeric(values):
     return all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
 
 
-def roa_figure(path, cases, records, keys, follower):
+def roa_figure(path: Path, cases: Sequence['Case'], records: Sequence[Optional[Dict[str, Any]]],
+               keys: Sequence[str], follower: str) -> bool:
     """Write the region-of-attraction map of ``follower``; return False if not applicable."""
     ini = [k for k in initial_keys(keys, follower)
            if _numeric([c.params[k] for c in cases])]
@@ -512,7 +522,8 @@ def roa_figure(path, cases, records, keys, follower):
     return True
 
 
-def distributions_figure(path, records, follower):
+def distributions_figure(path: Path, records: Sequence[Optional[Dict[str, Any]]],
+                         follower: str) -> None:
     """Write each metric's distribution per controller for ``follower``."""
     import matplotlib
     matplotlib.use('Agg')
@@ -548,10 +559,23 @@ def distributions_figure(path, records, follower):
     plt.close(fig)
 
 
-def assemble(out, cases, records, keys, group_keys, figures=True, study=None):
+def assemble(out: Union[str, Path], cases: Sequence['Case'],
+             records: Sequence[Optional[Dict[str, Any]]], keys: Sequence[str],
+             group_keys: Sequence[str], figures: bool = True,
+             study: Optional[Dict[str, Any]] = None) -> List[str]:
     """Write results.csv, summary.json and the figures from the case records.
 
-    ``study`` (what was swept: scenario, --vary values, seeds, tolerances) heads summary.json.
+    Args:
+        out: the sweep's directory.
+        cases, records: the cases and their result records (load_results), in case order.
+        keys: the varied keys (the CSV's columns, the region-of-attraction axes).
+        group_keys: the keys summary.json groups the cases by.
+        figures: also write the PNG figures.
+        study: what was swept (scenario, --vary values, seeds, tolerances); heads
+            summary.json.
+
+    Returns:
+        The names of the figures written, relative to ``out``.
     """
     out = Path(out)
     (out / 'results.csv').write_text(results_csv(cases, records, keys), encoding='utf-8')
@@ -571,7 +595,7 @@ def assemble(out, cases, records, keys, group_keys, figures=True, study=None):
 
 # --- command line ---------------------------------------------------------------------------
 
-def build_parser():
+def build_parser() -> argparse.ArgumentParser:
     """Return the argument parser of formation-sweep."""
     p = argparse.ArgumentParser(
         prog=PROG, description='Run a grid or Monte-Carlo sweep of a scenario offline, on '
@@ -621,7 +645,8 @@ def _positive_float(text):
     return value
 
 
-def prepare(args):
+def prepare(args: argparse.Namespace
+            ) -> Tuple[Dict[str, Any], List[Tuple[str, List[Any]]], List['Case'], List[str]]:
     """Return (base data, varied (key, values), cases, group keys); UsageError if bad."""
     from formation_control.core.scenario import load_scenario
     try:
@@ -651,7 +676,7 @@ def prepare(args):
     return base, varies, cases, group_keys
 
 
-def main(argv=None):
+def main(argv: Optional[Sequence[str]] = None) -> int:
     """Entry point of formation-sweep; returns the exit code."""
     args = build_parser().parse_args(argv)
     try:
