@@ -27,12 +27,13 @@ import os
 from pathlib import Path
 import sys
 import time
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 from formation_control import SOURCE_ROOT
-from formation_control.core.closed_loop import simulate
+from formation_control.core.closed_loop import Run, simulate
 from formation_control.controllers import CONTROLLERS
 from formation_control.core.metrics import format_metric, METRIC_KEYS
-from formation_control.core.scenario import load_scenario, ScenarioError
+from formation_control.core.scenario import load_scenario, Scenario, ScenarioError
 
 PACKAGE = 'formation_control'
 SCENARIO_FILE = os.path.join('config', 'scenarios', 'paper_circle.yaml')
@@ -45,7 +46,7 @@ class UsageError(Exception):
     """A problem with the command line or the scenario: reported in one line, exit code 2."""
 
 
-def default_scenario():
+def default_scenario() -> Path:
     """Return the path of paper_circle.yaml: installed share/ first, else the source tree."""
     candidates = [Path(sys.prefix) / 'share' / PACKAGE / SCENARIO_FILE]
     try:  # a colcon install: the share directory is not under sys.prefix
@@ -60,7 +61,7 @@ def default_scenario():
     return candidates[-1]
 
 
-def period_key(period_ms):
+def period_key(period_ms: float) -> str:
     """Return the JSON key of a period in ms: "1", "10", "2.5"."""
     return f'{float(period_ms):g}'
 
@@ -81,11 +82,21 @@ def _run_job(job):
     return period_ms, controller, metrics, (run if keep else None)
 
 
-def run_all(scenario, controllers, periods_ms, keep_period=None, jobs=2):
-    """Simulate every (period, controller) pair.
+def run_all(scenario: Scenario, controllers: Sequence[str], periods_ms: Sequence[float],
+            keep_period: Optional[float] = None, jobs: int = 2
+            ) -> Tuple[Dict[str, Dict[str, Dict[str, Dict[str, Any]]]], Dict[str, Run]]:
+    """Simulate every (period, controller) pair offline.
 
-    Returns ({period key: {controller: {follower: metrics}}}, {controller: Run} of
-    ``keep_period``), both in the order of ``periods_ms`` and ``controllers``.
+    Args:
+        scenario: the validated scenario.
+        controllers: controller types (keys of controllers.CONTROLLERS).
+        periods_ms: control periods in ms.
+        keep_period: the period (ms) whose Runs are kept for the figures, or None.
+        jobs: worker processes.
+
+    Returns:
+        ({period key: {controller: {follower: metrics}}}, {controller: Run} of
+        ``keep_period``), both in the order of ``periods_ms`` and ``controllers``.
     """
     cases = [(scenario, c, p, p == keep_period) for p in periods_ms for c in controllers]
     # longest first (short periods have the most steps), so two workers finish together
@@ -121,7 +132,7 @@ MD_COLUMNS = (
 )
 
 
-def markdown_table(metrics):
+def markdown_table(metrics: Dict[str, Dict[str, Dict[str, Dict[str, Any]]]]) -> str:
     """Return the Markdown table of ``metrics``: one row per (period, controller, follower)."""
     header = ['period (ms)', 'controller', 'follower'] + [c[0] for c in MD_COLUMNS]
     lines = ['| ' + ' | '.join(header) + ' |',
@@ -135,7 +146,8 @@ def markdown_table(metrics):
     return '\n'.join(lines)
 
 
-def markdown_report(scenario, metrics):
+def markdown_report(scenario: Scenario,
+                    metrics: Dict[str, Dict[str, Dict[str, Dict[str, Any]]]]) -> str:
     """Return the Markdown document: a short heading, the notes and the table."""
     return '\n'.join([
         f'# formation-paper: {scenario.name}',
@@ -151,7 +163,9 @@ def markdown_report(scenario, metrics):
         ''])
 
 
-def figure_tasks(runs, metrics, period_ms, scenario):
+def figure_tasks(runs: Dict[str, Run], metrics: Dict[str, Dict[str, Dict[str, Any]]],
+                 period_ms: float, scenario: Scenario
+                 ) -> List[Tuple[str, str, tuple, Dict[str, Any]]]:
     """Return [(file name, plotting function name, args, kwargs)] of fig3–fig9."""
     from formation_control.analysis import plotting
     tag = f'{scenario.name}, {float(period_ms):g} ms control period'
@@ -202,7 +216,9 @@ def _render(index, out_dir):
     return str(plotting.save(fig, Path(out_dir) / name))
 
 
-def write_figures(runs, metrics, out_dir, period_ms, scenario, jobs=2):
+def write_figures(runs: Dict[str, Run], metrics: Dict[str, Dict[str, Dict[str, Any]]],
+                  out_dir: Union[str, Path], period_ms: float, scenario: Scenario,
+                  jobs: int = 2) -> List[Path]:
     """Write fig3–fig9 for the runs of one period into ``out_dir``; return the paths."""
     _TASKS[:] = figure_tasks(runs, metrics, period_ms, scenario)
     indices = range(len(_TASKS))
@@ -218,7 +234,7 @@ def write_figures(runs, metrics, out_dir, period_ms, scenario, jobs=2):
     return [Path(p) for p in paths]
 
 
-def build_parser():
+def build_parser() -> argparse.ArgumentParser:
     """Return the argument parser of formation-paper."""
     parser = argparse.ArgumentParser(
         prog='formation-paper',
@@ -260,7 +276,7 @@ def _check_periods(scenario, periods_ms):
     return list(dict.fromkeys(out))
 
 
-def main(argv=None):
+def main(argv: Optional[Sequence[str]] = None) -> int:
     """Run the study; return the exit code (0 ok, 1 cannot write, 2 bad input)."""
     args = build_parser().parse_args(argv)
     start = time.monotonic()

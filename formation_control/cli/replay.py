@@ -32,11 +32,16 @@ import signal
 import sys
 import threading
 import time
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple, TYPE_CHECKING
 
 from formation_control.bag import (BagError, get_message_class, INFINITE_DURATION_NS,
                                    open_bag, parse_qos_profiles)
 from formation_control.analysis.runs import bag_problems
 from formation_control.core.interfaces import CLOCK_TOPIC, CLOCK_TYPE, NS_PER_S
+
+if TYPE_CHECKING:
+    from rclpy.node import Node
+    from rclpy.qos import QoSProfile
 
 PROG = 'formation-replay'
 DEFAULT_DEPTH = 1000
@@ -52,13 +57,19 @@ def _ns(value):
     return int(value)
 
 
-def qos_from_offers(offers, default_depth=DEFAULT_DEPTH):
+def qos_from_offers(offers: Sequence[Dict[str, Any]], default_depth: int = DEFAULT_DEPTH
+                    ) -> 'QoSProfile':
     """Return the rclpy QoSProfile to publish with, from a topic's recorded offered profiles.
 
     Reliable only if every offer is, transient-local only if every offer is (so every
     subscriber the original publishers matched matches too); keep-last with the largest
     offered depth (``default_depth`` when none is known); deadline, lifespan and liveliness
     from the first offer when finite.
+
+    Args:
+        offers: the offered QoS profiles recorded in the bag's metadata (dicts; others are
+            ignored).
+        default_depth: the keep-last depth when no offer gives one.
     """
     from rclpy.duration import Duration
     from rclpy.qos import (DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile,
@@ -95,20 +106,20 @@ def qos_from_offers(offers, default_depth=DEFAULT_DEPTH):
 class Lateness:
     """Running record of how late messages were published against their deadlines (s)."""
 
-    def __init__(self, keep=200_000):
+    def __init__(self, keep: int = 200_000) -> None:
         self.keep = keep
         self.values = []
         self.count = 0
         self.worst = 0.0
 
-    def add(self, seconds):
+    def add(self, seconds: float) -> None:
         """Record one message published ``seconds`` after its deadline."""
         self.count += 1
         self.worst = max(self.worst, seconds)
         if len(self.values) < self.keep:
             self.values.append(seconds)
 
-    def summary(self):
+    def summary(self) -> Optional[Tuple[float, float, float]]:
         """Return (p50, p99, max) in seconds, or None when nothing was published."""
         if not self.values:
             return None
@@ -120,7 +131,9 @@ class Lateness:
 class Player:
     """Replays one opened bag on one rclpy node (see the module docstring)."""
 
-    def __init__(self, node, reader, topics, rate=1.0, clock_hz=None, stop=None, log=None):
+    def __init__(self, node: 'Node', reader: Any, topics: Sequence[str], rate: float = 1.0,
+                 clock_hz: Optional[float] = None, stop: Optional[threading.Event] = None,
+                 log: Optional[Callable[[str], None]] = None) -> None:
         self.node = node
         self.reader = reader
         self.rate = rate
@@ -156,7 +169,7 @@ class Player:
         self._last_clock_ns = None
         self.loops = 0
 
-    def wait_for_subscribers(self, timeout):
+    def wait_for_subscribers(self, timeout: float) -> List[str]:
         """Wait until every publisher has a subscriber; return the topics still unmatched."""
         deadline = time.monotonic() + timeout
         waiting = [t for t, p in self.publishers.items() if p.get_subscription_count() < 1]
@@ -193,7 +206,7 @@ class Player:
             elif left > 0:
                 time.sleep(left)
 
-    def play_once(self):
+    def play_once(self) -> bool:
         """Publish every selected message once with its timing; return False if stopped."""
         topics = list(self.publishers)
         if not topics:
@@ -217,7 +230,7 @@ class Player:
             self.counts[topic] += 1
         return True
 
-    def play(self, loop=False):
+    def play(self, loop: bool = False) -> bool:
         """Play once, or until stopped with ``loop``; return True if it ran to its end."""
         while not self.stop.is_set():
             before = sum(self.counts.values())
@@ -228,8 +241,15 @@ class Player:
                 return True     # a pass that published nothing would loop at 100 % CPU
         return False
 
-    def wait_for_acks(self, timeout):
-        """Give reliable publishers up to ``timeout`` s to have everything acknowledged."""
+    def wait_for_acks(self, timeout: float) -> bool:
+        """Give reliable publishers up to ``timeout`` s to have everything acknowledged.
+
+        Args:
+            timeout: the longest wait in s.
+
+        Returns:
+            True if every message was acknowledged in time.
+        """
         from formation_control.ros.conversions import flush_publishers
         publishers = list(self.publishers.values())
         if self.clock_pub is not None:
@@ -237,7 +257,7 @@ class Player:
         return not flush_publishers(publishers, timeout)
 
 
-def build_parser():
+def build_parser() -> argparse.ArgumentParser:
     """Return the argument parser of formation-replay."""
     parser = argparse.ArgumentParser(
         prog=PROG, description='Republish a recorded rosbag2/MCAP bag raw (bytes as stored, '
@@ -295,7 +315,7 @@ def _check_args(args, reader):
     return topics
 
 
-def main(argv=None):
+def main(argv: Optional[Sequence[str]] = None) -> int:
     """Run formation-replay; return the exit code (0, 1 failure, 2 usage, 3 damaged bag)."""
     args = build_parser().parse_args(argv)
     try:
