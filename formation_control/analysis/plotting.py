@@ -16,6 +16,8 @@ is needed. Comparison figures take {controller name: run}.
 """
 
 import math
+from pathlib import Path
+from typing import Any, Dict, Optional, Tuple, Union
 
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
@@ -23,6 +25,11 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Polygon
 from matplotlib.ticker import FuncFormatter
 import numpy as np
+
+# what the figures draw: a closed_loop.Run or an analysis.figures.RunView (t, states,
+# commands, followers with the same shapes)
+RunLike = Any
+PathLike = Union[str, Path]
 
 # Readable names and fixed colours, so a controller looks the same in every figure.
 CONTROLLER_STYLE = {
@@ -37,45 +44,46 @@ _FALLBACK_COLOURS = ('tab:pink', 'tab:olive', 'tab:cyan', 'tab:gray')
 ROBOT_COLOURS = ('black', 'tab:blue', 'tab:red', 'tab:green', 'tab:purple', 'tab:orange')
 
 
-def controller_label(name):
+def controller_label(name: str) -> str:
     """Return the readable name of controller ``name``."""
     return CONTROLLER_STYLE.get(name, (name, None))[0]
 
 
-def controller_colour(name, index=0):
+def controller_colour(name: str, index: int = 0) -> str:
     """Return the colour of controller ``name`` (a fallback by ``index`` if it is unknown)."""
     style = CONTROLLER_STYLE.get(name)
     return style[1] if style else _FALLBACK_COLOURS[index % len(_FALLBACK_COLOURS)]
 
 
-def new_figure(width, height):
+def new_figure(width: float, height: float) -> Figure:
     """Return an empty Figure attached to an Agg canvas."""
     fig = Figure(figsize=(width, height), dpi=110)
     FigureCanvasAgg(fig)
     return fig
 
 
-def finish(fig, rect=(0.0, 0.0, 1.0, 1.0)):
+def finish(fig: Figure, rect: Tuple[float, float, float, float] = (0.0, 0.0, 1.0, 1.0)
+           ) -> Figure:
     """Lay ``fig`` out once (tight) and fix it, so saving does not lay it out again."""
     fig.tight_layout(rect=rect)
     fig.set_layout_engine('none')
     return fig
 
 
-def save(fig, path):
+def save(fig: Figure, path: PathLike) -> PathLike:
     """Write ``fig`` to ``path`` as a PNG and return the path."""
     fig.savefig(path, format='png')
     return path
 
 
-def state_times(t, count):
+def state_times(t: np.ndarray, count: int) -> np.ndarray:
     """Return the times of ``count`` state rows sampled with the period of ``t``."""
     t = np.asarray(t, dtype=float)
     period = float(t[1] - t[0]) if len(t) > 1 else 0.0
     return t[0] + period * np.arange(count)
 
 
-def desired(series):
+def desired(series: Dict[str, np.ndarray]) -> Tuple[np.ndarray, np.ndarray]:
     """Return (l_d, ψ_d) arrays of a follower's series, from l − e_l and ψ − e_ψ."""
     l_d = np.asarray(series['l']) - np.asarray(series['e_l'])
     psi_d = np.asarray(series['psi']) - np.asarray(series['e_psi'])
@@ -84,10 +92,14 @@ def desired(series):
     return l_d, psi_d
 
 
-def moving_average(x, window):
+def moving_average(x: np.ndarray, window: int) -> np.ndarray:
     """Return the centred moving average of ``x`` over ``window`` samples (same length).
 
     Near the ends the window shrinks to the samples that exist (no padding bias).
+
+    Args:
+        x: the samples.
+        window: the window length in samples (≤ 1: a copy of ``x``).
     """
     x = np.asarray(x, dtype=float)
     window = max(1, min(int(window), len(x)))
@@ -132,12 +144,24 @@ def _pose_marker(x, y, theta, size):
     return [(x + c * px - s * py, y + s * px + c * py) for px, py in pts]
 
 
-def trajectory_figure(run, title='', pose_every=2.0, pose_size=0.045, snapshot_window=None):
+def trajectory_figure(run: RunLike, title: str = '', pose_every: float = 2.0,
+                      pose_size: float = 0.045, snapshot_window: Optional[float] = None
+                      ) -> Figure:
     """Fig. 3: XY paths of all robots, poses as oriented triangles every ``pose_every`` s.
 
     Filled circles mark the start; thin grey lines join the robots' simultaneous poses (the
     formation). The right panel repeats the first ``snapshot_window`` s (default: one leader
     revolution, at most 8 s) so the convergence into formation can be seen.
+
+    Args:
+        run: the run (closed_loop.Run or figures.RunView).
+        title: the figure's title.
+        pose_every: time between drawn poses in s.
+        pose_size: the triangles' size in m.
+        snapshot_window: length of the right panel in s (None: the default above).
+
+    Returns:
+        The Figure.
     """
     fig = new_figure(13.5, 6.6)
     names = list(run.states)
@@ -180,18 +204,28 @@ def trajectory_figure(run, title='', pose_every=2.0, pose_size=0.045, snapshot_w
     return finish(fig)
 
 
-def running_rms(x, window):
+def running_rms(x: np.ndarray, window: int) -> np.ndarray:
     """Return the centred running RMS of ``x`` over ``window`` samples (same length)."""
     return np.sqrt(moving_average(np.square(np.asarray(x, dtype=float)), window))
 
 
-def formation_figure(runs, title='', steady_from=None, rms_window=1.0):
+def formation_figure(runs: Dict[str, RunLike], title: str = '',
+                     steady_from: Optional[float] = None, rms_window: float = 1.0) -> Figure:
     """Fig. 4: l and ψ of each follower against the desired value, one colour per controller.
 
     For every follower a first row shows l and ψ over the whole run; a second row shows the
     steady state from ``steady_from`` s (default: the last two thirds of the run) as the
     running RMS of the errors l − l_d (mm) and ψ − ψ_d (mrad) over ``rms_window`` s, on a log
     axis (the laws' errors differ by two orders of magnitude).
+
+    Args:
+        runs: {controller: run}.
+        title: the figure's title.
+        steady_from: start of the steady-state row in s (None: the default above).
+        rms_window: the running RMS window in s.
+
+    Returns:
+        The Figure.
     """
     first = next(iter(runs.values()))
     followers = list(first.followers)
@@ -238,7 +272,8 @@ def formation_figure(runs, title='', steady_from=None, rms_window=1.0):
     return finish(fig)
 
 
-def inputs_figure(runs, follower, title='', window=None, smooth=0.5):
+def inputs_figure(runs: Dict[str, RunLike], follower: str, title: str = '',
+                  window: Optional[Tuple[float, float]] = None, smooth: float = 0.5) -> Figure:
     """Figs. 5/6: inputs a and β of ``follower``, one row per controller.
 
     Sign-based laws chatter at the control rate, so each input gets two panels: the whole run
@@ -246,6 +281,16 @@ def inputs_figure(runs, follower, title='', window=None, smooth=0.5):
     range is clipped to the 99.5th percentile of |u| over all controllers, the peak is
     written in the panel), and a short window (default 0.5 s at two thirds of the run) of
     the raw samples as a step plot. Panels of one column share their y range.
+
+    Args:
+        runs: {controller: run}.
+        follower: the follower whose inputs are drawn.
+        title: the figure's title.
+        window: (start, end) of the short window in s (None: the default above).
+        smooth: the moving average's length in s.
+
+    Returns:
+        The Figure.
     """
     ctrls = list(runs)
     fig = new_figure(16.0, 2.3 * len(ctrls) + 1.2)
@@ -303,7 +348,7 @@ def inputs_figure(runs, follower, title='', window=None, smooth=0.5):
     return finish(fig)
 
 
-def sliding_figure(run, title=''):
+def sliding_figure(run: RunLike, title: str = '') -> Figure:
     """Fig. 7: sliding variables s_l and s_ψ of each follower (whole run and first second)."""
     followers = list(run.followers)
     fig = new_figure(13.5, 3.4 * len(followers) + 0.6)
@@ -332,12 +377,23 @@ def sliding_figure(run, title=''):
     return finish(fig)
 
 
-def ndob_error_figure(run, title='', gain_levels=None, early=0.2):
+def ndob_error_figure(run: RunLike, title: str = '',
+                      gain_levels: Optional[Dict[str, Tuple[float, float]]] = None,
+                      early: float = 0.2) -> Figure:
     """Fig. 8: NDOB estimation error e_d = d − d̂ of each follower, both channels.
 
     Left: the whole run; right: the first ``early`` s, where e_d(0) = d(0) decays with the
     observer's time constant. ``gain_levels`` {follower: (K_l, K_ψ)} draws ±K (the switching
     gains that must exceed |e_d|) as dotted lines.
+
+    Args:
+        run: the run (closed_loop.Run or figures.RunView).
+        title: the figure's title.
+        gain_levels: {follower: (K_l in m/s², K_ψ in rad/s²)}, or None.
+        early: length of the right panel in s.
+
+    Returns:
+        The Figure.
     """
     followers = list(run.followers)
     fig = new_figure(13.5, 3.4 * len(followers) + 0.6)
@@ -372,13 +428,21 @@ def ndob_error_figure(run, title='', gain_levels=None, early=0.2):
     return finish(fig)
 
 
-def period_comparison_figure(metrics, title=''):
+def period_comparison_figure(metrics: Dict[Any, Dict[str, Dict[str, Dict[str, Any]]]],
+                             title: str = '') -> Figure:
     """Compare controllers across control periods from a {period_ms: {ctrl: {follower: m}}} dict.
 
     ``metrics`` has the JSON shape written by formation-paper (period keys may be strings).
     Panels: 2 % settling time, RMS l and ψ errors, total variation of β; one colour per
     controller, one line style per follower. A missing point means the value is None
     (the error never settles) or not positive on a log axis.
+
+    Args:
+        metrics: {period in ms: {controller: {follower: metric dict}}}.
+        title: the figure's title.
+
+    Returns:
+        The Figure.
     """
     periods = sorted(metrics, key=float)
     xs = [float(p) for p in periods]
