@@ -3,11 +3,11 @@
 import csv
 import math
 from pathlib import Path
-from typing import List, Union
+from typing import List, Optional, Union
 
 import numpy as np
 
-from formation_control.analysis.loading import as_run
+from formation_control.analysis.loading import as_run, BagLike, ScenarioLike
 from formation_control.analysis.runs import align
 
 __all__ = ['export_csv', 'FOLLOWER_COLUMNS', 'ROBOT_COLUMNS']
@@ -24,7 +24,8 @@ def _cell(value):
     return repr(float(value)) if math.isfinite(value) else 'nan'
 
 
-def export_csv(bag, out_dir: Union[str, Path], scenario=None) -> List[Path]:
+def export_csv(bag: BagLike, out_dir: Union[str, Path], scenario: Optional[ScenarioLike] = None
+               ) -> List[Path]:
     """Write ``robot_<name>.csv`` and ``follower_<name>.csv`` into ``out_dir``; return paths.
 
     Robot files: one row per odometry stamp with the pose, twist and the robot's command at
@@ -32,6 +33,14 @@ def export_csv(bag, out_dir: Union[str, Path], scenario=None) -> List[Path]:
     (v_cmd, omega_cmd). Follower files: one row per control stamp with l, ψ,
     their desired values, errors, sliding variables, d̂, the NDOB error d − d̂ and the
     command. Floats are written with repr (they read back exactly).
+
+    Args:
+        bag: the bag or the loaded run.
+        out_dir: the directory to write (created if needed).
+        scenario: the run's scenario, or None (the run's scenario.yaml if found).
+
+    Returns:
+        The paths written.
     """
     run = as_run(bag, scenario)
     out_dir = Path(out_dir)

@@ -6,12 +6,15 @@ formation_control.analysis.plotting draws it as it draws an offline run.
 
 import io
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Union
+from typing import Dict, List, Optional, Sequence, Tuple, TYPE_CHECKING, Union
 
 import numpy as np
 
-from formation_control.analysis.loading import as_run, bag_name, UsageError
+from formation_control.analysis.loading import as_run, bag_name, BagLike, ScenarioLike, UsageError
 from formation_control.analysis.runs import index_at, RunData
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 __all__ = ['compare_specs', 'disturbance_figure', 'figure_specs', 'plot', 'render',
            'run_labels', 'RunView']
@@ -27,7 +30,7 @@ class RunView:
     in lockstep), interpolated (odometry) or held (commands) elsewhere.
     """
 
-    def __init__(self, run, label=None):
+    def __init__(self, run: RunData, label: Optional[str] = None) -> None:
         self.run = run
         self.label = label
         self.scenario = run.scenario
@@ -114,6 +117,13 @@ def run_labels(runs: Sequence[RunData], labels: Optional[Sequence[str]] = None) 
 
     Several runs of one controller are labelled with their run directory's name too
     (``<scenario>-<mode>-<date>-<time>``), not ``#2``.
+
+    Args:
+        runs: the loaded runs.
+        labels: the user's labels (``--labels``), or None.
+
+    Raises:
+        UsageError: ``labels`` are not one per run, or not distinct.
     """
     if labels:
         if len(labels) != len(runs):
@@ -179,12 +189,21 @@ def figure_specs(view: RunView, label: str) -> List[tuple]:
     return specs
 
 
-def disturbance_figure(view, title='', window=None):
+def disturbance_figure(view: 'RunView', title: str = '',
+                       window: Optional[Tuple[float, float]] = None) -> 'Figure':
     """Draw the lumped disturbance d = d̂ + e_d and its NDOB estimate d̂ of each follower.
 
     One row per follower, per channel (l: m/s², ψ: rad/s²) the whole run and a window
     (default 0.5 s at two thirds of the run): d drawn light, d̂ dark, so the panels show how
     closely the observer tracks the disturbance (e_d = d − d̂ is ``ndob_error_figure``).
+
+    Args:
+        view: the recorded run.
+        title: the figure's title.
+        window: (start, end) of the right panels in s (None: the default above).
+
+    Returns:
+        The Figure.
     """
     from formation_control.analysis.plotting import finish, new_figure
     followers = [f for f, s in view.followers.items() if s['has_observer']]
@@ -263,14 +282,27 @@ def render(specs: Sequence[tuple], out_dir: Optional[Union[str, Path]] = None) -
     return out
 
 
-def plot(bags, out_dir: Union[str, Path], compare: Sequence = (),
-         labels: Optional[Sequence[str]] = None, scenario=None) -> List[Path]:
+def plot(bags: Union[BagLike, Sequence[BagLike]], out_dir: Union[str, Path],
+         compare: Sequence[BagLike] = (), labels: Optional[Sequence[str]] = None,
+         scenario: Optional[ScenarioLike] = None) -> List[Path]:
     """Write the figures of one bag, or the comparison of several, into ``out_dir``.
 
-    ``bags``: one bag (path or RunData) or a list; with ``compare`` (more bags) or more than
-    one bag, the comparison figures (l and ψ, inputs; one colour per run or controller) are
-    written, else the single run's figures (trajectories, l/ψ against desired, inputs,
-    sliding variables, NDOB error). Returns the written paths.
+    With more than one bag (``bags`` and ``compare`` together) the comparison figures (l and
+    ψ, inputs; one colour per run or controller) are written, else the single run's figures
+    (trajectories, l/ψ against desired, inputs, sliding variables, NDOB error).
+
+    Args:
+        bags: one bag (path or RunData) or a list.
+        out_dir: the directory to write.
+        compare: more bags to compare with.
+        labels: one label per bag (default: run_labels).
+        scenario: the scenario of a single bag, or None (its scenario.yaml if found).
+
+    Returns:
+        The written paths.
+
+    Raises:
+        UsageError: no bag, or labels that do not fit.
     """
     if isinstance(bags, (str, Path, RunData)):
         bags = [bags]

@@ -8,7 +8,7 @@ from typing import Optional, Sequence, Union
 
 from formation_control.analysis.figures import compare_specs, figure_specs, render, \
     run_labels, RunView
-from formation_control.analysis.loading import as_run
+from formation_control.analysis.loading import as_run, BagLike, ScenarioLike
 from formation_control.analysis.run_metrics import compute_metrics, ms_text
 from formation_control.analysis.runs import COLUMNS, RunData
 from formation_control.core.metrics import format_metric
@@ -63,13 +63,23 @@ def _img(name, png):
     return f'<img alt="{html.escape(name)}" src="data:image/png;base64,{data}">'
 
 
-def report(bags, out_file: Union[str, Path], labels: Optional[Sequence[str]] = None,
-           scenario=None) -> Path:
+def report(bags: Union[BagLike, Sequence[BagLike]], out_file: Union[str, Path],
+           labels: Optional[Sequence[str]] = None, scenario: Optional[ScenarioLike] = None
+           ) -> Path:
     """Write one self-contained HTML page (figures embedded as base64 PNG); return its path.
 
     Per bag: what it holds, the metrics table, loop timing and saturation, the minimum
     distance, any problem, and its figures; with several bags also a side-by-side table and
     the comparison figures.
+
+    Args:
+        bags: one bag (path or RunData) or a list.
+        out_file: the HTML file to write.
+        labels: one label per bag (default: figures.run_labels).
+        scenario: the scenario of a single bag, or None (its scenario.yaml if found).
+
+    Returns:
+        ``out_file`` as a Path.
     """
     if isinstance(bags, (str, Path, RunData)):
         bags = [bags]

@@ -36,6 +36,12 @@ def info(bag: Union[str, Path]) -> Dict[str, Any]:
     start_ns, end_ns, duration_s, messages, compression {chunks: {name: count}, file_format,
     file_mode}, topics [{name, type, count, rate_hz, serialization_format, qos}], metadata
     (True when metadata.yaml was read), problems (what could not be read).
+
+    Args:
+        bag: a rosbag2 directory or an .mcap file.
+
+    Raises:
+        UsageError: there is no readable bag there.
     """
     try:
         reader = open_bag(bag)

@@ -13,12 +13,12 @@ import json
 import math
 import operator
 import re
-from typing import Any, Dict, Iterable, List, Tuple
+from typing import Any, Dict, Iterable, List, Optional, Tuple
 
 import numpy as np
 import yaml
 
-from formation_control.analysis.loading import as_run, UsageError
+from formation_control.analysis.loading import as_run, BagLike, ScenarioLike, UsageError
 from formation_control.analysis.runs import format_table, RunData
 from formation_control.core.metrics import format_metric, METRIC_KEYS
 
@@ -155,7 +155,7 @@ def compute_metrics(run: RunData) -> Dict[str, Any]:
         'problems': list(run.problems)}
 
 
-def metrics(bag, scenario=None) -> Dict[str, Any]:
+def metrics(bag: BagLike, scenario: Optional[ScenarioLike] = None) -> Dict[str, Any]:
     """Return the metrics of ``bag`` (a path or a loaded RunData) as a JSON-ready dict.
 
     ``metrics``: {follower: offline metric dict}; ``robots``: per robot its role, for
@@ -168,6 +168,10 @@ def metrics(bag, scenario=None) -> Dict[str, Any]:
     ``missed_steps`` (re-published odometry in a lockstep bag), ``missing_steps`` (steps
     without odometry), ``missed_steps_logged`` (the run's metrics.json) and the worst timing
     over the followers; ``problems`` (what could not be read).
+
+    Args:
+        bag: the bag or the loaded run.
+        scenario: the run's scenario, or None (the run's scenario.yaml if found).
     """
     return compute_metrics(as_run(bag, scenario))
 
@@ -186,7 +190,7 @@ def json_ready(value: Any) -> Any:
     return value
 
 
-def ms_text(value) -> str:
+def ms_text(value: Optional[float]) -> str:
     """Return seconds as milliseconds text ('—' for None)."""
     return '—' if value is None else f'{value * 1e3:.2f} ms'
 
@@ -248,7 +252,12 @@ def parse_requirement(text: str) -> Tuple[str, str, float]:
 def lookup(data: Dict[str, Any], key: str) -> Any:
     """Return the value of a metric key: a dotted JSON path, ``<robot>.<k>`` or ``run.<k>``.
 
-    Raises KeyError (with the known keys) when the key names nothing.
+    Args:
+        data: the metrics dict (:func:`metrics`).
+        key: e.g. ``robot2.settling_time_2pct``, ``run.min_distance``.
+
+    Raises:
+        KeyError: the key names nothing (the message lists the known keys).
     """
     for path in (key, f'robots.{key}', f'run.{key}'):
         node = data
@@ -276,8 +285,14 @@ def check_requirements(data: Dict[str, Any], requirements: Iterable
                        ) -> List[Tuple[str, Any, bool]]:
     """Return [(text, value, passed)] for ``requirements`` (texts or (key, op, value)).
 
-    A value that is None (never settled, no data) or NaN fails. Raises UsageError for a
-    malformed requirement or an unknown key.
+    A value that is None (never settled, no data) or NaN fails.
+
+    Args:
+        data: the metrics dict (:func:`metrics`).
+        requirements: ``KEY<OP>VALUE`` texts (``--require``) or (key, op, value) triples.
+
+    Raises:
+        UsageError: a malformed requirement or an unknown key.
     """
     results = []
     for req in requirements:

@@ -38,7 +38,7 @@ from array import array
 from pathlib import Path
 import struct
 import sys
-from typing import Tuple, Union
+from typing import Any, Dict, Iterable, List, Optional, Tuple, TYPE_CHECKING, Union
 
 import numpy as np
 
@@ -48,6 +48,9 @@ from formation_control.core.metrics import follower_metrics, format_metric, METR
 from formation_control.core.interfaces import (
     ACCEL_TYPE, CLOCK_TYPE, MIN_DISTANCE_TOPIC, MUJOCO_MIN_DISTANCE_TOPIC, NS_PER_S, ODOM_TYPE,
     TWIST_TYPE, VECTOR_TYPE)
+
+if TYPE_CHECKING:
+    from formation_control.core.scenario import Scenario
 
 FLOAT64_TYPE = 'std_msgs/msg/Float64'
 ODOM_FIELDS = ('x', 'y', 'qz', 'qw', 'v', 'v_lat', 'omega')
@@ -128,11 +131,17 @@ DECODERS = {ODOM_TYPE: (_decode_odom, 7), ACCEL_TYPE: (_stamped_decoder(_ACCEL),
             FLOAT64_TYPE: (_decode_float64, 1)}
 
 
-def decode(type_name, data):
+def decode(type_name: str, data: bytes) -> Tuple[int, Tuple[float, ...]]:
     """Return (stamp_ns, fields) of one serialized message of a type in ``DECODERS``.
 
-    Plain CDR is unpacked directly; any other encoding is deserialized by rclpy. Raises
-    ValueError when the bytes are not a message of that type.
+    Plain CDR is unpacked directly; any other encoding is deserialized by rclpy.
+
+    Args:
+        type_name: the message type, e.g. ``nav_msgs/msg/Odometry``.
+        data: the serialized message.
+
+    Raises:
+        ValueError: the bytes are not a message of that type.
     """
     fast, _ = DECODERS[type_name]
     try:
@@ -188,7 +197,8 @@ class _Sink:
 class Series:
     """Samples per stamp: ``stamps_ns`` (int64), ``t`` (s), ``log_ns`` and arrays per field."""
 
-    def __init__(self, stamps_ns, t, fields, log_ns=None):
+    def __init__(self, stamps_ns: np.ndarray, t: np.ndarray, fields: Dict[str, np.ndarray],
+                 log_ns: Optional[np.ndarray] = None) -> None:
         self.stamps_ns = stamps_ns
         self.t = t
         self.fields = fields
@@ -203,21 +213,27 @@ class Series:
     def __len__(self):
         return len(self.stamps_ns)
 
-    def last(self):
+    def last(self) -> Dict[str, float]:
         """Return {field: value} of the last sample."""
         return {k: float(v[-1]) for k, v in self.fields.items()}
 
-    def arrays(self):
+    def arrays(self) -> List[np.ndarray]:
         """Return every array of the series."""
         out = [self.stamps_ns, self.t] + list(self.fields.values())
         return out + ([self.log_ns] if self.log_ns is not None else [])
 
 
-def held_bytes(arrays):
+def held_bytes(arrays: Iterable[np.ndarray]) -> int:
     """Return the memory held by ``arrays``: each underlying buffer once, with its capacity.
 
     Columns are views of one table per topic, whose buffer may be the decoder's array.array
     (with its spare capacity): ``sys.getsizeof`` of that, ``nbytes`` of a numpy owner.
+
+    Args:
+        arrays: numpy arrays (views or owners).
+
+    Returns:
+        Bytes.
     """
     seen = {}
     for a in arrays:
@@ -232,7 +248,7 @@ def held_bytes(arrays):
     return sum(seen.values())
 
 
-def find_scenario(bag_path):
+def find_scenario(bag_path: Union[str, Path]) -> Optional[Path]:
     """Return the run's scenario.yaml next to ``bag_path`` (a run directory's bag/), or None."""
     path = Path(bag_path)
     for candidate in (path.parent / 'scenario.yaml', path / 'scenario.yaml'):
@@ -244,7 +260,7 @@ def find_scenario(bag_path):
 class RunData:
     """The series of one recorded run (see the module docstring)."""
 
-    def __init__(self, bag_path, scenario):
+    def __init__(self, bag_path: Union[str, Path], scenario: Optional['Scenario']) -> None:
         self.bag_path = Path(bag_path)
         self.scenario = scenario
         self.mode = None
@@ -266,7 +282,7 @@ class RunData:
         self.problems = []         # what could not be read or analysed
 
     # -- results --------------------------------------------------------------------------
-    def metrics(self):
+    def metrics(self) -> Dict[str, Dict[str, Any]]:
         """Return the metrics of every follower: {follower: dict} (offline definitions)."""
         out = {}
         for name, s in self.followers.items():
@@ -279,7 +295,7 @@ class RunData:
                                          ed[1] if ed is not None else None)
         return out
 
-    def min_distance(self):
+    def min_distance(self) -> float:
         """Return the minimum distance between robot centres over the common stamps (m)."""
         names = list(self.robots)
         best = None
@@ -294,12 +310,12 @@ class RunData:
                 best = d if best is None else min(best, d)
         return best
 
-    def final_measurement(self, robot):
+    def final_measurement(self, robot: str) -> RobotMeasurement:
         """Return the RobotMeasurement of the robot's last recorded odometry."""
         last = self.robots[robot].last()
         return RobotMeasurement.from_odom_fields(*(last[k] for k in ODOM_FIELDS))
 
-    def nbytes(self):
+    def nbytes(self) -> int:
         """Return the memory held by the series (the output of the analysis), see held_bytes."""
         arrays = [a for group in (self.robots, self.commands, self.followers)
                   for series in group.values() for a in series.arrays()]
@@ -356,7 +372,7 @@ def _wanted_topics(run, robots, followers):
     return wanted
 
 
-def bag_problems(reader):
+def bag_problems(reader: Any) -> List[str]:
     """Return what an opened bag lacks: damaged files, a directory without metadata.yaml."""
     problems = list(reader.problems)
     if reader.path.is_dir() and reader.metadata is None:
@@ -366,7 +382,8 @@ def bag_problems(reader):
     return problems
 
 
-def load_run(bag_path: Union[str, Path], scenario=None) -> 'RunData':
+def load_run(bag_path: Union[str, Path], scenario: Union[None, str, Path, 'Scenario'] = None
+             ) -> 'RunData':
     """Read a run's bag into time series.
 
     Args:
@@ -488,6 +505,14 @@ def align(src_stamps: np.ndarray, src_values: np.ndarray, stamps: np.ndarray) ->
     ``src_stamps`` (int64 ns, increasing) are the stamps of the rows of ``src_values`` (n, k).
     When the source's stamps begin with exactly these (a lockstep bag's commands and
     formation topics have one stamp more, t_N) its values are returned as a view (no copy).
+
+    Args:
+        src_stamps: the source rows' stamps (int64 ns, increasing).
+        src_values: the source rows, shape (n, k).
+        stamps: the stamps wanted (int64 ns).
+
+    Returns:
+        An array of shape (len(stamps), k).
     """
     if len(src_stamps) >= len(stamps) and np.array_equal(src_stamps[:len(stamps)], stamps):
         return src_values[:len(stamps)]
@@ -597,7 +622,7 @@ COLUMNS = (('settling 2 % (s)', 'settling_time_2pct', 1.0, 'not settled'),
 assert tuple(c[1] for c in COLUMNS) == METRIC_KEYS
 
 
-def format_table(metrics):
+def format_table(metrics: Dict[str, Dict[str, Any]]) -> str:
     """Return the metrics as a plain text table: one row per metric, one column per follower."""
     followers = list(metrics)
     rows = [['metric'] + followers]

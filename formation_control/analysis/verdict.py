@@ -14,10 +14,14 @@ messages are lost only when published > recorded.
 """
 
 import math
+from typing import Any, Dict, Iterable, List, Optional, Tuple, TYPE_CHECKING
 
 import numpy as np
 
 from formation_control.core import limits
+
+if TYPE_CHECKING:
+    from formation_control.analysis.runs import RunData
 
 BRAKE_SHARE = 0.2    # a follower braking for more than this share of its commands failed
 
@@ -27,7 +31,7 @@ def _body(scenario, name):
     return getattr(spec, 'body', None) or limits.RobotLimits()
 
 
-def bag_problems(run):
+def bag_problems(run: 'RunData') -> List[str]:
     """Return the lines saying why a loaded run (run_analysis.RunData) was unsafe, or []."""
     problems = []
     scenario = run.scenario
@@ -68,7 +72,7 @@ def bag_problems(run):
     return problems
 
 
-def is_unsafe_line(line):
+def is_unsafe_line(line: str) -> bool:
     """Return True if ``line`` (of run.problems) says the run was unsafe (this module's)."""
     return any(mark in line for mark in _MARKS)
 
@@ -77,16 +81,20 @@ _MARKS = ('state went non-finite or absurd', 'closer than their bodies allow', '
           'the follower braked for')
 
 
-def lost_messages(published, recorded):
+def lost_messages(published: Dict[str, int], recorded: Dict[str, int]
+                  ) -> Dict[str, Tuple[int, int]]:
     """Return {topic: (published, recorded)} for the topics with fewer messages in the bag."""
     return {t: (n, recorded.get(t, 0)) for t, n in published.items() if n > recorded.get(t, 0)}
 
 
-def report_problems(reports):
+def report_problems(reports: Iterable[Dict[str, Any]]) -> List[str]:
     """Return unsafe-run lines from the nodes' exit reports (formation_control.ros.exit_report).
 
     A robot fault the simulator reported (it stopped that robot), a follower that braked for
     more than BRAKE_SHARE of its commands (over all of its processes, when it was respawned).
+
+    Args:
+        reports: the run's exit reports (exit_report.read).
     """
     problems = []
     for sim in (r for r in reports if r.get('role') == 'simulator'):
@@ -108,6 +116,6 @@ def report_problems(reports):
     return problems
 
 
-def finite_or_none(value):
+def finite_or_none(value: Any) -> Optional[float]:
     """Return value if it is a finite number, else None (a report cell, not 170 digits)."""
     return value if isinstance(value, (int, float)) and math.isfinite(value) else None
