@@ -22,6 +22,10 @@ is ``c(n) = STEP_CPU_BASE + STEP_CPU_PER_FOLLOWER · n`` µs (residuals within 7
 
 import math
 import os
+from typing import Optional, TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from formation_control.core.scenario import Scenario
 
 STEP_CPU_BASE = 387e-6            # s of CPU per step, fixed part (least squares, see above)
 STEP_CPU_PER_FOLLOWER = 831e-6    # s of CPU per step and follower
@@ -31,7 +35,7 @@ PROCESS_RSS = 75 * 2**20          # bytes per node process
 MEMORY_SHARE = 0.5
 
 
-def cpu_count():
+def cpu_count() -> int:
     """Return the CPUs this process may run on (affinity), at least 1."""
     try:
         return max(1, len(os.sched_getaffinity(0)))
@@ -39,7 +43,7 @@ def cpu_count():
         return max(1, os.cpu_count() or 1)
 
 
-def available_memory():
+def available_memory() -> Optional[int]:
     """Return MemAvailable from /proc/meminfo in bytes (None when unknown)."""
     try:
         with open('/proc/meminfo', encoding='ascii') as stream:
@@ -51,7 +55,7 @@ def available_memory():
     return None
 
 
-def max_followers(mode, control_period, cores):
+def max_followers(mode: str, control_period: float, cores: int) -> int:
     """Return the most followers a run in ``mode`` can have on ``cores`` CPUs (see above).
 
     Args:
@@ -66,7 +70,8 @@ def max_followers(mode, control_period, cores):
     return max(0, math.floor((budget - STEP_CPU_BASE) / STEP_CPU_PER_FOLLOWER))
 
 
-def check(scenario, mode, cores=None, memory=None):
+def check(scenario: 'Scenario', mode: str, cores: Optional[int] = None,
+          memory: Optional[int] = None) -> Optional[str]:
     """Return None if the machine can run ``scenario`` in ``mode``, else the reason (one line)."""
     cores = cpu_count() if cores is None else cores
     followers = len(scenario.followers)

@@ -3,6 +3,7 @@
 import os
 from pathlib import Path
 import sys
+from typing import Dict, List, Mapping, Optional, TYPE_CHECKING, Union
 
 from formation_control import SOURCE_ROOT
 from formation_control.ros import exit_report
@@ -10,11 +11,14 @@ from formation_control.core import node_params
 from formation_control.orchestration.errors import PROG, UsageError
 from formation_control.orchestration.processes import NodeProcess
 
+if TYPE_CHECKING:
+    from formation_control.core.node_params import NodeSpec
+
 
 DISCOVERY_RANGES = ('LOCALHOST', 'SUBNET', 'SYSTEM_DEFAULT', 'OFF')
 
 
-def discovery_range(given, environ):
+def discovery_range(given: Optional[str], environ: Mapping[str, str]) -> str:
     """Return the discovery range: given, else $ROS_AUTOMATIC_DISCOVERY_RANGE, else LOCALHOST.
 
     Under LOCALHOST, rmw_fastrtps adds its own shared-memory transport whatever
@@ -109,7 +113,8 @@ SHM_PORT_QUEUE_CAPACITY = 16384      # messages per receiving port (default 512)
 PROFILE_VARIABLES = ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE')
 
 
-def fastdds_profile(run_dir, environ=None):
+def fastdds_profile(run_dir: Path, environ: Optional[Mapping[str, str]] = None
+                    ) -> Optional[Path]:
     """Write the run's Fast DDS profile; return its path, or None if the user configures DDS.
 
     Nothing is written when the environment already names a profiles file or uses another
@@ -130,7 +135,7 @@ def fastdds_profile(run_dir, environ=None):
     return path
 
 
-def child_environment(domain_id, discovery_range, run_dir):
+def child_environment(domain_id: int, discovery_range: str, run_dir: Path) -> Dict[str, str]:
     """Return the environment of the run's processes (and set the orchestrator's own)."""
     env = dict(os.environ)
     package_root = str(SOURCE_ROOT)
@@ -153,7 +158,7 @@ def child_environment(domain_id, discovery_range, run_dir):
     return env
 
 
-def node_command(spec, params_path):
+def node_command(spec: 'NodeSpec', params_path: Union[str, Path]) -> List[str]:
     """Return the argv that starts ``spec``'s node from the running Python."""
     cmd = [sys.executable, '-m', spec.module, '--ros-args']
     if spec.namespace:
@@ -163,7 +168,8 @@ def node_command(spec, params_path):
     return cmd + ['--params-file', str(params_path)]
 
 
-def group_followers(procs, run_dir, env):
+def group_followers(procs: List['NodeProcess'], run_dir: Path, env: Dict[str, str]
+                    ) -> List['NodeProcess']:
     """Replace the follower processes by one ``follower_controller --robots ...`` process.
 
     Its params file ``params/followers_follower_controller.yaml`` holds every follower's

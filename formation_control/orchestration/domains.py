@@ -24,6 +24,7 @@ import os
 from pathlib import Path
 import socket
 import tempfile
+from typing import List, Mapping, Optional, Tuple
 
 from formation_control.core.interfaces import IGNORED_TOPICS, UNKNOWN_NODE_NAME
 
@@ -36,7 +37,7 @@ class DomainInUse(Exception):
     """The requested domain is taken; the message is one line."""
 
 
-def lock_dir():
+def lock_dir() -> Path:
     """Return the directory of the lock files (created): /dev/shm, else the temp directory."""
     base = Path('/dev/shm') if os.path.isdir('/dev/shm') and os.access('/dev/shm', os.W_OK) \
         else Path(tempfile.gettempdir())
@@ -49,7 +50,7 @@ def lock_dir():
     return path
 
 
-def ports_in_use(domain_id):
+def ports_in_use(domain_id: int) -> bool:
     """Tell whether a DDS participant of ``domain_id`` seems to run on this host.
 
     Fast DDS participant p binds its unicast discovery port 7410 + 250 d + 2 p; if one of the
@@ -69,7 +70,7 @@ PROBE_WAIT = 3.0     # s to discover a busy domain's publishers (well under 1 s 
 PROBE_POLL = 0.1     # s between looks at the graph
 
 
-def publishers_on(domain_id, wait=PROBE_WAIT):
+def publishers_on(domain_id: int, wait: float = PROBE_WAIT) -> List[Tuple[str, str]]:
     """Return [(topic, node fqn)] of the publishers seen on ``domain_id`` within ``wait`` s.
 
     Joins the domain with its own rclpy context and node and looks at the graph every
@@ -109,13 +110,14 @@ def publishers_on(domain_id, wait=PROBE_WAIT):
 class DomainLease:
     """An exclusive hold of one domain id by this process (see the module docstring)."""
 
-    def __init__(self, domain_id, fd, source):
+    def __init__(self, domain_id: int, fd: Optional[int], source: str) -> None:
         self.domain_id = domain_id
         self.source = source          # '--domain-id', 'ROS_DOMAIN_ID' or 'automatic'
         self._fd = fd
 
     @classmethod
-    def try_take(cls, domain_id, source, kind='domain'):
+    def try_take(cls, domain_id: int, source: str, kind: str = 'domain'
+                 ) -> Optional['DomainLease']:
         """Return a lease of ``domain_id``, or None when another process holds its lock.
 
         Args:
@@ -150,7 +152,7 @@ class DomainLease:
             os.write(fd, f'{os.getpid()}\n'.encode())
         return cls(domain_id, fd, source)
 
-    def release(self):
+    def release(self) -> None:
         """Give the domain back (also done by the kernel when the process ends)."""
         if self._fd is not None:
             os.close(self._fd)
@@ -165,7 +167,8 @@ def _holder_pid(domain_id):
         return None
 
 
-def acquire(domain_id=None, environ=None, pid=None):
+def acquire(domain_id: Optional[int] = None, environ: Optional[Mapping[str, str]] = None,
+            pid: Optional[int] = None) -> 'DomainLease':
     """Return the DomainLease of the run's domain (see the module docstring).
 
     Args:

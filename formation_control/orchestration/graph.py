@@ -3,10 +3,15 @@
 import os
 import struct
 import time
+from typing import List, Optional, Sequence, Tuple, TYPE_CHECKING
 
 from formation_control.core import node_params
 from formation_control.orchestration.errors import RunError
 from formation_control.core.interfaces import FORMATION_TOPICS
+
+if TYPE_CHECKING:
+    from formation_control.core.scenario import Scenario
+    from formation_control.core.node_params import NodeSpec
 
 
 def _stamp_ns(raw):
@@ -27,7 +32,8 @@ def _vector3_stamped(raw):
     return sec * 1_000_000_000 + nanosec, x, y
 
 
-def expected_graph(scenario, plan, mode):
+def expected_graph(scenario: 'Scenario', plan: Sequence['NodeSpec'], mode: str
+                   ) -> List[Tuple[str, str, str]]:
     """Return the connections a run needs, as [(topic, 'pub'|'sub', node fqn)].
 
     Each robot's odom: the simulator publishes, the robot's own controller and every follower
@@ -58,7 +64,7 @@ def expected_graph(scenario, plan, mode):
     return edges
 
 
-def recorder_topics(scenario, mode):
+def recorder_topics(scenario: 'Scenario', mode: str) -> Tuple[List[str], bool]:
     """Return the topics the recorder must be subscribed to before the run starts.
 
     With ``record.topics`` those topics (the ones that have a publisher); otherwise every
@@ -85,7 +91,8 @@ def recorder_topics(scenario, mode):
 class Monitor:
     """The orchestrator's own rclpy node: graph checks, the start call, progress, the end."""
 
-    def __init__(self, scenario, plan, mode, domain_id):
+    def __init__(self, scenario: 'Scenario', plan: Sequence['NodeSpec'], mode: str,
+                 domain_id: int) -> None:
         import rclpy
         from rclpy.experimental import EventsExecutor
         from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -150,11 +157,11 @@ class Monitor:
         if stamp > self.last_stamp.get(topic, -1):
             self.last_stamp[topic] = stamp
 
-    def all_stamped(self, stamp_ns):
+    def all_stamped(self, stamp_ns: int) -> bool:
         """Tell whether the watched topics (errors, or commands) have reached ``stamp_ns``."""
         return all(self.last_stamp.get(t, -1) >= stamp_ns for t in self.stamped_topics)
 
-    def spin(self, seconds=0.05):
+    def spin(self, seconds: float = 0.05) -> None:
         """Run callbacks for up to ``seconds``."""
         self.executor.spin_once(timeout_sec=seconds)
 
@@ -163,7 +170,7 @@ class Monitor:
                  else self.node.get_subscriptions_info_by_topic(topic))
         return {f'{i.node_namespace.rstrip("/")}/{i.node_name}' for i in infos}
 
-    def missing(self):
+    def missing(self) -> List[str]:
         """Return what the graph still lacks, as readable lines ([] when connected)."""
         cache = {}
 
@@ -188,7 +195,7 @@ class Monitor:
             lines.append(f'the service {self.start_service}')
         return lines
 
-    def call_start(self, timeout=10.0):
+    def call_start(self, timeout: float = 10.0) -> str:
         """Call /unicycle_sim/start until it starts; RunError if it refuses or times out.
 
         The simulator answers 'waiting for ...' while its writers have not matched every
@@ -212,14 +219,15 @@ class Monitor:
                                f'{timeout:g} s')
             self.spin(0.05)
 
-    def max_errors(self):
+    def max_errors(self) -> Optional[Tuple[float, float]]:
         """Return (max |e_l|, max |e_ψ|) over the followers' latest errors (None if none)."""
         if not self.errors:
             return None
         return (max(abs(e[1]) for e in self.errors.values()),
                 max(abs(e[2]) for e in self.errors.values()))
 
-    def close(self):
+    def close(self) -> None:
+        """Stop the executor and destroy the monitor node and its context (best effort)."""
         try:
             self.executor.shutdown(timeout_sec=1.0)
         except Exception:  # noqa: BLE001 - best effort at exit

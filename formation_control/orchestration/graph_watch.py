@@ -19,8 +19,15 @@ node's own cached view (no network traffic): ~0.1 ms per robot and check.
 
 import os
 import time
+from typing import Callable, Collection, Optional, Sequence, TYPE_CHECKING
 
 from formation_control.core.interfaces import COMMAND_TOPICS, UNKNOWN_NODE_NAME
+
+if TYPE_CHECKING:
+    from rclpy.node import Node
+
+    from formation_control.core.scenario import Scenario
+    from formation_control.core.node_params import NodeSpec
 
 PERIOD = 0.2          # s between two looks: a rogue publisher is reported within ~0.2 s
 MONITOR_PREFIX = 'formation_run_'
@@ -34,7 +41,8 @@ def _fqn(name, namespace):
 class GraphWatch:
     """Checks of one run's graph (see the module docstring)."""
 
-    def __init__(self, node, plan, scenario, say=None):
+    def __init__(self, node: 'Node', plan: Sequence['NodeSpec'], scenario: 'Scenario',
+                 say: Optional[Callable[[str], None]] = None) -> None:
         self.node = node
         self.own = _fqn(node.get_name(), node.get_namespace())
         self.expected = {spec.fqn for spec in plan} | {self.own}
@@ -48,11 +56,12 @@ class GraphWatch:
         self.unnamed = {}     # topic: when a publisher without a node name was first seen
         self.next_check = 0.0
 
-    def run_topic(self, topic):
+    def run_topic(self, topic: str) -> bool:
         """Tell whether ``topic`` is one of the run's topics."""
         return topic == '/clock' or topic.startswith(self.prefixes)
 
-    def check(self, tolerated=(), now=None):
+    def check(self, tolerated: Collection[str] = (), now: Optional[float] = None
+              ) -> Optional[str]:
         """Return a one-line problem, or None; looks at most every PERIOD s.
 
         Args:
@@ -64,7 +73,7 @@ class GraphWatch:
         self.next_check = now + PERIOD
         return self.command_problem(tolerated) or self.node_problem(tolerated)
 
-    def command_problem(self, tolerated=()):
+    def command_problem(self, tolerated: Collection[str] = ()) -> Optional[str]:
         """Return the first foreign or duplicate publisher on a robot's command topic."""
         for topic, robot in self.command_topics.items():
             infos = self.node.get_publishers_info_by_topic(topic)
@@ -89,7 +98,7 @@ class GraphWatch:
                         f'of {robot}, or another run on this ROS_DOMAIN_ID); the run is stopped')
         return None
 
-    def node_problem(self, tolerated=()):
+    def node_problem(self, tolerated: Collection[str] = ()) -> Optional[str]:
         """Return a problem with the nodes: another run, or a foreign node publishing ours."""
         seen = {}
         for name, namespace in self.node.get_node_names_and_namespaces():

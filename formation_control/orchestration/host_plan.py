@@ -5,6 +5,10 @@ formation_control.orchestration.hosts makes the network and starts the processes
 """
 
 import ipaddress
+from typing import Any, Dict, Mapping, TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from formation_control.core.scenario import Scenario
 
 __all__ = ['DDS_VARIABLES', 'HostError', 'HostPlan', 'LOCAL', 'LOCAL_SERVER_PORT_BASE',
            'PROFILE_VARIABLES', 'SERVER_LABEL', 'SERVER_PORT', 'UDP_TRANSPORTS']
@@ -34,7 +38,8 @@ class HostPlan:
     port) of the discovery server or None.
     """
 
-    def __init__(self, scenario, discovery_server=False, domain_id=0):
+    def __init__(self, scenario: 'Scenario', discovery_server: bool = False, domain_id: int = 0
+                 ) -> None:
         net = scenario.network or {}
         self.scenario = scenario
         self.hosts = dict(scenario.hosts)
@@ -56,11 +61,11 @@ class HostPlan:
                 self.server = (LOCAL, '127.0.0.1', LOCAL_SERVER_PORT_BASE + int(domain_id))
 
     @property
-    def active(self):
+    def active(self) -> bool:
         """Whether the run differs from a plain local run at all."""
         return bool(self.hosts) or self.server is not None
 
-    def host_of(self, spec):
+    def host_of(self, spec: Any) -> str:
         """Return the host a node (a node_params.NodeSpec, or the server) runs on."""
         if not self.hosts:
             return LOCAL
@@ -78,11 +83,12 @@ class HostPlan:
         return self.scenario.robots[spec.robot].host
 
     @property
-    def monitor_host(self):
+    def monitor_host(self) -> str:
         """The host of the orchestrator's own node: the simulator's."""
         return self.simulator if self.hosts else LOCAL
 
-    def environment(self, env, role, discovery_range='LOCALHOST'):
+    def environment(self, env: Mapping[str, str], role: str,
+                    discovery_range: str = 'LOCALHOST') -> Dict[str, str]:
         """Return ``env`` with the DDS settings of a process of ``role`` on this plan.
 
         ``role`` is a node role (sim, leader, follower, recorder), ``monitor`` for the
@@ -110,7 +116,7 @@ class HostPlan:
                 env['ROS_SUPER_CLIENT'] = 'TRUE'   # they need every endpoint of the graph
         return env
 
-    def describe(self):
+    def describe(self) -> str:
         """Return one line naming the hosts, their addresses and the discovery."""
         if not self.hosts:
             _, address, port = self.server

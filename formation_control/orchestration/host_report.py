@@ -9,9 +9,13 @@ steps, its braking commands, and the time it took to re-converge after the link 
 from pathlib import Path
 import re
 import struct
-from typing import Dict, List, Optional, Sequence, TextIO, Union
+from typing import Dict, List, Optional, Sequence, TextIO, TYPE_CHECKING, Union
 
 from formation_control.ros import exit_report
+
+if TYPE_CHECKING:
+    from formation_control.analysis.runs import RunData
+    from formation_control.orchestration.orchestrator import Orchestrator
 
 __all__ = ['GAP_PERIODS', 'loop_timing', 'partition_effects', 'report', 'timing_lines']
 
@@ -66,7 +70,7 @@ def _band_exit(t, e, band):
     return float(t[np.flatnonzero(outside)[-1]]) if outside.any() else None
 
 
-def partition_effects(run, cut_t: float, restore_t: float, period: float
+def partition_effects(run: 'RunData', cut_t: float, restore_t: float, period: float
                       ) -> Dict[str, Dict[str, object]]:
     """Return, per follower, what a link cut from ``cut_t`` to ``restore_t`` (run time) did.
 
@@ -142,7 +146,8 @@ def timing_lines(timing: Dict[str, Optional[Dict[str, float]]]) -> List[str]:
     return lines
 
 
-def report(orch, run, result: Dict[str, object], out: TextIO) -> None:
+def report(orch: 'Orchestrator', run: 'RunData', result: Dict[str, object], out: TextIO
+           ) -> None:
     """Add the loop timing (realtime runs) and the network section to the run's summary.
 
     Both go to metrics.json too (``loop_timing``, ``network``); a local lockstep run gets

@@ -50,10 +50,14 @@ import subprocess
 import sys
 import threading
 import time
+from typing import Any, Iterable, List, Mapping, Optional, Sequence, Tuple, TYPE_CHECKING
 
 from formation_control import SOURCE_ROOT
 from formation_control.orchestration.host_plan import HostError, HostPlan, \
     PROFILE_VARIABLES, SERVER_LABEL
+
+if TYPE_CHECKING:
+    from formation_control.orchestration.orchestrator import Orchestrator
 
 PREFIX = 'fc'
 SWITCH = 'switch'
@@ -87,7 +91,7 @@ HOSTS_PROFILE = """\
 
 # --- plain facts -------------------------------------------------------------------------
 
-def ip_command():
+def ip_command() -> str:
     """Return the path of iproute2's ``ip`` (HostError if there is none)."""
     found = shutil.which('ip') or next(
         (p for p in ('/usr/sbin/ip', '/sbin/ip', '/usr/bin/ip', '/bin/ip') if os.path.exists(p)),
@@ -109,7 +113,7 @@ def _ip(*args, check=True, timeout=IP_TIMEOUT):
     return done
 
 
-def netns_support():
+def netns_support() -> Tuple[bool, str]:
     """Return (True, '') if network namespaces can be created here, else (False, reason).
 
     Tries what a run does: create a namespace, give it a veth pair and a bridge, delete it.
@@ -130,7 +134,7 @@ def netns_support():
     return True, ''
 
 
-def namespaces(prefix=PREFIX):
+def namespaces(prefix: str = PREFIX) -> List[str]:
     """Return the names of the network namespaces starting with ``prefix``."""
     try:
         out = _ip('netns', 'list', check=False).stdout
@@ -140,7 +144,7 @@ def namespaces(prefix=PREFIX):
     return [n for n in names if n.startswith(prefix)]
 
 
-def namespace_pids(name):
+def namespace_pids(name: str) -> List[int]:
     """Return the pids of the processes in network namespace ``name``."""
     try:
         out = _ip('netns', 'pids', name, check=False).stdout
@@ -163,7 +167,7 @@ def _alive(pid):
         return False
 
 
-def remove_namespace(name, grace=0.0, spare=()):
+def remove_namespace(name: str, grace: float = 0.0, spare: Iterable[int] = ()) -> List[int]:
     """Kill what still runs in namespace ``name`` (after ``grace`` s) and delete it.
 
     Every process in the namespace was started in it by this run; ``spare`` pids are skipped
@@ -184,7 +188,7 @@ def remove_namespace(name, grace=0.0, spare=()):
     return pids
 
 
-def sweep(prefix, grace=0.0):
+def sweep(prefix: str, grace: float = 0.0) -> List[str]:
     """Remove every namespace whose name starts with ``prefix`` (hosts first, the switch last)."""
     names = namespaces(prefix)
     names.sort(key=lambda n: n.endswith(SWITCH))
@@ -212,7 +216,8 @@ def _setns(fd):
 class Network:
     """The namespaces of one run: create, run commands in them, cut links, tear down."""
 
-    def __init__(self, hosts, subnet, multicast=True, prefix=None):
+    def __init__(self, hosts: Mapping[str, str], subnet: str, multicast: bool = True,
+                 prefix: Optional[str] = None) -> None:
         self.hosts = dict(hosts)                 # name -> address
         self.subnet = ipaddress.IPv4Network(subnet)
         self.multicast = multicast
@@ -228,7 +233,7 @@ class Network:
         self._stop = threading.Event()
 
     # -- creation ---------------------------------------------------------------------------
-    def create(self):
+    def create(self) -> 'Network':
         """Create the switch, one namespace per host, veth pairs and addresses."""
         self._start_reaper()
         sw = self.switch
@@ -265,21 +270,21 @@ class Network:
             env=env, start_new_session=True)
 
     # -- use --------------------------------------------------------------------------------
-    def exec_prefix(self, host):
+    def exec_prefix(self, host: str) -> List[str]:
         """Return the argv prefix that runs a command on ``host``."""
         return [ip_command(), 'netns', 'exec', self.namespace[host]]
 
-    def run(self, host, argv, **kwargs):
+    def run(self, host: str, argv: Sequence[str], **kwargs: Any) -> subprocess.CompletedProcess:
         """Run ``argv`` on ``host`` to completion (subprocess.run keywords)."""
         return subprocess.run(self.exec_prefix(host) + list(argv), **kwargs)
 
-    def set_link(self, host, up):
+    def set_link(self, host: str, up: bool) -> None:
         """Bring ``host``'s link to the bridge up or down; record the change."""
         _ip('-n', self.switch, 'link', 'set', self.port[host], 'up' if up else 'down')
         self.events.append({'host': host, 'up': bool(up), 'wall_ns': time.time_ns(),
                             'monotonic': time.monotonic()})
 
-    def enter(self, host):
+    def enter(self, host: str) -> None:
         """Move this thread (the caller's) into ``host``'s namespace until ``leave``.
 
         Sockets and threads created meanwhile belong to that namespace: the orchestrator's
@@ -298,7 +303,7 @@ class Network:
             os.close(fd)
         self._home = home
 
-    def leave(self):
+    def leave(self) -> None:
         """Return this thread to the namespace it was in before ``enter``."""
         if self._home is None:
             return
@@ -308,7 +313,7 @@ class Network:
             os.close(self._home)
             self._home = None
 
-    def schedule(self, partitions, start):
+    def schedule(self, partitions: Sequence[Tuple[str, float, float]], start: float) -> None:
         """Cut and restore links: [(host, at, duration)] seconds after monotonic ``start``."""
         steps = sorted([(start + at, host, False) for host, at, _ in partitions]
                        + [(start + at + d, host, True) for host, at, d in partitions])
@@ -329,7 +334,7 @@ class Network:
         self._faults.start()
 
     # -- teardown ---------------------------------------------------------------------------
-    def teardown(self):
+    def teardown(self) -> None:
         """Delete every namespace of the run (killing what still runs there); idempotent.
 
         Interrupts (a second Ctrl-C) do not stop it halfway.
@@ -371,7 +376,7 @@ class Network:
         self._reaper = None
 
 
-def reap(prefix):
+def reap(prefix: str) -> None:
     """Run the reaper: wait for EOF on stdin (the orchestrator's end), then sweep ``prefix``."""
     for sig in (signal.SIGINT, signal.SIGHUP, signal.SIGPIPE):
         signal.signal(sig, signal.SIG_IGN)
@@ -395,7 +400,7 @@ class ServerSpec:
     respawn = False
 
 
-def discovery_server_executable():
+def discovery_server_executable() -> str:
     """Return the path of ``fast-discovery-server`` (next to the Python, else on PATH)."""
     beside = Path(sys.executable).parent / 'fast-discovery-server'
     if beside.exists():
@@ -410,24 +415,25 @@ def discovery_server_executable():
 class Placement:
     """What ``place`` set up for one run: the plan, the network (or None), the server."""
 
-    def __init__(self, plan, network):
+    def __init__(self, plan: 'HostPlan', network: Optional['Network']) -> None:
         self.plan = plan
         self.network = network
         self.server_proc = None
         self.nodes = {}            # host -> [labels]
         self.commands = {}         # label -> the command without the host's prefix
 
-    def started(self, start):
+    def started(self, start: float) -> None:
         """Schedule the link faults: the run started stepping at monotonic ``start``."""
         if self.network is not None and self.plan.partitions:
             self.network.schedule(self.plan.partitions, start)
 
-    def teardown(self):
+    def teardown(self) -> None:
+        """Delete the run's namespaces (killing what still runs there), if there are any."""
         if self.network is not None:
             self.network.teardown()
 
 
-def place(orch, process_class):
+def place(orch: 'Orchestrator', process_class: type) -> Optional['Placement']:
     """Put the run's processes on their hosts; return a Placement, or None for a local run.
 
     Called at the end of Orchestrator.prepare: creates the namespaces, prefixes every node's
@@ -485,7 +491,7 @@ def place(orch, process_class):
     return placement
 
 
-def write_host_scripts(orch, placement):
+def write_host_scripts(orch: 'Orchestrator', placement: 'Placement') -> None:
     """Write ``hosts/<host>.sh``: the environment and commands of that host's processes.
 
     Each is what a real machine of that name would run (paths are those of this run).
@@ -510,13 +516,13 @@ def write_host_scripts(orch, placement):
         (folder / f'{host}.sh').write_text('\n'.join(lines) + '\n', encoding='utf-8')
 
 
-def teardown(placement):
+def teardown(placement: Optional['Placement']) -> None:
     """Tear down what ``place`` set up (None: nothing); safe to call more than once."""
     if placement is not None:
         placement.teardown()
 
 
-def main(argv=None):
+def main(argv: Optional[Sequence[str]] = None) -> int:
     """Run ``python -m formation_control.orchestration.hosts reap|sweep PREFIX`` or ``check``."""
     argv = sys.argv[1:] if argv is None else argv
     if len(argv) == 2 and argv[0] == 'reap':

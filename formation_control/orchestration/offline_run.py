@@ -12,9 +12,11 @@ so ``formation-analyze`` and ``formation-replay`` read it unchanged. The bag's c
 formation_control.analysis.offline_bag's (every data topic with the lockstep bag's count).
 """
 
+import argparse
 import datetime
 import sys
 import time
+from typing import Any, Dict, TextIO, TYPE_CHECKING
 
 from formation_control.analysis import runs as run_analysis
 from formation_control.analysis.offline_bag import simulate_with_final_answer, write_bag
@@ -22,10 +24,15 @@ from formation_control.core.scenario_overrides import scenario_file_text
 from formation_control.orchestration import run_setup, summary
 from formation_control.orchestration.errors import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK
 
+if TYPE_CHECKING:
+    from formation_control.core.scenario import Scenario
+
 MODE = 'offline'
 
 
-def run_offline(args, scenario, data, overrides, out=sys.stdout, err=sys.stderr):
+def run_offline(args: argparse.Namespace, scenario: 'Scenario', data: Dict[str, Any],
+                overrides: Dict[str, Any], out: TextIO = sys.stdout, err: TextIO = sys.stderr
+                ) -> int:
     """Run ``scenario`` offline into a new run directory; print the summary; return exit code.
 
     ``args`` is formation-run's parsed command line (``scenario``, ``out``, ``compression``,

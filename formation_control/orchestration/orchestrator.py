@@ -49,6 +49,7 @@ import os
 import signal
 import sys
 import time
+from typing import Any, Dict, List, Optional, Sequence, TextIO, Tuple, TYPE_CHECKING
 
 from formation_control.core import node_params
 from formation_control.core.scenario import ScenarioError
@@ -71,6 +72,9 @@ from formation_control.orchestration.dds_env import (
     PROFILE_VARIABLES)
 from formation_control.orchestration.summary import (
     _indent, bag_write_failure, report, write_metrics_json)
+
+if TYPE_CHECKING:
+    from formation_control.core.scenario import Scenario
 
 DEFAULT_OUT = os.path.join('out', 'runs')
 MAX_DOMAIN_ID = domains.MAX_DOMAIN_ID
@@ -119,7 +123,7 @@ def _seconds(text):
     return value
 
 
-def build_parser():
+def build_parser() -> argparse.ArgumentParser:
     """Return the argument parser of formation-run."""
     parser = argparse.ArgumentParser(
         prog=PROG, description='Run a leader-follower formation from a scenario file: start '
@@ -175,7 +179,7 @@ domain_in_use = domains.ports_in_use     # (kept for callers of the old name)
 class Progress:
     """One updating status line on stderr (nothing when quiet)."""
 
-    def __init__(self, quiet, stream=sys.stderr):
+    def __init__(self, quiet: bool, stream: TextIO = sys.stderr) -> None:
         self.quiet = quiet
         self.stream = stream
         self.tty = hasattr(stream, 'isatty') and stream.isatty()
@@ -183,7 +187,8 @@ class Progress:
         self.last = 0.0
         self.width = 0
 
-    def show(self, text, force=False):
+    def show(self, text: str, force: bool = False) -> None:
+        """Redraw the status line with ``text`` (at most every REFRESH s unless ``force``)."""
         if self.quiet:
             return
         now = time.monotonic()
@@ -199,13 +204,14 @@ class Progress:
         self.stream.write('\r' + text + pad)
         self.stream.flush()
 
-    def done(self):
+    def done(self) -> None:
+        """End the status line."""
         if not self.quiet and self.width:
             self.stream.write('\n')
             self.stream.flush()
             self.width = 0
 
-    def say(self, text):
+    def say(self, text: str) -> None:
         """Print a message on its own line (interrupting the status line)."""
         if self.width:
             self.done()
@@ -221,7 +227,8 @@ RECORDER_NICENESS = -10
 class Orchestrator:
     """One formation run (see the module docstring)."""
 
-    def __init__(self, args, scenario, data, overrides, progress):
+    def __init__(self, args: argparse.Namespace, scenario: 'Scenario', data: Dict[str, Any],
+                 overrides: Dict[str, Any], progress: 'Progress') -> None:
         self.args = args
         self.scenario = scenario
         self.data = data
@@ -244,7 +251,7 @@ class Orchestrator:
         self.unsafe = []           # why the run was unsafe (analysis.verdict): exit EXIT_UNSAFE
 
     # -- set-up ----------------------------------------------------------------------------
-    def prepare(self):
+    def prepare(self) -> None:
         """Create the run directory with scenario.yaml, params/ and logs/."""
         sc = self.scenario
         self.run_dir = make_run_dir(self.args.out, sc.name, self.mode)
@@ -286,7 +293,7 @@ class Orchestrator:
             raise RunError(f'cannot set up the hosts: {exc}') from None
 
     # -- watching ---------------------------------------------------------------------------
-    def check_processes(self, phase):
+    def check_processes(self, phase: str) -> None:
         """Respawn or fail on a node that exited; ``phase`` names what the run was doing."""
         now = time.monotonic()
         for proc in self.procs:
@@ -323,7 +330,7 @@ class Orchestrator:
             if problem:
                 raise RunError(f'{problem} ({phase}, {self.when()[0]})')
 
-    def respawned_names(self):
+    def respawned_names(self) -> List[str]:
         """Return the node names of processes that were restarted (graph_watch tolerance)."""
         names = set()
         for proc in self.procs:
@@ -333,7 +340,7 @@ class Orchestrator:
                           else {proc.spec.fqn})
         return names
 
-    def when(self):
+    def when(self) -> Tuple[str, Optional[float]]:
         """Return ('at t = ... s of the run (hh:mm:ss.sss)', t or None) for a message."""
         clock = datetime.datetime.now().strftime('%H:%M:%S.%f')[:-3]
         t_run = None
@@ -347,7 +354,7 @@ class Orchestrator:
             return f'at {clock}', None
         return f'at t = {t_run:.3f} s of the run ({clock})', t_run
 
-    def keep_running_after_failure(self):
+    def keep_running_after_failure(self) -> None:
         """Realtime: let the other nodes run on for a while after a node died.
 
         The bag then shows how the rest of the formation reacted (followers braking on a
@@ -366,7 +373,7 @@ class Orchestrator:
         while time.monotonic() < deadline:
             self.monitor.spin(0.05)
 
-    def wait_for_graph(self):
+    def wait_for_graph(self) -> None:
         """Poll the graph until every expected connection exists; RunError on timeout."""
         deadline = time.monotonic() + self.args.start_timeout
         next_check = 0.0
@@ -392,7 +399,8 @@ class Orchestrator:
                                f's; missing:\n' + _indent('\n'.join(missing)))
             self.monitor.spin(0.05)
 
-    def status_line(self, sim_t):
+    def status_line(self, sim_t: float) -> str:
+        """Return the progress line at simulated time ``sim_t`` s (with the largest errors)."""
         errors = self.monitor.max_errors()
         wall = time.monotonic() - self.stepping[0]
         text = f't = {sim_t:7.2f} / {self.scenario.duration:g} s'
@@ -402,7 +410,8 @@ class Orchestrator:
             text += f'   {sim_t / wall:.2f}x real time'
         return text
 
-    def run_lockstep(self):
+    def run_lockstep(self) -> None:
+        """Start the simulator and wait for every step (RunError on a stall or a failure)."""
         sc = self.scenario
         end_ns = sc.steps * sc.period_ns
         mon = self.monitor
@@ -432,7 +441,7 @@ class Orchestrator:
             self.check_processes('at the end of the run')
         self.wait_for_recorder()
 
-    def wait_for_recorder(self):
+    def wait_for_recorder(self) -> None:
         """Wait until the recorder has caught up: no CPU use for two windows in a row.
 
         Under load the recorder can lag the lockstep loop by seconds; the publishers must stay
@@ -452,7 +461,8 @@ class Orchestrator:
             quiet = quiet + 1 if ticks - last <= RECORDER_IDLE_TICKS else 0
             last = ticks
 
-    def run_realtime(self):
+    def run_realtime(self) -> None:
+        """Start the simulator and let the run go for its duration (RunError on a failure)."""
         duration = self.scenario.duration
         start = self.stepping[0]
         while True:
@@ -470,7 +480,7 @@ class Orchestrator:
         self.progress.show(self.status_line(duration), force=True)
         self.wait_for_recorder()
 
-    def execute(self):
+    def execute(self) -> None:
         """Start the nodes, wait for the graph, run, and stop (always) in order."""
         try:
             for proc in self.procs:
@@ -508,7 +518,7 @@ class Orchestrator:
                     if self.monitor is not None:
                         self.monitor.close()
 
-    def shutdown(self):
+    def shutdown(self) -> None:
         """Stop the controllers, then the simulator (and a discovery server), then the recorder.
 
         Each stage's exit flush waits for its readers' acknowledgements, so the readers must
@@ -542,7 +552,7 @@ class Orchestrator:
         else:
             time.sleep(0.02)
 
-    def teardown_hangs(self):
+    def teardown_hangs(self) -> List[str]:
         """Return lines about nodes whose teardown watchdog ended them (killed by SIGALRM).
 
         A node's exit flushes its messages first and then destroys its DDS entities under a
@@ -553,7 +563,7 @@ class Orchestrator:
                 f'{proc.log_path}:\n' + _indent(proc.tail())
                 for proc in self.procs if proc.stop_code == -signal.SIGALRM]
 
-    def shutdown_problems(self):
+    def shutdown_problems(self) -> List[str]:
         """Return lines about nodes that did not stop cleanly (exit code 0 on SIGINT)."""
         lines = []
         for proc in self.procs:
@@ -568,7 +578,7 @@ class Orchestrator:
         return lines
 
 
-def main(argv=None):
+def main(argv: Optional[Sequence[str]] = None) -> int:
     """Entry point of formation-run; returns (and exits with) the exit code."""
     args = build_parser().parse_args(argv)
     try:

@@ -6,6 +6,10 @@ from pathlib import Path
 import signal
 import subprocess
 import time
+from typing import Iterable, Mapping, Optional, Sequence, TYPE_CHECKING, Union
+
+if TYPE_CHECKING:
+    from formation_control.core.node_params import NodeSpec
 
 
 STOP_TIMEOUTS = (10.0, 3.0, 2.0)          # SIGINT (nodes flush up to 5 s), SIGTERM, SIGKILL waits
@@ -14,7 +18,7 @@ STOP_TIMEOUTS = (10.0, 3.0, 2.0)          # SIGINT (nodes flush up to 5 s), SIGT
 LOG_TAIL_LINES = 15
 
 
-def describe_exit(code):
+def describe_exit(code: Optional[int]) -> str:
     """Return 'exit code N' or 'killed by SIGxxx' for a Popen return code."""
     if code is None:
         return 'still running'
@@ -26,7 +30,7 @@ def describe_exit(code):
     return f'exit code {code}'
 
 
-def log_tail(path, lines=LOG_TAIL_LINES):
+def log_tail(path: Union[str, Path], lines: int = LOG_TAIL_LINES) -> str:
     """Return the last ``lines`` lines of a log file ('' if unreadable)."""
     try:
         with open(path, 'rb') as stream:
@@ -42,7 +46,8 @@ def log_tail(path, lines=LOG_TAIL_LINES):
 class NodeProcess:
     """One node's process (and process group): start, watch, signal, stop."""
 
-    def __init__(self, spec, command, log_path, env, cwd):
+    def __init__(self, spec: 'NodeSpec', command: Sequence[str], log_path: Union[str, Path],
+                 env: Mapping[str, str], cwd: Union[str, Path]) -> None:
         self.spec = spec
         self.command = command
         self.log_path = Path(log_path)
@@ -56,10 +61,11 @@ class NodeProcess:
         self.niceness = 0          # added to the orchestrator's niceness (os.nice)
 
     @property
-    def label(self):
+    def label(self) -> str:
+        """Name of this node's params and log files (the spec's label)."""
         return self.spec.label
 
-    def start(self):
+    def start(self) -> None:
         """Start (or restart) the process in its own session, logging to its log file."""
         self.starts += 1
         with open(self.log_path, 'ab') as log:
@@ -75,14 +81,15 @@ class NodeProcess:
         self.respawn_at = None
 
     @property
-    def pid(self):
+    def pid(self) -> Optional[int]:
+        """The current process id, or None before the start."""
         return self.popen.pid if self.popen is not None else None
 
-    def poll(self):
+    def poll(self) -> Optional[int]:
         """Return the exit code of the current process, or None while it runs."""
         return None if self.popen is None else self.popen.poll()
 
-    def group_alive(self):
+    def group_alive(self) -> bool:
         """Tell whether any process of the node's process group is still alive."""
         if self.popen is None:
             return False
@@ -95,7 +102,7 @@ class NodeProcess:
             return True
         return True
 
-    def signal(self, sig):
+    def signal(self, sig: int) -> None:
         """Send ``sig`` to the node's process group (ignored if it is gone)."""
         if self.popen is None:
             return
@@ -104,10 +111,11 @@ class NodeProcess:
         except (ProcessLookupError, PermissionError):
             pass
 
-    def tail(self):
+    def tail(self) -> str:
+        """Return the last lines of the node's log (log_tail)."""
         return log_tail(self.log_path)
 
-    def cpu_ticks(self):
+    def cpu_ticks(self) -> int:
         """Return the process's CPU time (user + system, all threads) in clock ticks."""
         try:
             with open(f'/proc/{self.popen.pid}/stat', 'rb') as stream:
@@ -138,7 +146,8 @@ def _child_setup(niceness):
     return setup
 
 
-def stop_processes(procs, timeouts=STOP_TIMEOUTS):
+def stop_processes(procs: Iterable['NodeProcess'],
+                   timeouts: Sequence[float] = STOP_TIMEOUTS) -> None:
     """Stop ``procs`` together: SIGINT, then SIGTERM, then SIGKILL, each after a timeout."""
     procs = [p for p in procs if p.popen is not None]
     for sig, timeout in zip((signal.SIGINT, signal.SIGTERM, signal.SIGKILL), timeouts):
@@ -159,7 +168,7 @@ def stop_processes(procs, timeouts=STOP_TIMEOUTS):
         proc.stop_code = proc.popen.returncode
 
 
-def kill_all(procs):
+def kill_all(procs: Iterable['NodeProcess']) -> None:
     """SIGKILL every process group of ``procs`` that is still alive and reap the leaders."""
     for proc in procs:
         if proc.group_alive():

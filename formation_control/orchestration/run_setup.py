@@ -3,11 +3,13 @@
 import datetime
 import os
 from pathlib import Path
+from typing import Optional, Union
 
 from formation_control.orchestration.errors import RunError
 
 
-def make_run_dir(out, name, mode, now=None):
+def make_run_dir(out: Union[str, Path], name: str, mode: str, now: Optional[float] = None
+                 ) -> Path:
     """Create and return ``out/<name>-<mode>-<YYYYmmdd-HHMMSS>`` (suffix -2, -3... if taken)."""
     now = now or datetime.datetime.now()
     base = Path(out) / f'{name}-{mode}-{now.strftime("%Y%m%d-%H%M%S")}'

@@ -14,11 +14,20 @@ Every process then gets the rest of its SIGINT wait to end, then SIGTERM, then S
 
 import signal
 import time
+from typing import Callable, Dict, Sequence, TYPE_CHECKING
 
 from formation_control.core.interfaces import FORMATION_TOPICS
 
+if TYPE_CHECKING:
+    from rclpy.node import Node
 
-def stop_stage(procs, flushed, timeout, signalled, idle=lambda: time.sleep(0.02)):
+    from formation_control.core.node_params import NodeSpec
+    from formation_control.orchestration.processes import NodeProcess
+
+
+def stop_stage(procs: Sequence['NodeProcess'], flushed: Callable[['NodeProcess'], bool],
+               timeout: float, signalled: Dict['NodeProcess', float],
+               idle: Callable[[], None] = lambda: time.sleep(0.02)) -> None:
     """SIGINT ``procs``; return once each has flushed (or ended), or after ``timeout`` s.
 
     Args:
@@ -40,7 +49,8 @@ def stop_stage(procs, flushed, timeout, signalled, idle=lambda: time.sleep(0.02)
         idle()
 
 
-def reap(signalled, timeouts, idle=lambda: time.sleep(0.02)):
+def reap(signalled: Dict['NodeProcess', float], timeouts: Sequence[float],
+         idle: Callable[[], None] = lambda: time.sleep(0.02)) -> None:
     """Wait for the SIGINTed processes; SIGTERM, then SIGKILL, those that outlive their waits.
 
     Each process's waits (``timeouts``: SIGINT, SIGTERM, SIGKILL, in s) count from its
@@ -66,7 +76,8 @@ def reap(signalled, timeouts, idle=lambda: time.sleep(0.02)):
         proc.stop_code = proc.popen.returncode
 
 
-def flush_probe(node, procs, plan, robots):
+def flush_probe(node: 'Node', procs: Sequence['NodeProcess'], plan: Sequence['NodeSpec'],
+                robots: Sequence[str]) -> Callable[['NodeProcess'], bool]:
     """Return flushed(proc): True once any publisher proc had at the stop is gone.
 
     A node destroys its publishers right after its exit flush (and a process of several nodes

@@ -8,6 +8,7 @@ third Ctrl-C that kills.
 """
 
 import signal
+from typing import Callable
 
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
 ESCALATE_AT = 2
@@ -16,7 +17,7 @@ ESCALATE_AT = 2
 class ShutdownSignals:
     """Context manager: note the first SIGINT/SIGTERM, raise KeyboardInterrupt on the second."""
 
-    def __init__(self, say, escalate_at=ESCALATE_AT):
+    def __init__(self, say: Callable[[str], None], escalate_at: int = ESCALATE_AT) -> None:
         self.say = say
         self.escalate_at = escalate_at
         self.count = 0
