@@ -23,9 +23,11 @@ import argparse
 import json
 import os
 import statistics
+from pathlib import Path
 import sys
 import time
 import timeit
+from typing import Any, Dict, List, Optional, Sequence, Union
 
 from formation_control.core.closed_loop import build_follower, build_leader, build_robot, measure
 from formation_control.core.closed_loop import simulate
@@ -41,7 +43,7 @@ def _median_time(fn, number, repeat):
     return statistics.median(timeit.repeat(fn, number=number, repeat=repeat)) / number
 
 
-def controller_rows(repeat=7, number=20000):
+def controller_rows(repeat: int = 7, number: int = 20000) -> List[Dict[str, Any]]:
     """Row 1: µs per control step, floats vs the numpy reference of dit_smc_ndob."""
     leader = RobotMeasurement(0.0, 0.0, 0.2, 0.5, 0.01, 1.0)
     follower = RobotMeasurement(-0.3, 0.2, 0.1, 0.4, 0.0, 0.9)
@@ -62,7 +64,8 @@ def controller_rows(repeat=7, number=20000):
     return rows
 
 
-def offline_rows(scenario_path, steps=5000, repeat=3):
+def offline_rows(scenario_path: Union[str, Path], steps: int = 5000, repeat: int = 3
+                 ) -> List[Dict[str, Any]]:
     """Row 2: offline closed-loop control steps/s of the paper scenario at 1 ms."""
     sc = load_scenario(scenario_path).with_controller('dit_smc_ndob', 0.001)
     times = []
@@ -126,7 +129,7 @@ QUICK = {'followers': [2, 10], 'one_process': [10], 'lockstep_duration': 5.0,
          'realtime_duration': 4.0}
 
 
-def build_parser():
+def build_parser() -> argparse.ArgumentParser:
     """Return the argument parser of formation-bench."""
     parser = argparse.ArgumentParser(prog='formation-bench', description=__doc__.splitlines()[0])
     parser.add_argument('--scenario', default=None, help='scenario file (default: paper_circle)')
@@ -191,7 +194,7 @@ def _check(parser, args):
         parser.error(f'--scenario: {exc}')
 
 
-def compare(args, argv):
+def compare(args: argparse.Namespace, argv: Sequence[str]) -> int:
     """Run this command's rows in ``args.against`` and in this tree alternately; print medians.
 
     Each run is a fresh process with PYTHONPATH set to the tree, so both see the same machine
@@ -242,7 +245,7 @@ def compare(args, argv):
     return 0
 
 
-def main(argv=None):
+def main(argv: Optional[Sequence[str]] = None) -> int:
     """Run the benchmarks, print the table and write the JSON."""
     import tempfile
     from formation_control.bench.dds import Domains

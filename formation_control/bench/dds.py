@@ -35,6 +35,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from typing import Any, Collection, Dict, Iterable, List, Optional, Sequence, Tuple
 
 from formation_control.ros import exit_report
 
@@ -45,7 +46,7 @@ PONG_TOPIC = '/bench/cmd_accel'
 
 # --- statistics ----------------------------------------------------------------------------
 
-def percentile(values, fraction):
+def percentile(values: Sequence[float], fraction: float) -> float:
     """Return the ``fraction`` quantile of ``values`` (nearest rank; nan when empty)."""
     if not values:
         return math.nan
@@ -54,7 +55,7 @@ def percentile(values, fraction):
     return ordered[index]
 
 
-def period_stats(times_ns, period_ns):
+def period_stats(times_ns: Sequence[int], period_ns: int) -> Dict[str, float]:
     """Return rate (Hz) and period error |Δt − T| p50/p99/max (s) of event times (ns)."""
     if len(times_ns) < 3:
         return {'rate': math.nan, 'err_p50': math.nan, 'err_p99': math.nan,
@@ -111,7 +112,7 @@ def _odometry_template():
     return template.buffer, template.packers
 
 
-def role_timer(args):
+def role_timer(args: argparse.Namespace) -> Optional[int]:
     """Record the callback times of a bare timer in an empty node for ``duration`` s."""
     child = _Child('bench_timer')
     times = []
@@ -125,7 +126,7 @@ def role_timer(args):
     child.close(result)
 
 
-def role_echo(args):
+def role_echo(args: argparse.Namespace) -> Optional[int]:
     """Answer every Odometry on /bench/odom with an AccelStamped of its stamp (a follower)."""
     from geometry_msgs.msg import AccelStamped
     from nav_msgs.msg import Odometry
@@ -148,7 +149,7 @@ def role_echo(args):
     child.close({'echoed': count[0], 'cpu_per_echo_us': cpu / max(1, count[0] - 1) * 1e6})
 
 
-def role_ping(args):
+def role_ping(args: argparse.Namespace) -> Optional[int]:
     """Send Odometry to the echo and time the AccelStamped answers (RTT, CPU per round)."""
     from geometry_msgs.msg import AccelStamped
     from nav_msgs.msg import Odometry
@@ -213,11 +214,11 @@ def role_ping(args):
 class Domains:
     """Hand out ROS_DOMAIN_IDs from ``ids`` in turn (a run's id is free again after its run)."""
 
-    def __init__(self, ids=range(170, 190)):
+    def __init__(self, ids: Iterable[int] = range(170, 190)) -> None:
         self.ids = list(ids)
         self.next = 0
 
-    def take(self):
+    def take(self) -> int:
         """Return the next domain id."""
         value = self.ids[self.next % len(self.ids)]
         self.next += 1
@@ -282,13 +283,15 @@ def _child(role, args, domain_id, timeout):
     return result
 
 
-def timer_floor(domains, period=0.01, duration=5.0):
+def timer_floor(domains: 'Domains', period: float = 0.01, duration: float = 5.0
+                ) -> Dict[str, Any]:
     """Return the bare timer's period statistics (an empty node on the EventsExecutor)."""
     return _child('timer', ['--period', period, '--duration', duration], domains.take(),
                   duration + 30.0)
 
 
-def ping_pong(domains, rate=100.0, duration=5.0):
+def ping_pong(domains: 'Domains', rate: float = 100.0, duration: float = 5.0
+              ) -> Dict[str, Any]:
     """Return the ping-pong RTT statistics at ``rate`` Hz (and, at rate 0, rounds/s)."""
     domain = domains.take()
     echo = _start([sys.executable, '-m', 'formation_control.bench.dds', 'echo', '--duration',
@@ -300,7 +303,8 @@ def ping_pong(domains, rate=100.0, duration=5.0):
         _stop([echo])
 
 
-def formation_scenario(base, followers, mode, duration, work):
+def formation_scenario(base: Path, followers: int, mode: str, duration: float, work: Path
+                       ) -> Path:
     """Write the scenario of a bench run; return its path.
 
     2 followers: the paper scenario ``base``; more: a V of ``followers`` (load_test). Lockstep
@@ -322,8 +326,9 @@ def formation_scenario(base, followers, mode, duration, work):
     return str(path)
 
 
-def run_formation(scenario, mode, duration, domain_id, work, one_process=False,
-                  timeout=None):
+def run_formation(scenario: Path, mode: str, duration: float, domain_id: int, work: Path,
+                  one_process: bool = False, timeout: Optional[float] = None
+                  ) -> Tuple[Dict[str, Any], Path]:
     """Run formation-run; return (metrics.json data, run directory)."""
     out = Path(tempfile.mkdtemp(prefix=f'{mode}-', dir=work))
     cmd = [sys.executable, '-m', 'formation_control.cli.run', str(scenario), '--mode', mode,
@@ -349,7 +354,7 @@ def run_formation(scenario, mode, duration, domain_id, work, one_process=False,
     return data, found[-1].parent
 
 
-def offline_rtf(scenario, duration):
+def offline_rtf(scenario: Path, duration: float) -> float:
     """Return the offline closed loop's real-time factor for ``scenario`` over ``duration``."""
     from formation_control.core.closed_loop import simulate
     from formation_control.core.scenario import load_scenario
@@ -369,7 +374,7 @@ def _label(followers, one_process):
     return f'{followers} followers, {where}'
 
 
-def cpu_per_step(log_dir):
+def cpu_per_step(log_dir: Path) -> Dict[str, float]:
     """Return {node: µs of process CPU per step} from the nodes' exit reports.
 
     The recorder reports its CPU per message; per step it is that times its messages over
@@ -406,8 +411,9 @@ def _cpu_detail(cpu, single):
     return text + ' (orchestrator not counted)'
 
 
-def lockstep_rows(scenario, domains, work, followers=(2, 5, 10, 20), duration=10.0,
-                  one_process=(10,)):
+def lockstep_rows(scenario: Path, domains: 'Domains', work: Path,
+                  followers: Sequence[int] = (2, 5, 10, 20), duration: float = 10.0,
+                  one_process: Collection[int] = (10,)) -> List[Dict[str, Any]]:
     """Row 3: lockstep real-time factor over DDS against the offline loop (and the floor)."""
     from formation_control.bench.rows import row
     rows = []
@@ -444,7 +450,7 @@ def lockstep_rows(scenario, domains, work, followers=(2, 5, 10, 20), duration=10
     return rows
 
 
-def follower_timing(log_dir):
+def follower_timing(log_dir: Path) -> Dict[str, float]:
     """Return the followers' own realtime timing (medians over the followers), in s and Hz.
 
     From each follower's exit report: its control timer's rate and period error |Δt − T|
@@ -464,7 +470,7 @@ def follower_timing(log_dir):
             'err_max': med[2], 'rate': med[3], 'lat_p50': med[4], 'lat_p99': med[5]}
 
 
-def recorder_loss(run_dir):
+def recorder_loss(run_dir: Path) -> Tuple[int, int, Dict[str, int]]:
     """Return (messages recorded, messages published, {topic: lost}) of a run."""
     from formation_control.bench.load_test import bag_counts, published_counts
     published = published_counts(Path(run_dir) / 'logs')
@@ -473,7 +479,7 @@ def recorder_loss(run_dir):
     return sum(recorded.values()), sum(published.values()), lost
 
 
-def writer_rate(bag_dir, repeat=2):
+def writer_rate(bag_dir: Path, repeat: int = 2) -> Tuple[float, float]:
     """Return (messages/s of BagWriter alone rewriting ``bag_dir``, the bag's sustained rate).
 
     The sustained rate is the median count of the 1 s bins of log time that hold at least half
@@ -501,8 +507,9 @@ def writer_rate(bag_dir, repeat=2):
     return len(messages) / statistics.median(times), statistics.median(busy)
 
 
-def realtime_rows(scenario, domains, work, followers=(2, 5, 10, 20), duration=6.0,
-                  one_process=(2, 5, 10, 20)):
+def realtime_rows(scenario: Path, domains: 'Domains', work: Path,
+                  followers: Sequence[int] = (2, 5, 10, 20), duration: float = 6.0,
+                  one_process: Collection[int] = (2, 5, 10, 20)) -> List[Dict[str, Any]]:
     """Rows 4 and 5: realtime 100 Hz against the bare timer and the ping-pong; the recorder."""
     from formation_control.bench.rows import row
     rows = []
@@ -563,7 +570,7 @@ def realtime_rows(scenario, domains, work, followers=(2, 5, 10, 20), duration=6.
     return rows
 
 
-def child_main(argv=None):
+def child_main(argv: Optional[Sequence[str]] = None) -> int:
     """Command line of the child roles."""
     parser = argparse.ArgumentParser(prog='python -m formation_control.bench.dds')
     sub = parser.add_subparsers(dest='role', required=True)

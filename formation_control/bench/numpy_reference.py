@@ -12,12 +12,16 @@ numpy version pays for array creation on every 2-element operation.
 """
 
 import numpy as np
+from typing import Any, Dict, Sequence, Tuple, TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from formation_control.core.geometry import FormationState
 
 
 class NumpyDitSmcNdob:
     """Reference DIT-SMC + NDOB; ``params`` as validated by DitSmcNdob.validate."""
 
-    def __init__(self, period, params):
+    def __init__(self, period: float, params: Dict[str, Any]) -> None:
         p = params
         self.period = period
         self.gamma = np.array(p['gamma'])
@@ -36,7 +40,7 @@ class NumpyDitSmcNdob:
         self.s = np.zeros(2)
         self.dhat = np.zeros(2)
 
-    def step(self, fs, ref):
+    def step(self, fs: 'FormationState', ref: Sequence[float]) -> Tuple[float, float]:
         """Return u = (a, β) for formation state ``fs`` and reference ``ref`` (6 values)."""
         ref = np.asarray(ref, dtype=float)
         e0 = np.array([fs.l, fs.psi]) - ref[:2]

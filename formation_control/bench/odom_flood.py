@@ -21,10 +21,15 @@ beside two busy loops pinned there (``taskset -c 0 python3 -c 'while True: pass'
 import argparse
 import math
 import os
+from pathlib import Path
 import subprocess
 import sys
 import tempfile
 import time
+from typing import Collection, Optional, Sequence, TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from nav_msgs.msg import Odometry
 
 PERIOD = 0.01
 PARAMS = {'use_sim_time': False, 'mode': 'realtime', 'leader': 'robot1', 'desired_l': 0.26,
@@ -32,14 +37,15 @@ PARAMS = {'use_sim_time': False, 'mode': 'realtime', 'leader': 'robot1', 'desire
           'robot_radius': 0.05, 'a_max': 2.0, 'odom_timeout': 0.3}
 
 
-def cpu_seconds(pid):
+def cpu_seconds(pid: int) -> float:
     """Return the user + system CPU time (s) of process ``pid`` (Linux /proc)."""
     with open(f'/proc/{pid}/stat') as f:
         fields = f.read().rsplit(')', 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
 
 
-def start_follower(domain, workdir, cpus=None):
+def start_follower(domain: int, workdir: Path, cpus: Optional[Collection[int]] = None
+                   ) -> subprocess.Popen:
     """Start the follower of /robot1 as /robot2, on the CPUs ``cpus`` if given; return it."""
     import yaml
     path = os.path.join(workdir, 'follower.yaml')
@@ -54,7 +60,7 @@ def start_follower(domain, workdir, cpus=None):
         preexec_fn=None if cpus is None else lambda: os.sched_setaffinity(0, cpus))
 
 
-def odom(stamp_ns, x, y, v):
+def odom(stamp_ns: int, x: float, y: float, v: float) -> 'Odometry':
     """Return an Odometry message in frame world at (x, y), heading 0, speed v."""
     from nav_msgs.msg import Odometry
     msg = Odometry()
@@ -66,7 +72,7 @@ def odom(stamp_ns, x, y, v):
     return msg
 
 
-def main(argv=None):
+def main(argv: Optional[Sequence[str]] = None) -> int:
     """Run the baseline and the flood phase; print one line per phase."""
     parser = argparse.ArgumentParser(prog='python -m formation_control.bench.odom_flood',
                                      description=__doc__.split('\n')[0])

@@ -12,6 +12,7 @@ markers (one line on stderr naming the file).
 
 import json
 import sys
+from typing import Optional, Sequence
 
 from formation_control.bench.rows import format_table
 
@@ -95,7 +96,7 @@ def update_page(bench_json: str, page: str = DEFAULT_PAGE) -> None:
         f.write(new)
 
 
-def main(argv=None) -> int:
+def main(argv: Optional[Sequence[str]] = None) -> int:
     """Run the command line; return the exit code."""
     args = sys.argv[1:] if argv is None else argv
     if len(args) not in (1, 2) or args[0].startswith('-'):

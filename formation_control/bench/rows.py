@@ -6,7 +6,7 @@ them imports another to get the format.
 
 import os
 import sys
-from typing import Dict, Optional
+from typing import Any, Dict, Optional, Sequence
 
 __all__ = ['default_scenario', 'fmt', 'format_table', 'row']
 
@@ -31,7 +31,7 @@ def row(name: str, value: Optional[float], unit: str, baseline_name: str,
             'higher_is_better': higher_is_better, 'detail': detail}
 
 
-def fmt(value) -> str:
+def fmt(value: Any) -> str:
     """Return a table cell for ``value`` (– when missing; 3 significant digits or whole)."""
     if value is None or value != value:
         return '–'
@@ -40,7 +40,7 @@ def fmt(value) -> str:
         f'{value:.3g}'
 
 
-def format_table(rows) -> str:
+def format_table(rows: Sequence[Dict[str, Any]]) -> str:
     """Return the rows as the Markdown table (formation-bench prints it, doc/performance.md)."""
     lines = ['| row | value | baseline (same run) | baseline value | ratio | target | also '
              'measured |', '|---|---|---|---|---|---|---|']

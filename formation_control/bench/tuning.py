@@ -18,6 +18,7 @@ import argparse
 import itertools
 import multiprocessing
 import os
+from typing import Any, Dict, Optional, Sequence
 
 from formation_control.core.closed_loop import simulate
 from formation_control.core.scenario import load_scenario
@@ -35,7 +36,7 @@ GRID = {
 }
 
 
-def score(metrics, duration):
+def score(metrics: Dict[str, Dict[str, Any]], duration: float) -> Optional[float]:
     """Return the worst steady error max(rms_l [mm], rms_ψ [mrad]), or None if not settled."""
     if any(m['settling_time_2pct'] is None or m['settling_time_2pct'] > duration / 3
            for m in metrics.values()):
@@ -51,7 +52,7 @@ def _evaluate(job):
     return controller, gains, score(metrics, sc.duration), metrics
 
 
-def main(argv=None):
+def main(argv: Optional[Sequence[str]] = None) -> int:
     """Run the grid and print each candidate's score and the chosen gains."""
     here = os.path.dirname(os.path.abspath(__file__))
     default = os.path.join(here, '..', 'config', 'scenarios', 'paper_circle.yaml')
