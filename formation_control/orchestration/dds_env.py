@@ -25,6 +25,13 @@ def discovery_range(given: Optional[str], environ: Mapping[str, str]) -> str:
     FASTDDS_BUILTIN_TRANSPORTS selects (measured: a node with FASTDDS_BUILTIN_TRANSPORTS=UDPv4
     maps /dev/shm/fastrtps_port* segments under LOCALHOST, none under SUBNET), so a request
     for UDP only on one machine gets a warning that names SUBNET.
+
+    Args:
+        given: ``--discovery-range``, or None.
+        environ: the environment to read the variable from.
+
+    Raises:
+        UsageError: the range is not one of DISCOVERY_RANGES.
     """
     value = given
     if value is None:
@@ -120,6 +127,10 @@ def fastdds_profile(run_dir: Path, environ: Optional[Mapping[str, str]] = None
     Nothing is written when the environment already names a profiles file or uses another
     middleware. When it selects the builtin transports (FASTDDS_BUILTIN_TRANSPORTS) only the
     writers' 100 ms heartbeat is written (WRITER_PROFILE), the transports stay the user's.
+
+    Args:
+        run_dir: the run directory (the profile is written there).
+        environ: the environment to look at (default: os.environ).
     """
     environ = os.environ if environ is None else environ
     rmw = environ.get('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
@@ -175,6 +186,14 @@ def group_followers(procs: List['NodeProcess'], run_dir: Path, env: Dict[str, st
     Its params file ``params/followers_follower_controller.yaml`` holds every follower's
     parameters keyed by its node (``/<robot>/follower_controller:``); each node behaves
     exactly as when run alone (the lockstep run still reproduces the offline loop).
+
+    Args:
+        procs: the run's processes in start order.
+        run_dir: the run directory (for params/ and logs/).
+        env: the processes' environment.
+
+    Returns:
+        ``procs`` with the followers replaced by the one process, where the first stood.
     """
     followers = [p for p in procs if p.spec.role == 'follower']
     if len(followers) < 2:

@@ -78,6 +78,10 @@ def publishers_on(domain_id: int, wait: float = PROBE_WAIT) -> List[Tuple[str, s
     a loaded machine can take well over a second, so a single look after a fixed sleep missed
     them), or what it found after ``wait`` s. /rosout and /parameter_events, which every node
     publishes, do not count.
+
+    Args:
+        domain_id: the ROS_DOMAIN_ID to look at.
+        wait: the longest look in s.
     """
     import rclpy
     import time

@@ -40,6 +40,11 @@ def expected_graph(scenario: 'Scenario', plan: Sequence['NodeSpec'], mode: str
     of the robot subscribe; each cmd_accel: the robot's controller publishes, the simulator
     subscribes; lockstep: the simulator publishes /clock. The recorder's subscriptions are
     checked separately (recorder_topics).
+
+    Args:
+        scenario: the validated scenario.
+        plan: the run's NodeSpecs (node_params.node_plan).
+        mode: ``lockstep`` or ``realtime``.
     """
     sim = f'/{node_params.sim_node_name(scenario)}'
     controller = {spec.robot: spec.fqn for spec in plan if spec.robot is not None}
@@ -70,6 +75,13 @@ def recorder_topics(scenario: 'Scenario', mode: str) -> Tuple[List[str], bool]:
     With ``record.topics`` those topics (the ones that have a publisher); otherwise every
     data topic of the run: odometry, commands, the followers' formation topics, /clock in
     lockstep and the simulator's min_distance (and leaders' paths when they publish one).
+
+    Args:
+        scenario: the validated scenario.
+        mode: ``lockstep`` or ``realtime``.
+
+    Returns:
+        (topics, True if they are the scenario's ``record.topics``).
     """
     if scenario.record_topics:
         return list(scenario.record_topics), True
@@ -200,6 +212,12 @@ class Monitor:
 
         The simulator answers 'waiting for ...' while its writers have not matched every
         subscription the run needs (node_params.start_subscribers): ask again until they have.
+
+        Args:
+            timeout: the longest wait in s.
+
+        Returns:
+            The simulator's answer once it started.
         """
         deadline = time.monotonic() + timeout
         while True:

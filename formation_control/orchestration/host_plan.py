@@ -95,6 +95,11 @@ class HostPlan:
         orchestrator's node, SERVER_LABEL for the discovery server (the caller drops its
         ROS_DISCOVERY_SERVER). Across hosts the run's shared-memory profile is replaced by
         HOSTS_PROFILE and the transports are UDPv4 only.
+
+        Args:
+            env: the environment to start from (not changed).
+            role: as above.
+            discovery_range: ROS_AUTOMATIC_DISCOVERY_RANGE of a local run.
         """
         env = dict(env)
         for variable in DDS_VARIABLES:

@@ -39,6 +39,14 @@ def loop_timing(bag_dir: Union[str, Path], robots: Sequence[str],
     (s): arrival time minus the command's stamp (the odometry it answers, stamped by the
     simulator on the same clock): odometry out → command back, the network both ways
     included. ``count``: commands recorded.
+
+    Args:
+        bag_dir: the run's bag.
+        robots: the robots whose commands are timed.
+        start_ns, end_ns: the window of arrival times (ns, wall clock), or None for open.
+
+    Returns:
+        {robot: {count, period_p50, period_p99, latency_p50, latency_p99} or None}.
     """
     import numpy as np
     from formation_control.bag import open_bag
@@ -79,6 +87,11 @@ def partition_effects(run: 'RunData', cut_t: float, restore_t: float, period: fl
     recorded inside it (commands whose stamp has no formation output: Follower.brake), and the
     re-convergence: the time after ``restore_t`` from which |e_l| and |e_ψ| stay inside the
     band they held in the 2 s before the cut (or 2 % of their peak after it, if larger).
+
+    Args:
+        run: the run's loaded bag.
+        cut_t, restore_t: when the link went down and up again (s of run time).
+        period: the control period in s.
     """
     import numpy as np
     effects = {}
@@ -152,6 +165,12 @@ def report(orch: 'Orchestrator', run: 'RunData', result: Dict[str, object], out:
 
     Both go to metrics.json too (``loop_timing``, ``network``); a local lockstep run gets
     neither.
+
+    Args:
+        orch: the finished run's Orchestrator.
+        run: its loaded bag.
+        result: metrics.json's content (updated in place).
+        out: where the summary is printed.
     """
     placement = getattr(orch, 'network', None)
     timing_text = []

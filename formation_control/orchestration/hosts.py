@@ -170,8 +170,15 @@ def _alive(pid):
 def remove_namespace(name: str, grace: float = 0.0, spare: Iterable[int] = ()) -> List[int]:
     """Kill what still runs in namespace ``name`` (after ``grace`` s) and delete it.
 
-    Every process in the namespace was started in it by this run; ``spare`` pids are skipped
-    (the orchestrator itself, a reaper). Returns the pids that had to be killed.
+    Every process in the namespace was started in it by this run.
+
+    Args:
+        name: the namespace.
+        grace: how long the processes get to end by themselves, in s.
+        spare: pids not to kill (the orchestrator itself, a reaper).
+
+    Returns:
+        The pids that had to be killed.
     """
     spare = set(spare) | {os.getpid()}
     pids = [p for p in namespace_pids(name) if p not in spare]
@@ -440,6 +447,10 @@ def place(orch: 'Orchestrator', process_class: type) -> Optional['Placement']:
     command with its host, sets each process's DDS environment (and the orchestrator's own),
     adds the discovery server as the first process, writes ``hosts/<host>.sh`` (how to start
     that host's nodes by hand) and moves the orchestrator's thread into the simulator's host.
+
+    Args:
+        orch: the Orchestrator (its plan, processes and run directory).
+        process_class: the class of the discovery server's process (processes.NodeProcess).
     """
     sc = orch.scenario
     plan = HostPlan(sc, getattr(orch.args, 'discovery_server', False), orch.domain_id)
@@ -495,6 +506,10 @@ def write_host_scripts(orch: 'Orchestrator', placement: 'Placement') -> None:
     """Write ``hosts/<host>.sh``: the environment and commands of that host's processes.
 
     Each is what a real machine of that name would run (paths are those of this run).
+
+    Args:
+        orch: the Orchestrator (its processes and run directory).
+        placement: what ``place`` set up.
     """
     folder = orch.run_dir / 'hosts'
     folder.mkdir(exist_ok=True)

@@ -35,9 +35,15 @@ def run_offline(args: argparse.Namespace, scenario: 'Scenario', data: Dict[str, 
                 ) -> int:
     """Run ``scenario`` offline into a new run directory; print the summary; return exit code.
 
-    ``args`` is formation-run's parsed command line (``scenario``, ``out``, ``compression``,
-    ``quiet``); ``data``/``overrides`` as returned by
-    core.scenario_overrides.effective_scenario.
+    Args:
+        args: formation-run's parsed command line (``scenario``, ``out``, ``compression``,
+            ``quiet``).
+        scenario: the validated scenario.
+        data, overrides: as returned by core.scenario_overrides.effective_scenario.
+        out, err: where the summary and the errors are printed.
+
+    Returns:
+        formation-run's exit code (doc/exit_codes.md).
     """
     run_dir = run_setup.make_run_dir(args.out, scenario.name, MODE, datetime.datetime.now())
     bag_dir = run_dir / 'bag'

@@ -53,8 +53,13 @@ def reap(signalled: Dict['NodeProcess', float], timeouts: Sequence[float],
          idle: Callable[[], None] = lambda: time.sleep(0.02)) -> None:
     """Wait for the SIGINTed processes; SIGTERM, then SIGKILL, those that outlive their waits.
 
-    Each process's waits (``timeouts``: SIGINT, SIGTERM, SIGKILL, in s) count from its
-    SIGINT. Sets each process's stop_code (and stop_signal, the strongest signal sent).
+    Sets each process's stop_code (and stop_signal, the strongest signal sent).
+
+    Args:
+        signalled: {proc: monotonic time of its SIGINT} (stop_stage).
+        timeouts: the waits after SIGINT, SIGTERM and SIGKILL in s, each counted from the
+            process's SIGINT.
+        idle: called between two looks (spins the monitor).
     """
     procs = list(signalled)
     for k, sig in enumerate((signal.SIGTERM, signal.SIGKILL), start=1):
