@@ -46,6 +46,11 @@ def throughput(bag: Union[str, Path], count: int, repeat: int = 3) -> Tuple[floa
     ``metrics`` reads the whole bag (decoding the topics the series use), builds the series,
     the NDOB error and every metric; AnyReader reads and deserialises every message. Both are
     warmed up once, then timed alternately (medians of ``repeat``).
+
+    Args:
+        bag: the bag.
+        count: its number of messages.
+        repeat: timed repeats.
     """
     metrics(bag)
     anyreader_pass(bag)
@@ -116,6 +121,11 @@ def bench(scenario_path: Union[str, Path], durations: Sequence[float] = (30.0, 1
     One dict per duration: duration, messages, bag bytes, msg/s of ``metrics`` and of
     AnyReader, tracemalloc peak, output bytes and peak − output, and the RSS of a fresh
     process analysing the bag (see :func:`child_rss`).
+
+    Args:
+        scenario_path: the scenario file.
+        durations: the bags' lengths in simulated s.
+        repeat: timed repeats per bag.
     """
     results = []
     with tempfile.TemporaryDirectory(prefix='formation-analyze-bench-') as tmp:
@@ -159,6 +169,11 @@ def bench_rows(scenario_path: Union[str, Path], steps: Optional[int] = None,
     The bag is the offline run of the scenario (``steps`` control periods, default its
     duration) in the recorder's layout, with its scenario.yaml beside it as in a run
     directory; see :func:`throughput`.
+
+    Args:
+        scenario_path: the scenario file.
+        steps: the bag's length in control periods, or None.
+        repeat: timed repeats.
     """
     from formation_control.bench.rows import row
     from formation_control.core.scenario import load_scenario

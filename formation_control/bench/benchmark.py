@@ -199,6 +199,13 @@ def compare(args: argparse.Namespace, argv: Sequence[str]) -> int:
 
     Each run is a fresh process with PYTHONPATH set to the tree, so both see the same machine
     within seconds of each other; the ratio is this tree's median over the other's.
+
+    Args:
+        args: formation-bench's parsed command line (``against``, the rows to run).
+        argv: the command line, rerun in both trees.
+
+    Returns:
+        The exit code.
     """
     import subprocess
     import tempfile

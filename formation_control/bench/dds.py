@@ -311,6 +311,13 @@ def formation_scenario(base: Path, followers: int, mode: str, duration: float, w
     runs use the paper's controller without input limits; realtime runs the load test's
     ``smooth_dit_smc_ndob`` with |a| ≤ 2, |β| ≤ 20 (the paper's sign law, unlimited, was seen
     to diverge with 10 followers on a saturated machine, where commands arrive late).
+
+    Args:
+        base: the paper scenario file.
+        followers: the number of followers.
+        mode: ``lockstep`` or ``realtime``.
+        duration: the run's length in s.
+        work: the directory to write into.
     """
     import yaml
     from formation_control.bench.load_test import scenario_data
@@ -484,6 +491,10 @@ def writer_rate(bag_dir: Path, repeat: int = 2) -> Tuple[float, float]:
 
     The sustained rate is the median count of the 1 s bins of log time that hold at least half
     the busiest bin's messages (the run proper, not its start and end).
+
+    Args:
+        bag_dir: a recorded bag.
+        repeat: timed repeats.
     """
     from formation_control.bag import BagWriter, open_bag
     with open_bag(bag_dir) as bag:

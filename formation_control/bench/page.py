@@ -56,6 +56,10 @@ def table_block(result: dict) -> str:
 def replace_table(page_text: str, block: str) -> str:
     """Return ``page_text`` with the text between the markers replaced by ``block``.
 
+    Args:
+        page_text: the Markdown page.
+        block: the new table block (:func:`table_block`).
+
     Raises:
         PageError: the page lacks a marker, or has them in the wrong order.
     """
@@ -69,6 +73,10 @@ def replace_table(page_text: str, block: str) -> str:
 
 def update_page(bench_json: str, page: str = DEFAULT_PAGE) -> None:
     """Rewrite ``page``'s bench table from the result file ``bench_json``.
+
+    Args:
+        bench_json: ``formation-bench --json`` output.
+        page: the Markdown page to rewrite.
 
     Raises:
         PageError: a file is missing or unreadable, the JSON holds no ``rows`` list, or the
