@@ -83,8 +83,8 @@ RESPAWN_DELAY = 1.0          # s before a respawn
 MAX_RESPAWNS = 10            # per node and run
 STALL_TIMEOUT = 30.0         # s without progress of /clock (lockstep) before giving up
 GRAPH_SETTLE = 0.3           # s the graph must stay connected (other participants' views lag)
-# across hosts UDP discovery lags more (seen: the simulator's first odometry published before
-# the leader's reader had matched it, so the step was re-sent after 2 s)
+# across hosts UDP discovery lags more: a reader not yet matched misses the simulator's first
+# odometry, and that step is then re-sent only after 2 s
 HOSTS_GRAPH_SETTLE = 1.0
 RECORDER_IDLE_WINDOW = 0.3   # s; the recorder has caught up when it stays idle for two
 RECORDER_IDLE_TICKS = 2      # windows in a row (CPU clock ticks, usually 10 ms, per window)
