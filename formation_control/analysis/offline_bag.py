@@ -75,6 +75,10 @@ def saturation_messages(scenario: Scenario, run: Run) -> Iterator[Tuple[str, int
     The follower node publishes (a clipped?, β clipped?, clipped steps so far) on every step
     its controller clipped. Clipping puts the command exactly on a limit, so step n was
     clipped iff the follower did not brake and |a_n| = a_max or |β_n| = β_max.
+
+    Args:
+        scenario: the scenario (its followers' limits in m/s² and rad/s²).
+        run: its offline run.
     """
     for name in scenario.followers:
         a_max, b_max = scenario.robots[name].limits

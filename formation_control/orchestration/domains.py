@@ -55,6 +55,12 @@ def ports_in_use(domain_id: int) -> bool:
 
     Fast DDS participant p binds its unicast discovery port 7410 + 250 d + 2 p; if one of the
     first few cannot be bound, the domain is taken.
+
+    Args:
+        domain_id: the ROS_DOMAIN_ID.
+
+    Returns:
+        True if one of those ports is bound already.
     """
     for participant in range(4):
         port = 7410 + 250 * domain_id + 2 * participant
