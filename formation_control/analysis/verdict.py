@@ -14,14 +14,11 @@ messages are lost only when published > recorded.
 """
 
 import math
-from typing import Any, Dict, Iterable, List, Optional, Tuple, TYPE_CHECKING
+from typing import Any, Dict, Iterable, List, Optional, Tuple
 
 import numpy as np
 
 from formation_control.core import limits
-
-if TYPE_CHECKING:
-    from formation_control.analysis.runs import RunData
 
 BRAKE_SHARE = 0.2    # a follower braking for more than this share of its commands failed
 
@@ -31,7 +28,7 @@ def _body(scenario, name):
     return getattr(spec, 'body', None) or limits.RobotLimits()
 
 
-def bag_problems(run: 'RunData') -> List[str]:
+def bag_problems(run: Any) -> List[str]:
     """Return the lines saying why a loaded run (run_analysis.RunData) was unsafe, or []."""
     problems = []
     scenario = run.scenario

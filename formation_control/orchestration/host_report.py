@@ -9,13 +9,12 @@ steps, its braking commands, and the time it took to re-converge after the link 
 from pathlib import Path
 import re
 import struct
-from typing import Dict, List, Optional, Sequence, TextIO, TYPE_CHECKING, Union
+from typing import Any, Dict, List, Optional, Sequence, TextIO, TYPE_CHECKING, Union
 
 from formation_control.ros import exit_report
 
 if TYPE_CHECKING:
     from formation_control.analysis.runs import RunData
-    from formation_control.orchestration.orchestrator import Orchestrator
 
 __all__ = ['GAP_PERIODS', 'loop_timing', 'partition_effects', 'report', 'timing_lines']
 
@@ -159,7 +158,7 @@ def timing_lines(timing: Dict[str, Optional[Dict[str, float]]]) -> List[str]:
     return lines
 
 
-def report(orch: 'Orchestrator', run: 'RunData', result: Dict[str, object], out: TextIO
+def report(orch: Any, run: 'RunData', result: Dict[str, object], out: TextIO
            ) -> None:
     """Add the loop timing (realtime runs) and the network section to the run's summary.
 

@@ -50,14 +50,11 @@ import subprocess
 import sys
 import threading
 import time
-from typing import Any, Iterable, List, Mapping, Optional, Sequence, Tuple, TYPE_CHECKING
+from typing import Any, Iterable, List, Mapping, Optional, Sequence, Tuple
 
 from formation_control import SOURCE_ROOT
 from formation_control.orchestration.host_plan import HostError, HostPlan, \
     PROFILE_VARIABLES, SERVER_LABEL
-
-if TYPE_CHECKING:
-    from formation_control.orchestration.orchestrator import Orchestrator
 
 PREFIX = 'fc'
 SWITCH = 'switch'
@@ -440,7 +437,7 @@ class Placement:
             self.network.teardown()
 
 
-def place(orch: 'Orchestrator', process_class: type) -> Optional['Placement']:
+def place(orch: Any, process_class: type) -> Optional['Placement']:
     """Put the run's processes on their hosts; return a Placement, or None for a local run.
 
     Called at the end of Orchestrator.prepare: creates the namespaces, prefixes every node's
@@ -502,7 +499,7 @@ def place(orch: 'Orchestrator', process_class: type) -> Optional['Placement']:
     return placement
 
 
-def write_host_scripts(orch: 'Orchestrator', placement: 'Placement') -> None:
+def write_host_scripts(orch: Any, placement: 'Placement') -> None:
     """Write ``hosts/<host>.sh``: the environment and commands of that host's processes.
 
     Each is what a real machine of that name would run (paths are those of this run).
