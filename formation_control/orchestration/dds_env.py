@@ -3,6 +3,7 @@
 import os
 from pathlib import Path
 import sys
+from typing import Dict, List, Mapping, Optional, TYPE_CHECKING, Union
 
 from formation_control import SOURCE_ROOT
 from formation_control.ros import exit_report
@@ -10,17 +11,27 @@ from formation_control.core import node_params
 from formation_control.orchestration.errors import PROG, UsageError
 from formation_control.orchestration.processes import NodeProcess
 
+if TYPE_CHECKING:
+    from formation_control.core.node_params import NodeSpec
+
 
 DISCOVERY_RANGES = ('LOCALHOST', 'SUBNET', 'SYSTEM_DEFAULT', 'OFF')
 
 
-def discovery_range(given, environ):
+def discovery_range(given: Optional[str], environ: Mapping[str, str]) -> str:
     """Return the discovery range: given, else $ROS_AUTOMATIC_DISCOVERY_RANGE, else LOCALHOST.
 
     Under LOCALHOST, rmw_fastrtps adds its own shared-memory transport whatever
     FASTDDS_BUILTIN_TRANSPORTS selects (measured: a node with FASTDDS_BUILTIN_TRANSPORTS=UDPv4
     maps /dev/shm/fastrtps_port* segments under LOCALHOST, none under SUBNET), so a request
     for UDP only on one machine gets a warning that names SUBNET.
+
+    Args:
+        given: ``--discovery-range``, or None.
+        environ: the environment to read the variable from.
+
+    Raises:
+        UsageError: the range is not one of DISCOVERY_RANGES.
     """
     value = given
     if value is None:
@@ -109,12 +120,17 @@ SHM_PORT_QUEUE_CAPACITY = 16384      # messages per receiving port (default 512)
 PROFILE_VARIABLES = ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE')
 
 
-def fastdds_profile(run_dir, environ=None):
+def fastdds_profile(run_dir: Path, environ: Optional[Mapping[str, str]] = None
+                    ) -> Optional[Path]:
     """Write the run's Fast DDS profile; return its path, or None if the user configures DDS.
 
     Nothing is written when the environment already names a profiles file or uses another
     middleware. When it selects the builtin transports (FASTDDS_BUILTIN_TRANSPORTS) only the
     writers' 100 ms heartbeat is written (WRITER_PROFILE), the transports stay the user's.
+
+    Args:
+        run_dir: the run directory (the profile is written there).
+        environ: the environment to look at (default: os.environ).
     """
     environ = os.environ if environ is None else environ
     rmw = environ.get('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
@@ -130,7 +146,7 @@ def fastdds_profile(run_dir, environ=None):
     return path
 
 
-def child_environment(domain_id, discovery_range, run_dir):
+def child_environment(domain_id: int, discovery_range: str, run_dir: Path) -> Dict[str, str]:
     """Return the environment of the run's processes (and set the orchestrator's own)."""
     env = dict(os.environ)
     package_root = str(SOURCE_ROOT)
@@ -153,7 +169,7 @@ def child_environment(domain_id, discovery_range, run_dir):
     return env
 
 
-def node_command(spec, params_path):
+def node_command(spec: 'NodeSpec', params_path: Union[str, Path]) -> List[str]:
     """Return the argv that starts ``spec``'s node from the running Python."""
     cmd = [sys.executable, '-m', spec.module, '--ros-args']
     if spec.namespace:
@@ -163,12 +179,21 @@ def node_command(spec, params_path):
     return cmd + ['--params-file', str(params_path)]
 
 
-def group_followers(procs, run_dir, env):
+def group_followers(procs: List['NodeProcess'], run_dir: Path, env: Dict[str, str]
+                    ) -> List['NodeProcess']:
     """Replace the follower processes by one ``follower_controller --robots ...`` process.
 
     Its params file ``params/followers_follower_controller.yaml`` holds every follower's
     parameters keyed by its node (``/<robot>/follower_controller:``); each node behaves
     exactly as when run alone (the lockstep run still reproduces the offline loop).
+
+    Args:
+        procs: the run's processes in start order.
+        run_dir: the run directory (for params/ and logs/).
+        env: the processes' environment.
+
+    Returns:
+        ``procs`` with the followers replaced by the one process, where the first stood.
     """
     followers = [p for p in procs if p.spec.role == 'follower']
     if len(followers) < 2:

@@ -9,9 +9,12 @@ steps, its braking commands, and the time it took to re-converge after the link 
 from pathlib import Path
 import re
 import struct
-from typing import Dict, List, Optional, Sequence, TextIO, Union
+from typing import Any, Dict, List, Optional, Sequence, TextIO, TYPE_CHECKING, Union
 
 from formation_control.ros import exit_report
+
+if TYPE_CHECKING:
+    from formation_control.analysis.runs import RunData
 
 __all__ = ['GAP_PERIODS', 'loop_timing', 'partition_effects', 'report', 'timing_lines']
 
@@ -35,6 +38,14 @@ def loop_timing(bag_dir: Union[str, Path], robots: Sequence[str],
     (s): arrival time minus the command's stamp (the odometry it answers, stamped by the
     simulator on the same clock): odometry out → command back, the network both ways
     included. ``count``: commands recorded.
+
+    Args:
+        bag_dir: the run's bag.
+        robots: the robots whose commands are timed.
+        start_ns, end_ns: the window of arrival times (ns, wall clock), or None for open.
+
+    Returns:
+        {robot: {count, period_p50, period_p99, latency_p50, latency_p99} or None}.
     """
     import numpy as np
     from formation_control.bag import open_bag
@@ -66,7 +77,7 @@ def _band_exit(t, e, band):
     return float(t[np.flatnonzero(outside)[-1]]) if outside.any() else None
 
 
-def partition_effects(run, cut_t: float, restore_t: float, period: float
+def partition_effects(run: 'RunData', cut_t: float, restore_t: float, period: float
                       ) -> Dict[str, Dict[str, object]]:
     """Return, per follower, what a link cut from ``cut_t`` to ``restore_t`` (run time) did.
 
@@ -75,6 +86,11 @@ def partition_effects(run, cut_t: float, restore_t: float, period: float
     recorded inside it (commands whose stamp has no formation output: Follower.brake), and the
     re-convergence: the time after ``restore_t`` from which |e_l| and |e_ψ| stay inside the
     band they held in the 2 s before the cut (or 2 % of their peak after it, if larger).
+
+    Args:
+        run: the run's loaded bag.
+        cut_t, restore_t: when the link went down and up again (s of run time).
+        period: the control period in s.
     """
     import numpy as np
     effects = {}
@@ -142,11 +158,18 @@ def timing_lines(timing: Dict[str, Optional[Dict[str, float]]]) -> List[str]:
     return lines
 
 
-def report(orch, run, result: Dict[str, object], out: TextIO) -> None:
+def report(orch: Any, run: 'RunData', result: Dict[str, object], out: TextIO
+           ) -> None:
     """Add the loop timing (realtime runs) and the network section to the run's summary.
 
     Both go to metrics.json too (``loop_timing``, ``network``); a local lockstep run gets
     neither.
+
+    Args:
+        orch: the finished run's Orchestrator.
+        run: its loaded bag.
+        result: metrics.json's content (updated in place).
+        out: where the summary is printed.
     """
     placement = getattr(orch, 'network', None)
     timing_text = []

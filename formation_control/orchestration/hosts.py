@@ -50,6 +50,7 @@ import subprocess
 import sys
 import threading
 import time
+from typing import Any, Iterable, List, Mapping, Optional, Sequence, Tuple
 
 from formation_control import SOURCE_ROOT
 from formation_control.orchestration.host_plan import HostError, HostPlan, \
@@ -87,7 +88,7 @@ HOSTS_PROFILE = """\
 
 # --- plain facts -------------------------------------------------------------------------
 
-def ip_command():
+def ip_command() -> str:
     """Return the path of iproute2's ``ip`` (HostError if there is none)."""
     found = shutil.which('ip') or next(
         (p for p in ('/usr/sbin/ip', '/sbin/ip', '/usr/bin/ip', '/bin/ip') if os.path.exists(p)),
@@ -109,7 +110,7 @@ def _ip(*args, check=True, timeout=IP_TIMEOUT):
     return done
 
 
-def netns_support():
+def netns_support() -> Tuple[bool, str]:
     """Return (True, '') if network namespaces can be created here, else (False, reason).
 
     Tries what a run does: create a namespace, give it a veth pair and a bridge, delete it.
@@ -130,7 +131,7 @@ def netns_support():
     return True, ''
 
 
-def namespaces(prefix=PREFIX):
+def namespaces(prefix: str = PREFIX) -> List[str]:
     """Return the names of the network namespaces starting with ``prefix``."""
     try:
         out = _ip('netns', 'list', check=False).stdout
@@ -140,7 +141,7 @@ def namespaces(prefix=PREFIX):
     return [n for n in names if n.startswith(prefix)]
 
 
-def namespace_pids(name):
+def namespace_pids(name: str) -> List[int]:
     """Return the pids of the processes in network namespace ``name``."""
     try:
         out = _ip('netns', 'pids', name, check=False).stdout
@@ -163,11 +164,18 @@ def _alive(pid):
         return False
 
 
-def remove_namespace(name, grace=0.0, spare=()):
+def remove_namespace(name: str, grace: float = 0.0, spare: Iterable[int] = ()) -> List[int]:
     """Kill what still runs in namespace ``name`` (after ``grace`` s) and delete it.
 
-    Every process in the namespace was started in it by this run; ``spare`` pids are skipped
-    (the orchestrator itself, a reaper). Returns the pids that had to be killed.
+    Every process in the namespace was started in it by this run.
+
+    Args:
+        name: the namespace.
+        grace: how long the processes get to end by themselves, in s.
+        spare: pids not to kill (the orchestrator itself, a reaper).
+
+    Returns:
+        The pids that had to be killed.
     """
     spare = set(spare) | {os.getpid()}
     pids = [p for p in namespace_pids(name) if p not in spare]
@@ -184,7 +192,7 @@ def remove_namespace(name, grace=0.0, spare=()):
     return pids
 
 
-def sweep(prefix, grace=0.0):
+def sweep(prefix: str, grace: float = 0.0) -> List[str]:
     """Remove every namespace whose name starts with ``prefix`` (hosts first, the switch last)."""
     names = namespaces(prefix)
     names.sort(key=lambda n: n.endswith(SWITCH))
@@ -212,7 +220,8 @@ def _setns(fd):
 class Network:
     """The namespaces of one run: create, run commands in them, cut links, tear down."""
 
-    def __init__(self, hosts, subnet, multicast=True, prefix=None):
+    def __init__(self, hosts: Mapping[str, str], subnet: str, multicast: bool = True,
+                 prefix: Optional[str] = None) -> None:
         self.hosts = dict(hosts)                 # name -> address
         self.subnet = ipaddress.IPv4Network(subnet)
         self.multicast = multicast
@@ -228,7 +237,7 @@ class Network:
         self._stop = threading.Event()
 
     # -- creation ---------------------------------------------------------------------------
-    def create(self):
+    def create(self) -> 'Network':
         """Create the switch, one namespace per host, veth pairs and addresses."""
         self._start_reaper()
         sw = self.switch
@@ -265,21 +274,21 @@ class Network:
             env=env, start_new_session=True)
 
     # -- use --------------------------------------------------------------------------------
-    def exec_prefix(self, host):
+    def exec_prefix(self, host: str) -> List[str]:
         """Return the argv prefix that runs a command on ``host``."""
         return [ip_command(), 'netns', 'exec', self.namespace[host]]
 
-    def run(self, host, argv, **kwargs):
+    def run(self, host: str, argv: Sequence[str], **kwargs: Any) -> subprocess.CompletedProcess:
         """Run ``argv`` on ``host`` to completion (subprocess.run keywords)."""
         return subprocess.run(self.exec_prefix(host) + list(argv), **kwargs)
 
-    def set_link(self, host, up):
+    def set_link(self, host: str, up: bool) -> None:
         """Bring ``host``'s link to the bridge up or down; record the change."""
         _ip('-n', self.switch, 'link', 'set', self.port[host], 'up' if up else 'down')
         self.events.append({'host': host, 'up': bool(up), 'wall_ns': time.time_ns(),
                             'monotonic': time.monotonic()})
 
-    def enter(self, host):
+    def enter(self, host: str) -> None:
         """Move this thread (the caller's) into ``host``'s namespace until ``leave``.
 
         Sockets and threads created meanwhile belong to that namespace: the orchestrator's
@@ -298,7 +307,7 @@ class Network:
             os.close(fd)
         self._home = home
 
-    def leave(self):
+    def leave(self) -> None:
         """Return this thread to the namespace it was in before ``enter``."""
         if self._home is None:
             return
@@ -308,7 +317,7 @@ class Network:
             os.close(self._home)
             self._home = None
 
-    def schedule(self, partitions, start):
+    def schedule(self, partitions: Sequence[Tuple[str, float, float]], start: float) -> None:
         """Cut and restore links: [(host, at, duration)] seconds after monotonic ``start``."""
         steps = sorted([(start + at, host, False) for host, at, _ in partitions]
                        + [(start + at + d, host, True) for host, at, d in partitions])
@@ -329,7 +338,7 @@ class Network:
         self._faults.start()
 
     # -- teardown ---------------------------------------------------------------------------
-    def teardown(self):
+    def teardown(self) -> None:
         """Delete every namespace of the run (killing what still runs there); idempotent.
 
         Interrupts (a second Ctrl-C) do not stop it halfway.
@@ -371,7 +380,7 @@ class Network:
         self._reaper = None
 
 
-def reap(prefix):
+def reap(prefix: str) -> None:
     """Run the reaper: wait for EOF on stdin (the orchestrator's end), then sweep ``prefix``."""
     for sig in (signal.SIGINT, signal.SIGHUP, signal.SIGPIPE):
         signal.signal(sig, signal.SIG_IGN)
@@ -395,7 +404,7 @@ class ServerSpec:
     respawn = False
 
 
-def discovery_server_executable():
+def discovery_server_executable() -> str:
     """Return the path of ``fast-discovery-server`` (next to the Python, else on PATH)."""
     beside = Path(sys.executable).parent / 'fast-discovery-server'
     if beside.exists():
@@ -410,30 +419,35 @@ def discovery_server_executable():
 class Placement:
     """What ``place`` set up for one run: the plan, the network (or None), the server."""
 
-    def __init__(self, plan, network):
+    def __init__(self, plan: 'HostPlan', network: Optional['Network']) -> None:
         self.plan = plan
         self.network = network
         self.server_proc = None
         self.nodes = {}            # host -> [labels]
         self.commands = {}         # label -> the command without the host's prefix
 
-    def started(self, start):
+    def started(self, start: float) -> None:
         """Schedule the link faults: the run started stepping at monotonic ``start``."""
         if self.network is not None and self.plan.partitions:
             self.network.schedule(self.plan.partitions, start)
 
-    def teardown(self):
+    def teardown(self) -> None:
+        """Delete the run's namespaces (killing what still runs there), if there are any."""
         if self.network is not None:
             self.network.teardown()
 
 
-def place(orch, process_class):
+def place(orch: Any, process_class: type) -> Optional['Placement']:
     """Put the run's processes on their hosts; return a Placement, or None for a local run.
 
     Called at the end of Orchestrator.prepare: creates the namespaces, prefixes every node's
     command with its host, sets each process's DDS environment (and the orchestrator's own),
     adds the discovery server as the first process, writes ``hosts/<host>.sh`` (how to start
     that host's nodes by hand) and moves the orchestrator's thread into the simulator's host.
+
+    Args:
+        orch: the Orchestrator (its plan, processes and run directory).
+        process_class: the class of the discovery server's process (processes.NodeProcess).
     """
     sc = orch.scenario
     plan = HostPlan(sc, getattr(orch.args, 'discovery_server', False), orch.domain_id)
@@ -485,10 +499,14 @@ def place(orch, process_class):
     return placement
 
 
-def write_host_scripts(orch, placement):
+def write_host_scripts(orch: Any, placement: 'Placement') -> None:
     """Write ``hosts/<host>.sh``: the environment and commands of that host's processes.
 
     Each is what a real machine of that name would run (paths are those of this run).
+
+    Args:
+        orch: the Orchestrator (its processes and run directory).
+        placement: what ``place`` set up.
     """
     folder = orch.run_dir / 'hosts'
     folder.mkdir(exist_ok=True)
@@ -510,13 +528,13 @@ def write_host_scripts(orch, placement):
         (folder / f'{host}.sh').write_text('\n'.join(lines) + '\n', encoding='utf-8')
 
 
-def teardown(placement):
+def teardown(placement: Optional['Placement']) -> None:
     """Tear down what ``place`` set up (None: nothing); safe to call more than once."""
     if placement is not None:
         placement.teardown()
 
 
-def main(argv=None):
+def main(argv: Optional[Sequence[str]] = None) -> int:
     """Run ``python -m formation_control.orchestration.hosts reap|sweep PREFIX`` or ``check``."""
     argv = sys.argv[1:] if argv is None else argv
     if len(argv) == 2 and argv[0] == 'reap':

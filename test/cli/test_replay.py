@@ -6,9 +6,8 @@
   and within 100 ms for all (SCHED_FIFO for the player and the recorder, as
   ``--rt-priority``, where the machine allows it). These bounds tell paced from unpaced or
   mis-scaled playback (off by up to the bag's 2 s); the figures themselves are printed and
-  belong to formation-bench. Measured on the loaded 2-core development machine (13 runs,
-  SCHED_FIFO): p99 0.3-2.4 ms, max 0.5-4.7 ms, twice 5.2 and 7.9 ms (the reason an earlier
-  5 ms bound failed in clean-clone CI).
+  belong to formation-bench. On a loaded 2-core machine (SCHED_FIFO) p99 is 0.3-2.4 ms and the
+  maximum up to 8 ms: a tighter bound would fail from load, not from pacing.
 * ``--clock`` publishes /clock with the bag's time (checked against the recorder's receipt
   times: bag time = rate × wall time + const), ``--topics`` replays only those, ``--rate``
   scales the timing.
@@ -31,7 +30,8 @@ import pytest
 from formation_control.analysis import offline_bag
 from formation_control.bag import BagWriter
 
-from support.replay import messages, record_replay, replay_cmd, replay_env, RT
+from support.replay import (messages, OWN_TOPICS, record_replay, replay_cmd, replay_env,
+                            RT)
 
 pytest.importorskip('rclpy', reason='the replay tests need rclpy')
 
@@ -56,7 +56,10 @@ def _by_topic(msgs):
 
 def test_replay_at_rate_1_is_recorded_as_the_original(source, tmp_path, domain_id):
     original = messages(source)
-    result, recorded = record_replay(source, tmp_path / 'again', domain_id)
+    # the bag's declared /rosout and /parameter_events (empty) are the recorder's own topics:
+    # not replayed, as for a lockstep bag
+    topics = sorted({t for t, _, _ in original} - OWN_TOPICS)
+    result, recorded = record_replay(source, tmp_path / 'again', domain_id, '--topics', *topics)
     # the same messages, byte for byte, in the same order on every topic
     assert len(recorded) == len(original)
     assert _by_topic(recorded) == _by_topic(original)
