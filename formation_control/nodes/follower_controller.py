@@ -39,7 +39,7 @@ from formation_control.core.geometry import RobotMeasurement
 from formation_control.ros import conversions, odometry, qos, runtime
 from formation_control.ros.command_output import declare_command_parameters
 from formation_control.ros.parameters import (declare, declare_gains, finite, gain_value, INF,
-                                              ranged)
+                                              pair_names, ranged)
 from formation_control.ros.robot_node import RobotNode
 
 NODE_NAME = 'follower_controller'
@@ -123,6 +123,7 @@ class FollowerNode(RobotNode):
             raise ParameterError('controller', f'unknown controller {kind!r} '
                                                f'(known: {", ".join(CONTROLLERS)})')
         self._spec = CONTROLLERS[kind].spec
+        self.PAIR_PARAMETERS = pair_names(CONTROLLERS[kind])
         gains = declare_gains(self, CONTROLLERS[kind])
         clock_from_odom = self._declare_common()
         mode = self.mode

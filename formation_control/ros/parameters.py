@@ -43,16 +43,18 @@ def _number(v):
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
-def coerce_value(value, ros_type):
+def coerce_value(value, ros_type, pair=False):
     """Return ``value`` converted to ``ros_type`` when that is lossless, else unchanged.
 
-    Integers are accepted for doubles (``desired_l: 1``), integer lists for double arrays,
-    integral doubles for integer arrays (``p1: [9.0, 9.0]``) and one number for a pair.
+    Integers are accepted for doubles (``desired_l: 1``), integer lists for double arrays and
+    integral doubles for integer arrays (``p1: [9.0, 9.0]``); with ``pair`` (a controller
+    gain [l channel, psi channel]) one number is both channels. Any other double array (a
+    simulated robot's ``velocity``) must be given as a list.
     """
     if ros_type == ParameterType.PARAMETER_DOUBLE and _number(value):
         return float(value)
     if ros_type == ParameterType.PARAMETER_DOUBLE_ARRAY:
-        if _number(value):
+        if pair and _number(value):
             return [float(value), float(value)]
         if isinstance(value, (list, tuple)) or hasattr(value, 'tolist'):
             items = list(value)
@@ -70,10 +72,12 @@ def _ros_type(value):
     return Parameter.Type.from_parameter_value(value).value
 
 
-def declare(node, name, default, description, *, ros_type=None, check=None, **desc):
+def declare(node, name, default, description, *, ros_type=None, check=None, pair=False,
+            **desc):
     """Declare one parameter with a descriptor; return its value.
 
-    A params-file value of a compatible type is coerced first (``coerce_value``). rclpy's
+    A params-file value of a compatible type is coerced first (``coerce_value``; ``pair``:
+    one number stands for both entries of this double pair). rclpy's
     refusals (type, range) are raised as ParameterError(name, reason); for a value out of
     range, ``check(value)`` (if given) raises the ParameterError with the precise reason.
     """
@@ -82,7 +86,7 @@ def declare(node, name, default, description, *, ros_type=None, check=None, **de
     overrides = getattr(node, '_parameter_overrides', None)
     if isinstance(overrides, dict) and name in overrides:
         given = overrides[name].value
-        fixed = coerce_value(given, want)
+        fixed = coerce_value(given, want, pair)
         if fixed is not given:
             overrides[name] = Parameter(name, value=fixed)
     try:
@@ -175,7 +179,7 @@ def declare_gains(node, controller_cls, prefix='gains.'):
         lo = minimum if kind == 'float' and minimum is not None else None
         values[name] = gain_value(kind, declare(
             node, prefix + name, gain_default(kind, default), text, ros_type=_GAIN_TYPES[kind],
-            lo=lo, check=lambda v, n=name, k=kind, m=minimum: _check_gain(prefix + n, k, v, m)))
+            lo=lo, pair=kind == 'pair', check=lambda v, n=name, k=kind, m=minimum: _check_gain(prefix + n, k, v, m)))
     overrides = getattr(node, '_parameter_overrides', None)
     for key in sorted(overrides or ()):
         if key.startswith(prefix) and key[len(prefix):] not in controller_cls.spec:
@@ -184,8 +188,17 @@ def declare_gains(node, controller_cls, prefix='gains.'):
     return values
 
 
-def coerce_parameters(node, params):
-    """Pre-set callback body: convert compatible types of ``params`` to the declared ones."""
+def pair_names(controller_cls, prefix='gains.'):
+    """Return the parameter names of ``controller_cls``'s pair gains (one number: both)."""
+    return frozenset(prefix + name for name, (kind, _, _) in controller_cls.spec.items()
+                     if kind == 'pair')
+
+
+def coerce_parameters(node, params, pairs=frozenset()):
+    """Pre-set callback body: convert compatible types of ``params`` to the declared ones.
+
+    ``pairs``: the names of the double pairs that take one number (``pair_names``).
+    """
     out = []
     for p in params:
         try:
@@ -193,7 +206,7 @@ def coerce_parameters(node, params):
         except Exception:  # noqa: B902 - undeclared: leave it to rclpy
             out.append(p)
             continue
-        fixed = coerce_value(p.value, want)
+        fixed = coerce_value(p.value, want, p.name in pairs)
         out.append(p if fixed is p.value else Parameter(p.name, value=fixed))
     return out
 

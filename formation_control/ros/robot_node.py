@@ -72,6 +72,8 @@ class RobotNode(Node):
 
     NODE_NAME = None
     ROLE = None
+    # names of the double pairs that take one number at run time (the follower's pair gains)
+    PAIR_PARAMETERS = frozenset()
 
     def __init__(self, **kwargs):
         super().__init__(self.NODE_NAME, **kwargs)
@@ -145,7 +147,8 @@ class RobotNode(Node):
             if self.mode == 'lockstep' and clock_from_odom else None
 
     def _install_parameter_callbacks(self):
-        self.add_pre_set_parameters_callback(lambda ps: coerce_parameters(self, ps))
+        self.add_pre_set_parameters_callback(
+            lambda ps: coerce_parameters(self, ps, self.PAIR_PARAMETERS))
         self.add_on_set_parameters_callback(self._validate_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
 

@@ -1,0 +1,129 @@
+"""RobotNode's input checks and parameter layer, driven in-process (ros.robot_node).
+
+The leader and follower nodes are built in this process (their own rclpy context) and their
+odometry callbacks are called with serialized Odometry; each command the node's CommandOutput
+sends is recorded on its way out. This reaches the cases a DDS peer cannot time exactly: the
+message order at a control tick and the state the node keeps between messages.
+"""
+
+import time
+
+import pytest
+
+rclpy = pytest.importorskip('rclpy', reason='the node tests need rclpy')
+
+from rclpy.parameter import Parameter  # noqa: E402
+from rclpy.serialization import serialize_message  # noqa: E402
+
+from formation_control.controllers import ParameterError  # noqa: E402
+from sim_nodes.unicycle import odom_fields  # noqa: E402
+
+from support.nodes import FOLLOWER, LEADER, NS, odom_msg, start_pair  # noqa: E402
+
+
+@pytest.fixture
+def make_node(domain_id):
+    """Build a node class with parameters in a context of its own; destroyed at teardown.
+
+    A RobotNode's commands are recorded as ``node.sent`` [(stamp, a, β)] (and still sent).
+    """
+    made = []
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=domain_id)
+
+    def make(cls, params, namespace='/robot1'):
+        node = cls(context=ctx, namespace=namespace, parameter_overrides=[
+            Parameter(k, value=v) for k, v in params.items()])
+        made.append(node)
+        out = getattr(node, '_out', None)
+        if out is not None:
+            sent = node.sent = []
+
+            def record(stamp, a, b, *args, send=out.send):
+                sent.append((stamp, a, b))
+                send(stamp, a, b, *args)
+            out.send = record
+        return node
+    yield make
+    for node in made:
+        node.destroy_node()
+    rclpy.shutdown(context=ctx)
+
+
+def leader_cls():
+    from formation_control.nodes.leader_trajectory import LeaderNode
+    return LeaderNode
+
+
+def follower_cls():
+    from formation_control.nodes.follower_controller import FollowerNode
+    return FollowerNode
+
+
+def raw(stamp, fields, robot='robot1'):
+    return serialize_message(odom_msg(robot, stamp, fields=fields))
+
+
+def test_stale_braking_after_an_absurd_message_brakes_from_the_trusted_one(make_node):
+    node = make_node(leader_cls(), dict(LEADER, use_sim_time=False, mode='realtime',
+                                        odom_timeout=0.3))
+    leader, _, _ = start_pair()
+    ok = odom_fields(leader.state)                    # forward: v = 0.2 m/s, omega = 0.1 rad/s
+    absurd = (1e300,) + ok[1:4] + (-1.0, 0.0, 0.0)    # beyond the world, and v = -1 m/s
+    trusted_brake = (-2.0 * ok[4], -2.0 * ok[6])
+    now = node.get_clock().now().nanoseconds
+    node._on_odom_realtime(raw(now - NS // 10, ok))
+    node._on_timer()
+    assert node.steps == 1
+    node._on_odom_realtime(raw(now, absurd))
+    node._on_timer()                                  # refused: brakes from the trusted one
+    assert node.sent[-1][1:] == pytest.approx(trusted_brake)
+    # the absurd message is 0.3 s + 0.1 s old: stale, within the 0.5 s of braking (1/k)
+    time.sleep(0.4)
+    node._on_timer()
+    assert node.brakes == 2
+    # from the trusted +0.2 m/s: a < 0; from the absurd -1 m/s it would be a = +2
+    assert node.sent[-1][1:] == pytest.approx(trusted_brake)
+
+
+def test_lockstep_leader_recovers_from_a_future_stamp_on_its_first_message(make_node):
+    from formation_control.ros.robot_node import MAX_BACKWARDS
+    node = make_node(leader_cls(), dict(LEADER, clock_from_odom=True))
+    leader, _, _ = start_pair()
+    ok = odom_fields(leader.state)
+    # before any /clock or step there is nothing to judge a stamp by: this one is taken
+    node._on_odom_lockstep(raw(10 ** 6 * NS, ok))
+    assert node.steps == 1
+    for k in range(1, MAX_BACKWARDS + 5):
+        node._on_odom_lockstep(raw(k * 10_000_000, ok))
+    # the first MAX_BACKWARDS real stamps brake (behind the forged step), the rest step
+    assert node.steps == 1 + 4, node.steps
+    assert node.brakes == MAX_BACKWARDS
+    assert node.sent[-1][0] == (MAX_BACKWARDS + 4) * 10_000_000
+
+
+def test_follower_refuses_l_min_out_of_range_at_start(make_node):
+    with pytest.raises(ParameterError) as err:
+        make_node(follower_cls(), dict(FOLLOWER, l_min=50.0), '/robot2')
+    assert err.value.name == 'l_min' and '[0, 10] m' in err.value.reason, err.value
+
+
+def test_one_number_is_a_pair_only_for_gains(make_node):
+    from sim_nodes.simulator_node import SimulatorNode
+    with pytest.raises(ParameterError) as err:
+        make_node(SimulatorNode, {'robots': ['robot1'], 'robot1.velocity': 0.5}, '/')
+    assert err.value.name == 'robot1.velocity', err.value
+    # integers are still doubles there, and a gain pair still takes one number
+    sim = make_node(SimulatorNode, {'robots': ['robot1'], 'robot1.pose': [1, 2, 0]}, '/')
+    assert sim.robot_params['robot1']['pose'] == [1.0, 2.0, 0.0]
+    fol = make_node(follower_cls(), dict(FOLLOWER, **{'gains.K': 3.0}), '/robot2')
+    assert list(fol.follower.controller.params['K']) == [3.0, 3.0]
+
+
+def test_run_time_range_refusals_are_ours(make_node):
+    node = make_node(leader_cls(), dict(LEADER, use_sim_time=False, mode='realtime'))
+    result, = node.set_parameters([Parameter('odom_timeout', value=100.0)])
+    assert not result.successful
+    assert result.reason == 'odom_timeout: must be in (0, 60] s, got 100.0', result.reason
+    result, = node.set_parameters([Parameter('odom_timeout', value=0.2)])
+    assert result.successful, result.reason
