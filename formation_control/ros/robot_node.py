@@ -209,7 +209,8 @@ class RobotNode(Node):
         Brake on the last known velocity for as long as that takes to stop (1/k s), then send
         one zero command and stop commanding until odometry comes back: a stale v must not
         drive the robot backwards, and nothing piles up for a simulator (or robot driver)
-        that is gone.
+        that is gone. When ``meas`` (the latest message) is implausible, the velocity braked
+        on is the trusted one (``_refuse_implausible``), or none (a = β = 0).
         """
         age = now - stamp
         timeout = self._odom_timeout_ns
@@ -217,6 +218,8 @@ class RobotNode(Node):
             self._silent = False
             return False
         if age <= timeout + NS_PER_S / BRAKE_GAIN:
+            if meas is not None and limits.measurement_problem(meas, self._limits) is not None:
+                meas = self._trusted
             self._brake(now, meas, f'{what} is {age / 1e9:.3f} s old')
         elif not self._silent:
             self._silent = True
