@@ -47,9 +47,6 @@ FORMATION_TOPICS = ('measured', 'desired', 'error', 'sliding', 'disturbance_esti
 SATURATION_TOPIC = 'formation/saturation'
 # lockstep: a stamp of ours re-sent this many times without the leader's odometry → brake
 MAX_WAIT_REPEATS = 2
-# lockstep: this many consecutive own stamps behind the last step, each matched by the
-# leader's, mean the last step's stamp was forged: forget it (the node recovers by itself)
-MAX_BACKWARDS = 10
 # realtime: histogram of the control timer's periods, 0.1 ms bins up to 1 s (exit log p50/p99)
 PERIOD_BIN_NS = 100_000
 PERIOD_BINS = 10_000
@@ -165,12 +162,12 @@ class FollowerNode(RobotNode):
         self._lead = None
         self._lead_meas = None
         self._lead_problem = None
+        self._lead_behind = None  # lockstep: newest leader odometry behind the last step
         self._own_raw = None      # realtime: newest own odometry bytes, parsed at the next tick
         self._lead_raw = None     # realtime: newest leader odometry bytes, likewise
         self.saturated = 0        # saturation messages published (= clipped controller steps)
         self._sat_seen = 0        # the controller's saturation_count at the last step
         self._lead_cmd_ns = None  # realtime: monotonic time of the leader's last command
-        self._backwards = 0       # lockstep: consecutive own stamps behind the last step
         self._tick_ns = None      # realtime: monotonic time of the last timer tick
         self._periods = array('L', bytes(array('L').itemsize * (PERIOD_BINS + 1)))
         self._first_tick_ns = None
@@ -320,21 +317,16 @@ class FollowerNode(RobotNode):
         stamp = sample.stamp_ns
         if self._stamp_clock is not None:
             self._stamp_clock(stamp)
+        # both robots' odometry agreeing (within a period, either arriving first) on a time
+        # before our last step: that step's stamp was the odd one (forged or replayed from
+        # the future); resume from the leader's newest message
+        behind = self._lead_behind
+        if self._forget_forged_step(stamp, behind is not None and
+                                    abs(behind.stamp_ns - stamp) <= self.period_ns):
+            self._own = None
+            self._lead, self._lead_behind = behind, None
+            self._lead_meas = RobotMeasurement.from_odom_fields(*behind.fields)
         done = self._done_ns
-        if done is not None and stamp < done and self._lead is not None and \
-                self._lead.stamp_ns == stamp:
-            self._backwards += 1
-            if self._backwards >= MAX_BACKWARDS:
-                # both robots' odometry agrees on a time before our last step: that step's
-                # stamp was the odd one (forged or replayed from the future); forget it
-                self.get_logger().warning(f'{self._backwards} odometry stamps agree on t = '
-                                          f'{stamp / 1e9:.9g} s, before the last step '
-                                          f'({done / 1e9:.9g} s): resuming from them')
-                self._backwards = 0
-                self._done_ns = done = None
-                self._own = None
-        elif done is None or stamp >= done:
-            self._backwards = 0
         if done is not None and stamp <= done:
             if stamp == done:
                 self._republish()      # the simulator re-sent: same command, no new step
@@ -358,6 +350,8 @@ class FollowerNode(RobotNode):
         done = self._done_ns
         if (done is not None and stamp <= done) or (
                 self._lead is not None and stamp < self._lead.stamp_ns):
+            if done is not None and stamp < done:
+                self._lead_behind = sample
             if done is None or stamp < done:
                 self._warn('back-leader', f'leader odometry stamp {stamp} ns went backwards: '
                                           'ignored')

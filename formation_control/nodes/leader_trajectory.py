@@ -182,6 +182,7 @@ class LeaderNode(RobotNode):
         stamp = sample.stamp_ns
         if self._stamp_clock is not None:
             self._stamp_clock(stamp)
+        self._forget_forged_step(stamp)
         done = self._done_ns
         if done is not None and stamp <= done:
             if stamp == done:

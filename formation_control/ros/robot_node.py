@@ -35,6 +35,9 @@ from formation_control.ros.parameters import (coerce_parameters, declare, declar
 BRAKE_GAIN = 2.0
 MODES = ('lockstep', 'realtime')
 LIMIT_PARAMETERS = ('a_max', 'beta_max', 'v_max', 'omega_max')
+# lockstep: this many consecutive own stamps behind the last step (the follower: each matched
+# by its leader's) mean the last step's stamp was forged: forget it (the node recovers)
+MAX_BACKWARDS = 10
 
 
 def brake(v, omega, gain=BRAKE_GAIN):
@@ -129,6 +132,7 @@ class RobotNode(Node):
         self._cpu0 = None         # process CPU time at the first step
         self._trusted = None      # own measurement of the last controller step
         self._silent = False      # realtime: stopped commanding (no odometry for long)
+        self._backwards = 0       # lockstep: consecutive own stamps behind the last step
         self.steps = 0            # controller steps taken
         self.brakes = 0           # braking commands sent
         self.commands_sent = 0    # cmd_accel messages published (steps, brakes, re-sends)
@@ -189,6 +193,29 @@ class RobotNode(Node):
             self._warn(f'frame-{who}', f'{who} odometry has frame_id {sample.frame_id!r}, '
                                        f'expected {self.world_frame!r}: braking')
         return sample
+
+    def _forget_forged_step(self, stamp, agreed=True):
+        """Lockstep: count own ``stamp`` behind the last step; return True if that was forged.
+
+        A stamp from the future taken before the first /clock (nothing to judge it by) would
+        leave every real stamp behind it for ever. After MAX_BACKWARDS consecutive own stamps
+        behind the last step, each ``agreed`` (the follower: its leader's odometry has the
+        same stamp), the last step is forgotten and the node resumes from them.
+        """
+        done = self._done_ns
+        if done is not None and stamp < done:
+            if agreed:
+                self._backwards += 1
+                if self._backwards >= MAX_BACKWARDS:
+                    self.get_logger().warning(
+                        f'{self._backwards} odometry stamps agree on t = {stamp / 1e9:.9g} s, '
+                        f'before the last step ({done / 1e9:.9g} s): resuming from them')
+                    self._backwards = 0
+                    self._done_ns = None
+                    return True
+        else:
+            self._backwards = 0
+        return False
 
     def _refuse_implausible(self, stamp, *measurements):
         """Brake (from the trusted measurement) and return True if one of them is absurd.

@@ -86,20 +86,33 @@ def test_stale_braking_after_an_absurd_message_brakes_from_the_trusted_one(make_
     assert node.sent[-1][1:] == pytest.approx(trusted_brake)
 
 
-def test_lockstep_leader_recovers_from_a_future_stamp_on_its_first_message(make_node):
+@pytest.mark.parametrize('role', ['leader', 'follower'])
+def test_lockstep_node_recovers_from_a_future_stamp_on_its_first_message(make_node, role):
     from formation_control.ros.robot_node import MAX_BACKWARDS
-    node = make_node(leader_cls(), dict(LEADER, clock_from_odom=True))
-    leader, _, _ = start_pair()
-    ok = odom_fields(leader.state)
+    leader, follower, _ = start_pair()
+    lead, own = odom_fields(leader.state), odom_fields(follower.state)
+    if role == 'leader':
+        node = make_node(leader_cls(), dict(LEADER, clock_from_odom=True))
+
+        def send(stamp):
+            node._on_odom_lockstep(raw(stamp, lead))
+    else:
+        node = make_node(follower_cls(), dict(FOLLOWER, clock_from_odom=True), '/robot2')
+
+        def send(stamp):
+            node._on_leader_lockstep(raw(stamp, lead))
+            node._on_own_lockstep(raw(stamp, own, 'robot2'))
     # before any /clock or step there is nothing to judge a stamp by: this one is taken
-    node._on_odom_lockstep(raw(10 ** 6 * NS, ok))
+    send(10 ** 6 * NS)
     assert node.steps == 1
-    for k in range(1, MAX_BACKWARDS + 5):
-        node._on_odom_lockstep(raw(k * 10_000_000, ok))
-    # the first MAX_BACKWARDS real stamps brake (behind the forged step), the rest step
-    assert node.steps == 1 + 4, node.steps
-    assert node.brakes == MAX_BACKWARDS
-    assert node.sent[-1][0] == (MAX_BACKWARDS + 4) * 10_000_000
+    real = MAX_BACKWARDS + 4
+    for k in range(1, real + 1):
+        send(k * 10_000_000)
+    # real stamps brake (behind the forged step) until MAX_BACKWARDS of them agree: from that
+    # one on the law steps on each
+    assert node.brakes == MAX_BACKWARDS - 1
+    assert node.steps == 1 + real - (MAX_BACKWARDS - 1), node.steps
+    assert node.sent[-1][0] == real * 10_000_000
 
 
 def test_follower_refuses_l_min_out_of_range_at_start(make_node):
