@@ -11,7 +11,8 @@ from rcl_interfaces.msg import ParameterType
 
 from formation_control.controllers import ParameterError
 from formation_control.core import limits
-from formation_control.ros.parameters import declare, declare_ranged, refuse_clock_change
+from formation_control.ros.parameters import (declare, declare_ranged, finite, ranged,
+                                              refuse_clock_change)
 
 MODES = ('lockstep', 'realtime')
 MODELS = ('dynamic', 'kinematic')
@@ -144,6 +145,7 @@ class SimulatorParameters:
         self.robot_params = {name: self._read_robot(name) for name in robots}
         self._check_unknown()
         self.add_on_set_parameters_callback(refuse_clock_change)
+        self.add_on_set_parameters_callback(self._check_run_time)
         self.add_post_set_parameters_callback(self._on_parameters_set)
 
     def _read_robot(self, name):
@@ -186,6 +188,18 @@ class SimulatorParameters:
             if head in self.robot_names:
                 raise ParameterError(pname, f'unknown robot field (known: {known_fields})')
             self.get_logger().warning(f"ignoring unknown parameter '{pname}'")
+
+    def _check_run_time(self, params):
+        """on-set-parameters callback: the run-time timeouts within limits.RANGES."""
+        from rcl_interfaces.msg import SetParametersResult
+        for p in params:
+            if p.name in ('step_timeout', 'cmd_timeout'):
+                try:
+                    ranged(p.name, finite(p.name, p.value))
+                except ParameterError as exc:
+                    return SetParametersResult(successful=False,
+                                               reason=f'{exc.name}: {exc.reason}')
+        return SetParametersResult(successful=True)
 
     def _on_parameters_set(self, params):
         for p in params:

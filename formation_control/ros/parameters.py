@@ -244,13 +244,15 @@ def declare_ranged(node, name, default, description, *, key=None, inclusive_low=
                    **desc):
     """Declare a number whose range is ``limits.RANGES[key or name]``; return it, checked.
 
-    The range goes into the descriptor (``ros2 param describe`` shows it) and its refusal
-    names the parameter with the range and unit (``ranged``).
+    The range is stated in the descriptor's additional_constraints (``in (0, 60] s``), not
+    as its numeric range: rclpy would refuse a run-time value out of that range with its own
+    message (closed bounds, no unit) before the node's callback could give ours (``ranged``),
+    which the node checks at start here and at run time in its on-set callback.
     """
     from formation_control.core.limits import RANGES
-    lo, hi, _ = RANGES[key or name]
-    value = declare(node, name, default, description, lo=lo, hi=hi,
-                    check=lambda v: ranged(name, v, inclusive_low, key), **desc)
+    lo, hi, unit = RANGES[key or name]
+    text = f'in {"[" if inclusive_low else "("}{lo:g}, {hi:g}] {unit}'
+    value = declare(node, name, default, description, constraints=text, **desc)
     return ranged(name, value, inclusive_low, key)
 
 

@@ -140,3 +140,12 @@ def test_run_time_range_refusals_are_ours(make_node):
     assert result.reason == 'odom_timeout: must be in (0, 60] s, got 100.0', result.reason
     result, = node.set_parameters([Parameter('odom_timeout', value=0.2)])
     assert result.successful, result.reason
+    from sim_nodes.simulator_node import SimulatorNode
+    sim = make_node(SimulatorNode, {'robots': ['robot1']}, '/')
+    for name, value, want in [('cmd_timeout', 100.0, 'must be in (0.001, 60] s, got 100.0'),
+                              ('step_timeout', 0.0, 'must be in (0.001, 3600] s, got 0.0')]:
+        result, = sim.set_parameters([Parameter(name, value=value)])
+        assert not result.successful
+        assert result.reason == f'{name}: {want}', result.reason
+    assert sim.set_parameters([Parameter('cmd_timeout', value=1.0)])[0].successful
+    assert sim.cmd_timeout == 1.0
