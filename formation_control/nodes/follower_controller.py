@@ -135,9 +135,10 @@ class FollowerNode(RobotNode):
                                        'default 4 x the base\'s)')
         interface, v_max, omega_max = declare_command_parameters(self)
         l_min = d(self, 'l_min', 0.02, 'brake when l falls below this (m)', lo=0.0,
-                  hi=INF)
+                  hi=INF, check=lambda v: finite('l_min', v, 0.0, strict=False))
         ranged('desired_l', l_d)
-        l_min = finite('l_min', l_min, 0.0, strict=False)
+        l_min = ranged('l_min', finite('l_min', l_min, 0.0, strict=False),
+                       inclusive_low=True)
         try:
             controller = make_controller(kind, self.period_ns / 1e9, radius, gains,
                                          a_max=a_max, beta_max=beta_max)
