@@ -31,30 +31,29 @@ import struct
 import sys
 import time
 
+from rcl_interfaces.msg import ParameterType
 from rclpy.clock import Clock, ClockType
 from rclpy.expand_topic_name import expand_topic_name
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.validate_full_topic_name import validate_full_topic_name
 
-from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
-
-from formation_control.ros import runtime
 from formation_control.bag import (
     BagWriter, COMPRESSIONS, get_message_class, qos_profile, qos_profiles_yaml)
+from formation_control.controllers import ParameterError
 from formation_control.core.interfaces import CLOCK_TOPIC
+from formation_control.ros import runtime
+from formation_control.ros.parameters import declare
 
 RECORD_DEPTH = 20000      # = formation_control.ros.qos.STATE_QOS.depth, see the module docstring
+# ranges (s): a graph looked at 20 times a second at most; a flush at least every hour
+DISCOVERY_PERIOD = (0.05, 60.0)
+FLUSH_PERIOD = (0.1, 3600.0)
 
 _HISTORY = {0: 'system_default', 1: 'keep_last', 2: 'keep_all'}
 _RELIABILITY = {0: 'system_default', 1: 'reliable', 2: 'best_effort', 4: 'best_available'}
 _DURABILITY = {0: 'system_default', 1: 'transient_local', 2: 'volatile', 4: 'best_available'}
 _LIVELINESS = {0: 'system_default', 1: 'automatic', 3: 'manual_by_topic', 5: 'best_available'}
-
-
-class RecorderError(runtime.StartError):
-    """A configuration problem that stops the recorder before it records anything."""
 
 
 def offered_qos(profile) -> dict:
@@ -105,45 +104,46 @@ class Recorder(Node):
 
     def __init__(self, **kwargs):
         super().__init__('recorder', **kwargs)
-        output = self.declare_parameter('output', Parameter.Type.STRING, ParameterDescriptor(
-            description='bag directory to create (required; an existing bag is never '
-                        'overwritten)', read_only=True)).value
-        topics = self.declare_parameter('topics', Parameter.Type.STRING_ARRAY, ParameterDescriptor(
-            description='topics to record; empty: every topic discovered (hidden ones '
-                        'excepted)', read_only=True)).value or []
-        compression = self.declare_parameter('compression', 'zstd', ParameterDescriptor(
-            description='MCAP chunk compression', additional_constraints='zstd, lz4 or none',
-            read_only=True)).value
-        period = self.declare_parameter('discovery_period', 1.0, ParameterDescriptor(
-            description='seconds between two looks at the ROS graph for new topics',
-            floating_point_range=[FloatingPointRange(from_value=0.05, to_value=60.0)],
-            read_only=True)).value
-        flush_period = self.declare_parameter('flush_period', 2.0, ParameterDescriptor(
-            description='seconds between two flushes of the bag to disk (bounds what a crash '
-                        'loses)',
-            floating_point_range=[FloatingPointRange(from_value=0.1, to_value=3600.0)],
-            read_only=True)).value
+        runtime.configure(self, self._configure)
+
+    def _configure(self) -> None:
+        """Declare and check the parameters (ParameterError), then create the bag (StartError)."""
+        output = declare(self, 'output', None, 'bag directory to create (required; an existing '
+                         'bag is never overwritten)', ros_type=ParameterType.PARAMETER_STRING,
+                         read_only=True)
+        topics = declare(self, 'topics', None, 'topics to record; empty: every topic '
+                         'discovered (hidden ones excepted)',
+                         ros_type=ParameterType.PARAMETER_STRING_ARRAY, read_only=True) or []
+        compression = declare(self, 'compression', 'zstd', 'MCAP chunk compression',
+                              constraints='zstd, lz4 or none', read_only=True)
+        period = declare(self, 'discovery_period', 1.0, 'seconds between two looks at the ROS '
+                         'graph for new topics', lo=DISCOVERY_PERIOD[0], hi=DISCOVERY_PERIOD[1],
+                         read_only=True)
+        flush_period = declare(self, 'flush_period', 2.0, 'seconds between two flushes of the '
+                               'bag to disk (bounds what a crash loses)', lo=FLUSH_PERIOD[0],
+                               hi=FLUSH_PERIOD[1], read_only=True)
         if not output:
-            raise RecorderError("parameter 'output' is required: "
-                                '--ros-args -p output:=<bag directory>')
+            raise ParameterError('output', 'is required: --ros-args -p output:=<bag directory>')
         if compression not in COMPRESSIONS:
-            raise RecorderError(f"parameter 'compression' must be one of "
-                                f"{', '.join(COMPRESSIONS)}, not '{compression}'")
+            raise ParameterError('compression', f"must be one of {', '.join(COMPRESSIONS)}, "
+                                                f'got {compression!r}')
         self._wanted = set()
         for topic in topics:
             try:
                 name = expand_topic_name(topic, self.get_name(), self.get_namespace())
                 validate_full_topic_name(name)
-            except Exception as exc:
-                raise RecorderError(f"parameter 'topics': '{topic}' is not a valid topic name "
-                                    f'({exc})') from None
+            except Exception as exc:  # noqa: B902 - rclpy raises its own exception types
+                # rclpy's text goes on with the name and a caret on more lines: keep one line
+                why = str(exc).splitlines()[0].rstrip(':')
+                raise ParameterError('topics', f'{topic!r} is not a valid topic name '
+                                               f'({why})') from None
             self._wanted.add(name)
         try:
             self.bag = BagWriter(output, compression=compression)
         except FileExistsError as exc:
-            raise RecorderError(str(exc)) from None
+            raise runtime.StartError(str(exc)) from None
         except OSError as exc:
-            raise RecorderError(f"cannot create the bag '{output}': {exc}") from None
+            raise runtime.StartError(f"cannot create the bag '{output}': {exc}") from None
         try:
             self._start(period, flush_period, compression)
         except BaseException:
@@ -379,7 +379,10 @@ class Recorder(Node):
 
 
 def main(args=None):
-    """Run the recorder until SIGINT or SIGTERM; return the exit code (1: the bag failed)."""
+    """Run the recorder until SIGINT or SIGTERM; return the exit code.
+
+    2: a bad parameter (one line naming it); 1: the bag could not be created or written.
+    """
     return runtime.run([Recorder], args, 'recorder')
 
 

@@ -179,7 +179,8 @@ def declare_gains(node, controller_cls, prefix='gains.'):
         lo = minimum if kind == 'float' and minimum is not None else None
         values[name] = gain_value(kind, declare(
             node, prefix + name, gain_default(kind, default), text, ros_type=_GAIN_TYPES[kind],
-            lo=lo, pair=kind == 'pair', check=lambda v, n=name, k=kind, m=minimum: _check_gain(prefix + n, k, v, m)))
+            lo=lo, pair=kind == 'pair',
+            check=lambda v, n=name, k=kind, m=minimum: _check_gain(prefix + n, k, v, m)))
     overrides = getattr(node, '_parameter_overrides', None)
     for key in sorted(overrides or ()):
         if key.startswith(prefix) and key[len(prefix):] not in controller_cls.spec:

@@ -249,8 +249,26 @@ def test_refuses_to_overwrite_an_existing_bag(tmp_path, processes):
 def test_output_is_required(processes):
     recorder = processes([sys.executable, '-m', 'formation_control.nodes.recorder'], run_env(63))
     out, _ = recorder.communicate(timeout=60)
-    assert recorder.returncode == 1, out
-    assert "parameter 'output' is required" in out, out
+    assert recorder.returncode == 2, out
+    assert 'bad parameter output: is required' in out, out
+    assert 'Traceback' not in out, out
+
+
+@pytest.mark.parametrize('param, reason', [
+    ('discovery_period:=100.0', 'bad parameter discovery_period: must be within [0.05, 60], '
+                                'got 100.0'),
+    ('compression:=gzip', "bad parameter compression: must be one of "),
+    ('topics:=[/a b]', "bad parameter topics: '/a b' is not a valid topic name"),
+    ('output:=5', 'bad parameter output: must be of type string, got 5')])
+def test_bad_parameters_exit_2_naming_the_parameter(processes, tmp_path, param, reason):
+    args = ([] if param.startswith('output') else ['-p', f'output:={tmp_path / "bag"}'])
+    recorder = processes([sys.executable, '-m', 'formation_control.nodes.recorder',
+                          '--ros-args', *args, '-p', param], run_env(63))
+    out, _ = recorder.communicate(timeout=60)
+    assert recorder.returncode == 2, out
+    assert reason in out, out
+    assert 'Traceback' not in out, out
+    assert not (tmp_path / 'bag').exists()      # refused before the bag was created
 
 
 def test_subscription_qos_follows_the_offers():
