@@ -11,12 +11,11 @@ from rcl_interfaces.msg import ParameterType
 
 from formation_control.controllers import ParameterError
 from formation_control.core import limits
+from formation_control.core.interfaces import MODES
 from formation_control.ros.parameters import (declare, declare_ranged, finite, ranged,
                                               refuse_clock_change)
 
-MODES = ('lockstep', 'realtime')
 MODELS = ('dynamic', 'kinematic')
-NS_PER_S = 1_000_000_000
 # realtime: a stall longer than this (s) is not integrated (the time is lost, and said so)
 MAX_CATCH_UP = 1.0
 

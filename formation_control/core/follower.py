@@ -23,13 +23,13 @@ sees a step.
 import math
 
 from formation_control.core.geometry import FormationState, wrap_angle
-from formation_control.core.limits import brake_command, internals_problem
+from formation_control.core.limits import BRAKE_GAIN, brake_command, internals_problem
 
 
 class Follower:
     """Controller + reference + safety checks for one follower."""
 
-    def __init__(self, controller, desired, l_min=0.02, brake_gain=2.0, transition_time=3.0,
+    def __init__(self, controller, desired, l_min=0.02, brake_gain=BRAKE_GAIN, transition_time=3.0,
                  schedule=()):
         self.controller = controller
         self.desired = (float(desired[0]), float(desired[1]))

@@ -157,10 +157,20 @@ def stamp_problem(stamp_ns, now_ns, ahead=MAX_STAMP_AHEAD):
     return None
 
 
-def brake_command(v, omega, gain, limits_a, limits_b):
+# k (1/s) of the braking command (a, β) = (−k v, −k ω): a robot stops in about 1/k s
+BRAKE_GAIN = 2.0
+
+
+def brake_command(v, omega, gain=BRAKE_GAIN, limits_a=math.inf, limits_b=math.inf):
     """Return the braking command (a, β) = (−k v, −k ω) clipped to ±limits; 0 if non-finite.
 
+    Every braking node uses it (the follower through Follower.brake, the leader directly).
     It opposes the velocity, so it decelerates the robot and never speeds it up.
+
+    Args:
+        v, omega: the velocity braked on (m/s, rad/s).
+        gain: k (1/s).
+        limits_a, limits_b: the clip of a (m/s²) and β (rad/s²).
     """
     a = -gain * v if math.isfinite(v) else 0.0
     b = -gain * omega if math.isfinite(omega) else 0.0

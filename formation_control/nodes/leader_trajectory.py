@@ -28,11 +28,12 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from formation_control.controllers import ParameterError
 from formation_control.core.closed_loop import build_trajectory
 from formation_control.core.geometry import RobotMeasurement
+from formation_control.core.limits import brake_command
 from formation_control.core.trajectories import LeaderController, TRAJECTORIES
 from formation_control.ros import odometry, runtime
 from formation_control.ros.command_output import declare_command_parameters
 from formation_control.ros.parameters import declare, finite, INF
-from formation_control.ros.robot_node import brake, RobotNode
+from formation_control.ros.robot_node import RobotNode
 
 NODE_NAME = 'leader_trajectory'
 PATH_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
@@ -156,7 +157,7 @@ class LeaderNode(RobotNode):
 
     # --- helpers ---------------------------------------------------------------------------
     def _brake_command(self, meas):
-        return brake(meas.v, meas.omega)
+        return brake_command(meas.v, meas.omega)
 
     def _step(self, stamp, sample, t):
         """Evaluate the law for ``sample`` at time ``t``, or brake when it is unusable."""

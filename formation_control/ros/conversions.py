@@ -20,11 +20,6 @@ def stamp_ns(stamp):
     return stamp.sec * NS_PER_S + stamp.nanosec
 
 
-def split_ns(ns):
-    """Return (sec, nanosec) of integer nanoseconds."""
-    return divmod(ns, NS_PER_S)
-
-
 class StampedDoublesWriter:
     """One pre-serialized stamped message whose stamp and float64 payload are patched in place.
 

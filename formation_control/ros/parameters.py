@@ -153,11 +153,6 @@ def gain_value(kind, value):
     return value
 
 
-def gain_ros_type(kind):
-    """Return the ROS ParameterType of a spec kind."""
-    return _GAIN_TYPES[kind]
-
-
 def _check_gain(name, kind, value, minimum):
     try:
         check_value(name, kind, value, minimum)

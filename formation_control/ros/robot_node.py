@@ -3,7 +3,7 @@
 * odometry input: raw CDR samples (formation_control.ros.odometry) refused when their stamp is
   far ahead of the node's clock (never becoming "the last stamp"), transformed to the common
   frame, judged for physical plausibility (core.limits.measurement_problem) before a step;
-* braking: on stale odometry for as long as stopping takes (1 / BRAKE_GAIN s), then one zero
+* braking: on stale odometry for as long as stopping takes (1 / limits.BRAKE_GAIN s), then one zero
   command and silence until odometry comes back; from the latest trusted measurement (that
   of the last controller step) when a message is implausible;
 * the command output (formation_control.ros.command_output) and its counters;
@@ -17,7 +17,6 @@ parameters after ``_declare_common``), ``_brake_command(meas)``, ``_check_parame
 ``_apply``, ``_published`` and, if it has more figures, ``exit_report`` / ``summary``.
 """
 
-import math
 import re
 import time
 
@@ -26,24 +25,16 @@ from rclpy.node import Node
 
 from formation_control.controllers import ParameterError
 from formation_control.core import limits
-from formation_control.core.interfaces import NS_PER_S
+from formation_control.core.interfaces import MODES, NS_PER_S
 from formation_control.ros import odometry, runtime
 from formation_control.ros.command_output import CommandOutput
 from formation_control.ros.parameters import (coerce_parameters, declare, declare_ranged, finite,
-                                              INF, limit, ranged)
+                                              INF, limit, ranged, refuse_clock_change)
 
-BRAKE_GAIN = 2.0
-MODES = ('lockstep', 'realtime')
 LIMIT_PARAMETERS = ('a_max', 'beta_max', 'v_max', 'omega_max')
 # lockstep: this many consecutive own stamps behind the last step (the follower: each matched
 # by its leader's) mean the last step's stamp was forged: forget it (the node recovers)
 MAX_BACKWARDS = 10
-
-
-def brake(v, omega, gain=BRAKE_GAIN):
-    """Return the braking command (a, β) = (−k v, −k ω); non-finite inputs give 0."""
-    return (-gain * v if math.isfinite(v) else 0.0,
-            -gain * omega if math.isfinite(omega) else 0.0)
 
 
 _NUMBER = re.compile(r'[0-9][0-9.e+-]*')
@@ -135,7 +126,6 @@ class RobotNode(Node):
         self._backwards = 0       # lockstep: consecutive own stamps behind the last step
         self.steps = 0            # controller steps taken
         self.brakes = 0           # braking commands sent
-        self.commands_sent = 0    # cmd_accel messages published (steps, brakes, re-sends)
         self.refused = 0          # odometry messages refused (stamp ahead, implausible)
         self._out = CommandOutput(self, interface, f'{robot}/base_link' if robot else
                                   'base_link', self.period_ns / 1e9, v_max, omega_max,
@@ -153,6 +143,7 @@ class RobotNode(Node):
     def _install_parameter_callbacks(self):
         self.add_pre_set_parameters_callback(
             lambda ps: coerce_parameters(self, ps, self.PAIR_PARAMETERS))
+        self.add_on_set_parameters_callback(refuse_clock_change)
         self.add_on_set_parameters_callback(self._validate_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
 
@@ -244,7 +235,7 @@ class RobotNode(Node):
         if age <= timeout:
             self._silent = False
             return False
-        if age <= timeout + NS_PER_S / BRAKE_GAIN:
+        if age <= timeout + NS_PER_S / limits.BRAKE_GAIN:
             if meas is not None and limits.measurement_problem(meas, self._limits) is not None:
                 meas = self._trusted
             self._brake(now, meas, f'{what} is {age / 1e9:.3f} s old')
@@ -260,12 +251,10 @@ class RobotNode(Node):
         raise NotImplementedError
 
     def _publish_command(self, stamp, a, b, meas, braking=False, cache=True):
-        self.commands_sent += 1
         v, w = (None, None) if meas is None else (meas.v, meas.omega)
         self._out.send(stamp, a, b, v, w, braking, cache)
 
     def _republish(self):
-        self.commands_sent += 1
         self._out.resend()
 
     def _brake(self, stamp, meas, reason, cache=True):
@@ -291,10 +280,7 @@ class RobotNode(Node):
                 out[name] = ranged(name, finite(name, value, 0.0))
             elif name in LIMIT_PARAMETERS:
                 out[name] = limit(name, value)
-            elif name == 'use_sim_time':
-                raise ParameterError(name, 'cannot be changed on a running node (set it at '
-                                           'start)')
-            else:
+            elif name != 'use_sim_time':     # refused before (refuse_clock_change)
                 self._check_parameter(name, value, out)
         return self._checked(out)
 

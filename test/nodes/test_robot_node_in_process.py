@@ -140,6 +140,9 @@ def test_run_time_range_refusals_are_ours(make_node):
     assert result.reason == 'odom_timeout: must be in (0, 60] s, got 100.0', result.reason
     result, = node.set_parameters([Parameter('odom_timeout', value=0.2)])
     assert result.successful, result.reason
+    result, = node.set_parameters([Parameter('use_sim_time', value=True)])
+    assert result.reason == ('use_sim_time: cannot be changed on a running node (set it at '
+                             'start)'), result.reason
     from sim_nodes.simulator_node import SimulatorNode
     sim = make_node(SimulatorNode, {'robots': ['robot1']}, '/')
     for name, value, want in [('cmd_timeout', 100.0, 'must be in (0.001, 60] s, got 100.0'),

@@ -309,7 +309,7 @@ def test_leader_killed_followers_brake_and_the_run_says_who_and_when(launcher, t
 # --- 3. the simulator killed ---------------------------------------------------------------------
 
 def test_simulator_killed_controllers_stop_commanding(launcher, tmp_path):
-    from formation_control.ros.robot_node import BRAKE_GAIN
+    from formation_control.core.limits import BRAKE_GAIN
     scenario = realtime_scenario(tmp_path, 'sim_dies')
     timeout = load_scenario(scenario).robots['robot2'].odom_timeout
     orch, killed_at = start_and_kill(launcher, scenario, 122, 'unicycle_sim', 5.0,
