@@ -8,10 +8,14 @@ of parsing the human exit log line, whose wording is free to change.
 
 Keys every report has: ``node`` (fully qualified name), ``role`` (``simulator``,
 ``leader``, ``follower``, ``recorder``), ``pid``. Then, as the role has them: ``steps``,
-``braking_commands``, ``saturated_steps``, ``missed_steps``, ``resends``,
-``cpu_per_step_us``, ``cpu_per_message_us``, ``published`` and ``recorded``
-({topic: messages}), and timing percentiles in seconds (``period_s``, ``period_error_s``,
-``latency_s``: {"p50", "p99", "max"}).
+``braking_commands``, ``odometry_refused`` (leader, follower: stamps ahead, implausible
+odometry), ``saturated_steps``, the simulator's ``mode``, ``missed_steps``, ``resends``,
+``stalls``, ``min_distance_m``, ``clipped_commands``, ``speed_clips`` and ``robot_faults``
+([{"robot", "t", "reason"}]), ``taken_at_shutdown`` (recorder), ``cpu_per_step_us``,
+``cpu_per_message_us``, ``published`` and ``recorded`` ({topic: messages}), timing
+percentiles in seconds (``period_s``: {"p50", "p99", "max", "count"}, ``period_error_s``:
+{"p50", "p99", "max"}, ``latency_s``: {"p50", "p99", "count"}) and ``timer_rate_hz``
+(realtime follower).
 """
 
 import json

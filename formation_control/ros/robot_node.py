@@ -3,18 +3,22 @@
 * odometry input: raw CDR samples (formation_control.ros.odometry) refused when their stamp is
   far ahead of the node's clock (never becoming "the last stamp"), transformed to the common
   frame, judged for physical plausibility (core.limits.measurement_problem) before a step;
-* braking: on stale odometry for as long as stopping takes (1 / limits.BRAKE_GAIN s), then one zero
-  command and silence until odometry comes back; from the latest trusted measurement (that
-  of the last controller step) when a message is implausible;
+* braking (core.limits.brake_command): on stale odometry for as long as stopping takes
+  (1 / limits.BRAKE_GAIN s), then one zero command and silence until odometry comes back;
+  from the latest trusted measurement (that of the last controller step) when a message is
+  implausible;
+* lockstep: recovery from a step whose stamp was forged (``_forget_forged_step``);
 * the command output (formation_control.ros.command_output) and its counters;
 * parameters: the common ones (mode, control_period, odom_timeout, clock_from_odom,
   world_frame, the command limits), the set-parameters callbacks (coercion, validation,
   application) and the refusal of ``use_sim_time`` on a running node;
 * warnings throttled per cause (``warning_key``), the exit report's common keys.
 
-A subclass sets NODE_NAME and ROLE and implements ``_configure`` (declares its own
-parameters after ``_declare_common``), ``_brake_command(meas)``, ``_check_parameter``,
-``_apply``, ``_published`` and, if it has more figures, ``exit_report`` / ``summary``.
+A subclass sets NODE_NAME and ROLE and implements ``_configure`` (declares every
+parameter, calling ``_declare_common`` where its order puts the common ones: the leader
+first, the follower after its leader, formation, controller and gains; then
+``_setup_robot``), ``_brake_command(meas)``, ``_check_parameter``, ``_apply``,
+``_published`` and, if it has more figures, ``exit_report`` / ``summary``.
 """
 
 import re
