@@ -158,10 +158,15 @@ def stamp_problem(stamp_ns, now_ns, ahead=MAX_STAMP_AHEAD):
     return None
 
 
-def brake_command(v: float, omega: float, gain: float, limits_a: float,
-                  limits_b: float) -> Tuple[float, float]:
+# k (1/s) of the braking command (a, β) = (−k v, −k ω): a robot stops in about 1/k s
+BRAKE_GAIN = 2.0
+
+
+def brake_command(v: float, omega: float, gain: float = BRAKE_GAIN,
+                  limits_a: float = math.inf, limits_b: float = math.inf) -> Tuple[float, float]:
     """Return the braking command (a, β) = (−k v, −k ω) clipped to ±limits; 0 if non-finite.
 
+    Every braking node uses it (the follower through Follower.brake, the leader directly).
     It opposes the velocity, so it decelerates the robot and never speeds it up.
 
     Args:

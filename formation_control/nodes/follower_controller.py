@@ -39,7 +39,7 @@ from formation_control.core.geometry import RobotMeasurement
 from formation_control.ros import conversions, odometry, qos, runtime
 from formation_control.ros.command_output import declare_command_parameters
 from formation_control.ros.parameters import (declare, declare_gains, finite, gain_value, INF,
-                                              ranged)
+                                              pair_names, ranged)
 from formation_control.ros.robot_node import RobotNode
 
 NODE_NAME = 'follower_controller'
@@ -47,9 +47,6 @@ FORMATION_TOPICS = ('measured', 'desired', 'error', 'sliding', 'disturbance_esti
 SATURATION_TOPIC = 'formation/saturation'
 # lockstep: a stamp of ours re-sent this many times without the leader's odometry → brake
 MAX_WAIT_REPEATS = 2
-# lockstep: this many consecutive own stamps behind the last step, each matched by the
-# leader's, mean the last step's stamp was forged: forget it (the node recovers by itself)
-MAX_BACKWARDS = 10
 # realtime: histogram of the control timer's periods, 0.1 ms bins up to 1 s (exit log p50/p99)
 PERIOD_BIN_NS = 100_000
 PERIOD_BINS = 10_000
@@ -123,6 +120,7 @@ class FollowerNode(RobotNode):
             raise ParameterError('controller', f'unknown controller {kind!r} '
                                                f'(known: {", ".join(CONTROLLERS)})')
         self._spec = CONTROLLERS[kind].spec
+        self.PAIR_PARAMETERS = pair_names(CONTROLLERS[kind])
         gains = declare_gains(self, CONTROLLERS[kind])
         clock_from_odom = self._declare_common()
         mode = self.mode
@@ -137,9 +135,10 @@ class FollowerNode(RobotNode):
                                        'default 4 x the base\'s)')
         interface, v_max, omega_max = declare_command_parameters(self)
         l_min = d(self, 'l_min', 0.02, 'brake when l falls below this (m)', lo=0.0,
-                  hi=INF)
+                  hi=INF, check=lambda v: finite('l_min', v, 0.0, strict=False))
         ranged('desired_l', l_d)
-        l_min = finite('l_min', l_min, 0.0, strict=False)
+        l_min = ranged('l_min', finite('l_min', l_min, 0.0, strict=False),
+                       inclusive_low=True)
         try:
             controller = make_controller(kind, self.period_ns / 1e9, radius, gains,
                                          a_max=a_max, beta_max=beta_max)
@@ -164,12 +163,12 @@ class FollowerNode(RobotNode):
         self._lead = None
         self._lead_meas = None
         self._lead_problem = None
+        self._lead_behind = None  # lockstep: newest leader odometry behind the last step
         self._own_raw = None      # realtime: newest own odometry bytes, parsed at the next tick
         self._lead_raw = None     # realtime: newest leader odometry bytes, likewise
         self.saturated = 0        # saturation messages published (= clipped controller steps)
         self._sat_seen = 0        # the controller's saturation_count at the last step
         self._lead_cmd_ns = None  # realtime: monotonic time of the leader's last command
-        self._backwards = 0       # lockstep: consecutive own stamps behind the last step
         self._tick_ns = None      # realtime: monotonic time of the last timer tick
         self._periods = array('L', bytes(array('L').itemsize * (PERIOD_BINS + 1)))
         self._first_tick_ns = None
@@ -319,21 +318,16 @@ class FollowerNode(RobotNode):
         stamp = sample.stamp_ns
         if self._stamp_clock is not None:
             self._stamp_clock(stamp)
+        # both robots' odometry agreeing (within a period, either arriving first) on a time
+        # before our last step: that step's stamp was the odd one (forged or replayed from
+        # the future); resume from the leader's newest message
+        behind = self._lead_behind
+        if self._forget_forged_step(stamp, behind is not None and
+                                    abs(behind.stamp_ns - stamp) <= self.period_ns):
+            self._own = None
+            self._lead, self._lead_behind = behind, None
+            self._lead_meas = RobotMeasurement.from_odom_fields(*behind.fields)
         done = self._done_ns
-        if done is not None and stamp < done and self._lead is not None and \
-                self._lead.stamp_ns == stamp:
-            self._backwards += 1
-            if self._backwards >= MAX_BACKWARDS:
-                # both robots' odometry agrees on a time before our last step: that step's
-                # stamp was the odd one (forged or replayed from the future); forget it
-                self.get_logger().warning(f'{self._backwards} odometry stamps agree on t = '
-                                          f'{stamp / 1e9:.9g} s, before the last step '
-                                          f'({done / 1e9:.9g} s): resuming from them')
-                self._backwards = 0
-                self._done_ns = done = None
-                self._own = None
-        elif done is None or stamp >= done:
-            self._backwards = 0
         if done is not None and stamp <= done:
             if stamp == done:
                 self._republish()      # the simulator re-sent: same command, no new step
@@ -357,6 +351,8 @@ class FollowerNode(RobotNode):
         done = self._done_ns
         if (done is not None and stamp <= done) or (
                 self._lead is not None and stamp < self._lead.stamp_ns):
+            if done is not None and stamp < done:
+                self._lead_behind = sample
             if done is None or stamp < done:
                 self._warn('back-leader', f'leader odometry stamp {stamp} ns went backwards: '
                                           'ignored')

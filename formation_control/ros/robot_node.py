@@ -3,21 +3,24 @@
 * odometry input: raw CDR samples (formation_control.ros.odometry) refused when their stamp is
   far ahead of the node's clock (never becoming "the last stamp"), transformed to the common
   frame, judged for physical plausibility (core.limits.measurement_problem) before a step;
-* braking: on stale odometry for as long as stopping takes (1 / BRAKE_GAIN s), then one zero
-  command and silence until odometry comes back; from the latest trusted measurement (that
-  of the last controller step) when a message is implausible;
+* braking (core.limits.brake_command): on stale odometry for as long as stopping takes
+  (1 / limits.BRAKE_GAIN s), then one zero command and silence until odometry comes back;
+  from the latest trusted measurement (that of the last controller step) when a message is
+  implausible;
+* lockstep: recovery from a step whose stamp was forged (``_forget_forged_step``);
 * the command output (formation_control.ros.command_output) and its counters;
 * parameters: the common ones (mode, control_period, odom_timeout, clock_from_odom,
   world_frame, the command limits), the set-parameters callbacks (coercion, validation,
   application) and the refusal of ``use_sim_time`` on a running node;
 * warnings throttled per cause (``warning_key``), the exit report's common keys.
 
-A subclass sets NODE_NAME and ROLE and implements ``_configure`` (declares its own
-parameters after ``_declare_common``), ``_brake_command(meas)``, ``_check_parameter``,
-``_apply``, ``_published`` and, if it has more figures, ``exit_report`` / ``summary``.
+A subclass sets NODE_NAME and ROLE and implements ``_configure`` (declares every
+parameter, calling ``_declare_common`` where its order puts the common ones: the leader
+first, the follower after its leader, formation, controller and gains; then
+``_setup_robot``), ``_brake_command(meas)``, ``_check_parameter``, ``_apply``,
+``_published`` and, if it has more figures, ``exit_report`` / ``summary``.
 """
 
-import math
 import re
 import time
 
@@ -26,21 +29,16 @@ from rclpy.node import Node
 
 from formation_control.controllers import ParameterError
 from formation_control.core import limits
-from formation_control.core.interfaces import NS_PER_S
+from formation_control.core.interfaces import MODES, NS_PER_S
 from formation_control.ros import odometry, runtime
 from formation_control.ros.command_output import CommandOutput
 from formation_control.ros.parameters import (coerce_parameters, declare, declare_ranged, finite,
-                                              INF, limit, ranged)
+                                              INF, limit, ranged, refuse_clock_change)
 
-BRAKE_GAIN = 2.0
-MODES = ('lockstep', 'realtime')
 LIMIT_PARAMETERS = ('a_max', 'beta_max', 'v_max', 'omega_max')
-
-
-def brake(v, omega, gain=BRAKE_GAIN):
-    """Return the braking command (a, β) = (−k v, −k ω); non-finite inputs give 0."""
-    return (-gain * v if math.isfinite(v) else 0.0,
-            -gain * omega if math.isfinite(omega) else 0.0)
+# lockstep: this many consecutive own stamps behind the last step (the follower: each matched
+# by its leader's) mean the last step's stamp was forged: forget it (the node recovers)
+MAX_BACKWARDS = 10
 
 
 _NUMBER = re.compile(r'[0-9][0-9.e+-]*')
@@ -72,6 +70,8 @@ class RobotNode(Node):
 
     NODE_NAME = None
     ROLE = None
+    # names of the double pairs that take one number at run time (the follower's pair gains)
+    PAIR_PARAMETERS = frozenset()
 
     def __init__(self, **kwargs):
         super().__init__(self.NODE_NAME, **kwargs)
@@ -127,9 +127,9 @@ class RobotNode(Node):
         self._cpu0 = None         # process CPU time at the first step
         self._trusted = None      # own measurement of the last controller step
         self._silent = False      # realtime: stopped commanding (no odometry for long)
+        self._backwards = 0       # lockstep: consecutive own stamps behind the last step
         self.steps = 0            # controller steps taken
         self.brakes = 0           # braking commands sent
-        self.commands_sent = 0    # cmd_accel messages published (steps, brakes, re-sends)
         self.refused = 0          # odometry messages refused (stamp ahead, implausible)
         self._out = CommandOutput(self, interface, f'{robot}/base_link' if robot else
                                   'base_link', self.period_ns / 1e9, v_max, omega_max,
@@ -145,7 +145,9 @@ class RobotNode(Node):
             if self.mode == 'lockstep' and clock_from_odom else None
 
     def _install_parameter_callbacks(self):
-        self.add_pre_set_parameters_callback(lambda ps: coerce_parameters(self, ps))
+        self.add_pre_set_parameters_callback(
+            lambda ps: coerce_parameters(self, ps, self.PAIR_PARAMETERS))
+        self.add_on_set_parameters_callback(refuse_clock_change)
         self.add_on_set_parameters_callback(self._validate_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
 
@@ -187,6 +189,29 @@ class RobotNode(Node):
                                        f'expected {self.world_frame!r}: braking')
         return sample
 
+    def _forget_forged_step(self, stamp, agreed=True):
+        """Lockstep: count own ``stamp`` behind the last step; return True if that was forged.
+
+        A stamp from the future taken before the first /clock (nothing to judge it by) would
+        leave every real stamp behind it for ever. After MAX_BACKWARDS consecutive own stamps
+        behind the last step, each ``agreed`` (the follower: its leader's odometry has the
+        same stamp), the last step is forgotten and the node resumes from them.
+        """
+        done = self._done_ns
+        if done is not None and stamp < done:
+            if agreed:
+                self._backwards += 1
+                if self._backwards >= MAX_BACKWARDS:
+                    self.get_logger().warning(
+                        f'{self._backwards} odometry stamps agree on t = {stamp / 1e9:.9g} s, '
+                        f'before the last step ({done / 1e9:.9g} s): resuming from them')
+                    self._backwards = 0
+                    self._done_ns = None
+                    return True
+        else:
+            self._backwards = 0
+        return False
+
     def _refuse_implausible(self, stamp, *measurements):
         """Brake (from the trusted measurement) and return True if one of them is absurd.
 
@@ -206,14 +231,17 @@ class RobotNode(Node):
         Brake on the last known velocity for as long as that takes to stop (1/k s), then send
         one zero command and stop commanding until odometry comes back: a stale v must not
         drive the robot backwards, and nothing piles up for a simulator (or robot driver)
-        that is gone.
+        that is gone. When ``meas`` (the latest message) is implausible, the velocity braked
+        on is the trusted one (``_refuse_implausible``), or none (a = β = 0).
         """
         age = now - stamp
         timeout = self._odom_timeout_ns
         if age <= timeout:
             self._silent = False
             return False
-        if age <= timeout + NS_PER_S / BRAKE_GAIN:
+        if age <= timeout + NS_PER_S / limits.BRAKE_GAIN:
+            if meas is not None and limits.measurement_problem(meas, self._limits) is not None:
+                meas = self._trusted
             self._brake(now, meas, f'{what} is {age / 1e9:.3f} s old')
         elif not self._silent:
             self._silent = True
@@ -227,12 +255,10 @@ class RobotNode(Node):
         raise NotImplementedError
 
     def _publish_command(self, stamp, a, b, meas, braking=False, cache=True):
-        self.commands_sent += 1
         v, w = (None, None) if meas is None else (meas.v, meas.omega)
         self._out.send(stamp, a, b, v, w, braking, cache)
 
     def _republish(self):
-        self.commands_sent += 1
         self._out.resend()
 
     def _brake(self, stamp, meas, reason, cache=True):
@@ -258,10 +284,7 @@ class RobotNode(Node):
                 out[name] = ranged(name, finite(name, value, 0.0))
             elif name in LIMIT_PARAMETERS:
                 out[name] = limit(name, value)
-            elif name == 'use_sim_time':
-                raise ParameterError(name, 'cannot be changed on a running node (set it at '
-                                           'start)')
-            else:
+            elif name != 'use_sim_time':     # refused before (refuse_clock_change)
                 self._check_parameter(name, value, out)
         return self._checked(out)
 

@@ -237,8 +237,6 @@ def test_follower_brakes_on_bad_odometry(nodes, ros_factory, domain_id):
     assert proc.stop() == 0
 
 
-@pytest.mark.xfail(strict=True, reason='open: _on_leader_lockstep drops the leader stamps behind '
-                   'the forged step, so the MAX_BACKWARDS match never happens (issue 11)')
 def test_lockstep_follower_recovers_by_itself_from_a_forged_step(nodes, ros_factory, domain_id):
     # issue 11: a forged stamp must not become "the last stamp" for good. A pair stamped
     # 0.5 s ahead (within the 1 s window, so it is stepped) is followed by the real steps
