@@ -242,7 +242,7 @@ def test_lockstep_follower_recovers_by_itself_from_a_forged_step(nodes, ros_fact
     # 0.5 s ahead (within the 1 s window, so it is stepped) is followed by the real steps
     # 1, 2, ...: the follower brakes on those (behind its last step) until MAX_BACKWARDS of
     # them agree with the leader's, then forgets the forged step and steps the law again.
-    from formation_control.nodes.follower_controller import MAX_BACKWARDS
+    from formation_control.ros.robot_node import MAX_BACKWARDS
     ros = ros_factory(domain_id)
     proc = nodes.start(FOLLOWER_MODULE, '/robot2', FOLLOWER, domain_id, 'f')
     ros.watch.append(proc)
