@@ -22,7 +22,8 @@ from formation_control.analysis import runs as run_analysis
 from formation_control.analysis.offline_bag import simulate_with_final_answer, write_bag
 from formation_control.core.scenario_overrides import scenario_file_text
 from formation_control.orchestration import run_setup, summary
-from formation_control.orchestration.errors import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK
+from formation_control.orchestration.errors import (
+    EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_UNSAFE)
 
 if TYPE_CHECKING:
     from formation_control.core.scenario import Scenario
@@ -77,7 +78,10 @@ def run_offline(args: argparse.Namespace, scenario: 'Scenario', data: Dict[str, 
     result.update({'metrics': metrics, 'min_distance': loaded.min_distance(),
                    'min_distance_sim': loaded.min_distance_sim,
                    'samples': {f: len(s.t) for f, s in loaded.followers.items()},
-                   'topics': loaded.topic_counts, 'problems': problems})
+                   'topics': loaded.topic_counts, 'problems': problems,
+                   'unsafe': list(loaded.unsafe)})
+    for line in loaded.unsafe:
+        print(f'UNSAFE: {line}', file=out)
     print(run_analysis.format_table(metrics), file=out)
     md = loaded.min_distance()
     if md is not None:
@@ -89,7 +93,11 @@ def run_offline(args: argparse.Namespace, scenario: 'Scenario', data: Dict[str, 
     summary.write_metrics_json(record, result)
     for line in problems:
         print(line, file=err)
-    return EXIT_FAILED if problems else EXIT_OK
+    # as formation-run's DDS runs: unsafe (a collision, a non-finite state) is exit 3, any
+    # other problem exit 1 (doc/exit_codes.md)
+    if any(line not in loaded.unsafe for line in problems):
+        return EXIT_FAILED
+    return EXIT_UNSAFE if loaded.unsafe else EXIT_OK
 
 
 class _Record:

@@ -145,3 +145,26 @@ def test_formation_replay_plays_the_offline_bag(tmp_path, domain_id):
     topics = sorted(set(bag_types(run_dir / 'bag')) - OWN_TOPICS)
     _, again = record_replay(run_dir / 'bag', tmp_path / 'again', domain_id, '--topics', *topics)
     assert sorted((t, d) for t, _, d in again) == sorted((t, d) for t, _, d in source)
+
+
+def test_an_offline_run_whose_robots_collide_exits_3_naming_them(tmp_path):
+    # robot3 told to hold robot2's place: both converge on one point, as formation-run's DDS
+    # runs an offline run that ends with bodies touching is unsafe, exit 3 (doc/exit_codes.md)
+    data = yaml.safe_load(PAPER.read_text())
+    data['robots']['robot3']['desired'] = dict(data['robots']['robot2']['desired'])
+    scenario = tmp_path / 'same_place.yaml'
+    scenario.write_text(yaml.safe_dump(data))
+    out = tmp_path / 'runs'
+    result = subprocess.run(
+        [sys.executable, '-m', 'formation_control.cli.run', str(scenario), '--offline',
+         '--quiet', '--out', str(out), '--duration', '8'], cwd=ROOT, text=True,
+        capture_output=True, timeout=300)
+    assert result.returncode == 3, result.stderr
+    unsafe = [line for line in result.stdout.splitlines() if line.startswith('UNSAFE: ')]
+    assert len(unsafe) == 1 and 'robot2 and robot3 collided' in unsafe[0], result.stdout
+    # the closest approach the verdict names is the offline loop's own, to the 4 printed digits
+    sc = parse_scenario(dict(data, duration=8.0))
+    closest = closed_loop.min_distance(closed_loop.simulate(sc))
+    assert closest < 0.06 and f'{closest:.4f} m apart' in unsafe[0], (closest, unsafe)
+    (run_dir,) = out.iterdir()
+    assert json.loads((run_dir / 'metrics.json').read_text())['unsafe'] == [unsafe[0][8:]]
