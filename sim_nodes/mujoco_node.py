@@ -1,4 +1,4 @@
-"""The ``mujoco_sim`` node: differential-drive bases on MuJoCo's physics (sim_nodes.mujoco_base).
+"""The ``mujoco_sim`` node: differential-drive bases on MuJoCo physics (plants.mujoco_base).
 
 The same node as ``unicycle_sim`` (sim_nodes.simulator_node: topics, lockstep and realtime
 protocol, ``~/start`` and ``~/reset`` services, ``~/min_distance``, stale and non-finite
@@ -23,12 +23,12 @@ import sys
 
 from rcl_interfaces.msg import ParameterType
 
-from sim_nodes.mujoco_base import check_geometry, DEFAULTS, MujocoBase
+from formation_control.plants.mujoco_base import check_geometry, DEFAULTS, MujocoBase
 from sim_nodes.sim_messages import SimRobot
 from formation_control.controllers import ParameterError
 from formation_control.ros import runtime
 from sim_nodes.simulator_node import SimulatorNode
-from sim_nodes.unicycle import Disturbance
+from formation_control.plants.unicycle import Disturbance
 
 NODE_NAME = 'mujoco_sim'
 INTERFACES = ('twist_stamped', 'twist')
@@ -44,7 +44,7 @@ class MujocoSimNode(SimulatorNode):
         for key, default in DEFAULTS.items():
             ptype = ParameterType.PARAMETER_DOUBLE_ARRAY if isinstance(default, list) else None
             value = self._declare(f'base.{key}', default, f'MuJoCo base: {key} (SI units; '
-                                  'sim_nodes/mujoco_base.py)', ptype)
+                                  'formation_control/plants/mujoco_base.py)', ptype)
             geometry[key] = value
         try:
             self.geometry = check_geometry(geometry)

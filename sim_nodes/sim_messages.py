@@ -10,7 +10,7 @@ from geometry_msgs.msg import AccelStamped, TwistStamped
 from nav_msgs.msg import Odometry
 from rclpy.serialization import deserialize_message, serialize_message
 
-from sim_nodes.unicycle import odom_fields
+from formation_control.plants.unicycle import odom_fields
 from formation_control.core.interfaces import NS_PER_S
 
 

@@ -1,8 +1,8 @@
 """The ``unicycle_sim`` node: N unicycle robots stepped in lockstep with their controllers.
 
-A thin rclpy wrapper around ``sim_nodes.unicycle``: the robots are built from ROS parameters
-exactly as ``formation_control.core.closed_loop.build_robot`` builds them from a scenario, and in
-lockstep mode they are stepped with the very call the offline loop makes,
+A thin rclpy wrapper around ``formation_control.plants.unicycle``: the robots are built from ROS
+parameters exactly as ``formation_control.formation.closed_loop.build_robot`` builds them from a
+scenario, and in lockstep mode they are stepped with the very call the offline loop makes,
 ``robot.step(command, n * period_ns / 1e9, period_ns / 1e9, substeps)``, so a lockstep run
 reproduces the offline closed loop bit for bit.
 
@@ -51,8 +51,8 @@ from std_srvs.srv import Trigger
 from formation_control.core import limits
 from formation_control.ros import runtime
 from formation_control.ros.qos import STATE_QOS
-from sim_nodes.base_guard import BaseGuard
-from sim_nodes.unicycle import Disturbance, draw_fluctuation, UnicycleRobot
+from formation_control.plants.base_guard import BaseGuard
+from formation_control.plants.unicycle import Disturbance, draw_fluctuation, UnicycleRobot
 from sim_nodes.sim_messages import CLOCK_FIELDS, RawTemplate, SimRobot, parse_accel, parse_twist
 from sim_nodes.sim_parameters import MAX_CATCH_UP, SimulatorParameters
 from formation_control.core.interfaces import NS_PER_S
@@ -107,7 +107,7 @@ class SimulatorNode(SimulatorParameters, Node):
 
     @staticmethod
     def _guarded(sim, p):
-        """Give ``sim`` its base (sim_nodes.base_guard) with the robot's limits ``p``."""
+        """Give ``sim`` its base (plants.base_guard) with the robot's limits ``p``."""
         sim.guard = BaseGuard(sim.robot, limits.RobotLimits(
             p['v_max'], p['omega_max'], p['a_max'], p['beta_max'], p['body_radius']))
         return sim

@@ -16,7 +16,7 @@ time_mode: lockstep
 seed: 2018
 robot_radius: 0.05
 world_frame: world
-# a small research base: r = 33 mm, b = 160 mm, 1.22 kg, 0.3 N m per wheel (sim_nodes/mujoco_base.py)
+# a small research base: r = 33 mm, b = 160 mm, 1.22 kg, 0.3 N m per wheel (formation_control/plants/mujoco_base.py)
 base: {wheel_radius: 0.033, wheel_separation: 0.16, base_mass: 1.0, wheel_mass: 0.1,
        torque_max: 0.3, servo_gain: 0.2, friction: 1.0}
 controllers:

@@ -7,7 +7,7 @@ from formation_control.analysis.runs import load_run, RunData
 from formation_control.bag import BagError
 
 if TYPE_CHECKING:
-    from formation_control.core.scenario import Scenario
+    from formation_control.formation.scenario import Scenario
 
 __all__ = ['as_run', 'bag_name', 'BagLike', 'load', 'ScenarioLike', 'UsageError']
 
@@ -29,7 +29,7 @@ def load(bag: Union[str, Path], scenario: Optional[ScenarioLike] = None) -> RunD
     Raises:
         UsageError: there is no readable bag there, or the scenario is invalid.
     """
-    from formation_control.core.scenario import ScenarioError
+    from formation_control.formation.scenario import ScenarioError
     try:
         return load_run(bag, scenario)
     except BagError as exc:

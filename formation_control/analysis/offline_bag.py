@@ -1,6 +1,6 @@
 """Bags of offline runs: what a lockstep run records, computed without DDS.
 
-The scenario runs in the offline loop (formation_control.core.closed_loop, the same numbers
+The scenario runs in the offline loop (formation_control.formation.closed_loop, the same numbers
 as a lockstep run bit for bit) and its messages are written in the recorder's layout. Per
 control step n = 0..N (log time t_n = n T, N = duration / T): /clock, every robot's odometry,
 every command, the followers' formation topics (measured, desired, error, sliding,
@@ -26,10 +26,10 @@ from formation_control.analysis.runs import (
 from formation_control.bag import BagWriter, qos_profile, qos_profiles_yaml
 from formation_control.bag.cdr import cdr_accel, cdr_clock, cdr_float64, cdr_odometry, \
     cdr_path, cdr_vector
-from formation_control.core.closed_loop import build_leader, min_distance, Run, simulate
+from formation_control.formation.closed_loop import build_leader, min_distance, Run, simulate
 from formation_control.core.interfaces import PATH_TYPE
-from formation_control.core.scenario import Scenario
-from formation_control.core.scenario_overrides import effective_scenario, scenario_file_text
+from formation_control.formation.scenario import Scenario
+from formation_control.formation.scenario_overrides import effective_scenario, scenario_file_text
 
 __all__ = ['offline_messages', 'offline_topics', 'simulate_with_final_answer', 'write_bag',
            'write_offline_bag', 'ROSOUT']
@@ -109,7 +109,7 @@ class _Truncated:
 
 def _all_messages(scenario: Scenario, run: Run) -> Iterator[Message]:
     """Yield every message of the lockstep layout, before ``record.topics`` applies."""
-    from sim_nodes.unicycle import odom_fields
+    from formation_control.plants.unicycle import odom_fields
     period_ns = scenario.period_ns
     names = list(scenario.robots)
     frame = scenario.world_frame

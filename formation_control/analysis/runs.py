@@ -23,8 +23,8 @@ read (a cut or damaged file, undecodable messages, a topic of a type not install
 topic with an unexpected type, a bag directory without its metadata.yaml) is listed in
 ``problems`` (``bag_problems`` for what the bag itself lacks).
 
-The true lumped disturbance d_ℓ is computed exactly as formation_control.core.closed_loop does:
-``lumped_disturbance`` with the FormationState of the recorded odometry (built through
+The true lumped disturbance d_ℓ is computed exactly as formation_control.formation.closed_loop
+does: ``lumped_disturbance`` with the FormationState of the recorded odometry (built through
 ``RobotMeasurement.from_odom_fields``), the recorded commands of the follower and its leader,
 and the robots' Δ and π rebuilt by ``closed_loop.build_robot`` from the scenario. In realtime
 the leader's odometry and command are the latest ones at or before the follower's stamp, so
@@ -50,7 +50,7 @@ from formation_control.core.interfaces import (
     TWIST_TYPE, VECTOR_TYPE)
 
 if TYPE_CHECKING:
-    from formation_control.core.scenario import Scenario
+    from formation_control.formation.scenario import Scenario
 
 FLOAT64_TYPE = 'std_msgs/msg/Float64'
 ODOM_FIELDS = ('x', 'y', 'qz', 'qw', 'v', 'v_lat', 'omega')
@@ -397,7 +397,7 @@ def load_run(bag_path: Union[str, Path], scenario: Union[None, str, Path, 'Scena
     Raises:
         formation_control.bag.BagError: there is no readable bag at ``bag_path``.
     """
-    from formation_control.core.scenario import load_scenario
+    from formation_control.formation.scenario import load_scenario
     if scenario is None:
         found = find_scenario(bag_path)
         scenario = load_scenario(found) if found is not None else None
@@ -578,7 +578,7 @@ def _disturbance_error(run, follower, leader, stamps, tables):
     sc = run.scenario
     if sc is None or leader is None:
         return None
-    from formation_control.core.closed_loop import build_robot, lumped_disturbance
+    from formation_control.formation.closed_loop import build_robot, lumped_disturbance
     from formation_control.controllers import CONTROLLERS
     if not CONTROLLERS[sc.robots[follower].controller].uses_observer:
         return None

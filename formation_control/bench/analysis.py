@@ -176,7 +176,7 @@ def bench_rows(scenario_path: Union[str, Path], steps: Optional[int] = None,
         repeat: timed repeats.
     """
     from formation_control.bench.rows import row
-    from formation_control.core.scenario import load_scenario
+    from formation_control.formation.scenario import load_scenario
     duration = None if steps is None else steps * load_scenario(scenario_path).control_period
     with tempfile.TemporaryDirectory(prefix='formation-analyze-bench-') as tmp:
         scenario, bag, count = write_offline_bag(tmp, scenario_path, duration=duration)

@@ -29,14 +29,14 @@ import time
 import timeit
 from typing import Any, Dict, List, Optional, Sequence, Union
 
-from formation_control.core.closed_loop import build_follower, build_leader, build_robot, measure
-from formation_control.core.closed_loop import simulate
+from formation_control.formation.closed_loop import (
+    build_follower, build_leader, build_robot, measure, simulate)
 from formation_control.controllers import CONTROLLERS, make_controller
 from formation_control.bench.numpy_reference import NumpyDitSmcNdob
 from formation_control.core.geometry import FormationState, RobotMeasurement
 from formation_control.bench import page
 from formation_control.bench.rows import default_scenario, fmt, format_table, row
-from formation_control.core.scenario import load_scenario
+from formation_control.formation.scenario import load_scenario
 
 
 def _median_time(fn, number, repeat):
@@ -187,7 +187,7 @@ def _check(parser, args):
     args.scenario = args.scenario or default_scenario()
     if not os.path.exists(args.scenario):
         parser.error(f'--scenario: no such file: {args.scenario}')
-    from formation_control.core.scenario import ScenarioError
+    from formation_control.formation.scenario import ScenarioError
     try:
         load_scenario(args.scenario)
     except ScenarioError as exc:

@@ -363,8 +363,8 @@ def run_formation(scenario: Path, mode: str, duration: float, domain_id: int, wo
 
 def offline_rtf(scenario: Path, duration: float) -> float:
     """Return the offline closed loop's real-time factor for ``scenario`` over ``duration``."""
-    from formation_control.core.closed_loop import simulate
-    from formation_control.core.scenario import load_scenario
+    from formation_control.formation.closed_loop import simulate
+    from formation_control.formation.scenario import load_scenario
     sc = load_scenario(scenario)
     steps = int(round(duration / (sc.period_ns / 1e9)))
     start = time.perf_counter()

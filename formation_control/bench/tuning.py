@@ -20,8 +20,8 @@ import multiprocessing
 import os
 from typing import Any, Dict, Optional, Sequence
 
-from formation_control.core.closed_loop import simulate
-from formation_control.core.scenario import load_scenario
+from formation_control.formation.closed_loop import simulate
+from formation_control.formation.scenario import load_scenario
 
 GRID = {
     'dit_smc': [{'K': list(k)} for k in itertools.product((1.0, 2.0, 4.0),

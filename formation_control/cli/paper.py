@@ -30,10 +30,10 @@ import time
 from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 from formation_control import SOURCE_ROOT
-from formation_control.core.closed_loop import Run, simulate
+from formation_control.formation.closed_loop import Run, simulate
 from formation_control.controllers import CONTROLLERS
 from formation_control.core.metrics import format_metric, METRIC_KEYS
-from formation_control.core.scenario import load_scenario, Scenario, ScenarioError
+from formation_control.formation.scenario import load_scenario, Scenario, ScenarioError
 
 PACKAGE = 'formation_control'
 SCENARIO_FILE = os.path.join('config', 'scenarios', 'paper_circle.yaml')

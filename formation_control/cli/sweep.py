@@ -13,7 +13,7 @@ cases are the Cartesian product of the --vary values, each run for ``--seeds N``
 (the scenario's seed + 0..N−1: the parameter fluctuations Δ are drawn from it). Every case is
 validated before any runs: a bad key or value is one line naming it, exit code 2.
 
-Each case is the offline closed loop (formation_control.core.closed_loop, the numbers of
+Each case is the offline closed loop (formation_control.formation.closed_loop, the numbers of
 ``formation-run --offline`` and of a lockstep run). Cases run on a local process pool
 (``--workers``, default: every core) or on an existing Dask distributed cluster
 (``--scheduler``); either way the sweep process writes each result as
@@ -64,7 +64,7 @@ import numpy as np
 import yaml
 
 from formation_control.core.metrics import METRIC_KEYS
-from formation_control.core.scenario import number, parse_scenario, ScenarioError
+from formation_control.formation.scenario import number, parse_scenario, ScenarioError
 
 PROG = 'formation-sweep'
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
@@ -244,7 +244,7 @@ def last_outside(t: np.ndarray, e_l: np.ndarray, e_psi: np.ndarray, tol_l: float
 
 def run_case(data: Dict[str, Any], tolerances: Tuple[float, float]) -> Dict[str, Any]:
     """Run one case's scenario offline; return its result dict (plain JSON types)."""
-    from formation_control.core.closed_loop import min_distance, simulate
+    from formation_control.formation.closed_loop import min_distance, simulate
     scenario = parse_scenario(copy.deepcopy(data))
     start = time.perf_counter()
     run = simulate(scenario)
@@ -648,7 +648,7 @@ def _positive_float(text):
 def prepare(args: argparse.Namespace
             ) -> Tuple[Dict[str, Any], List[Tuple[str, List[Any]]], List['Case'], List[str]]:
     """Return (base data, varied (key, values), cases, group keys); UsageError if bad."""
-    from formation_control.core.scenario import load_scenario
+    from formation_control.formation.scenario import load_scenario
     try:
         load_scenario(args.scenario)
     except ScenarioError as exc:

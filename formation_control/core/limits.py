@@ -17,7 +17,7 @@ Defaults, and how they follow from the robot's capabilities (doc/realtime_safety
   of their body radii have collided. It is not ``robot_radius``, the reference-point offset.
 
 The paper scenario's lockstep runs peak at |a| = 13 m/s² and |β| = 214 rad/s² (all six laws,
-``formation_control.core.closed_loop``), inside these limits, so they run as before.
+``formation_control.formation.closed_loop``), inside these limits, so they run as before.
 """
 
 import math

@@ -26,7 +26,7 @@ from rcl_interfaces.msg import ParameterType
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from formation_control.controllers import ParameterError
-from formation_control.core.closed_loop import build_trajectory
+from formation_control.formation.closed_loop import build_trajectory
 from formation_control.core.geometry import RobotMeasurement
 from formation_control.core.limits import brake_command
 from formation_control.core.trajectories import LeaderController, TRAJECTORIES

@@ -25,7 +25,7 @@ import os
 from typing import Optional, TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from formation_control.core.scenario import Scenario
+    from formation_control.formation.scenario import Scenario
 
 STEP_CPU_BASE = 387e-6            # s of CPU per step, fixed part (least squares, see above)
 STEP_CPU_PER_FOLLOWER = 831e-6    # s of CPU per step and follower

@@ -7,12 +7,12 @@ from typing import Dict, List, Mapping, Optional, TYPE_CHECKING, Union
 
 from formation_control import SOURCE_ROOT
 from formation_control.ros import exit_report
-from formation_control.core import node_params
+from formation_control.formation import node_params
 from formation_control.orchestration.errors import PROG, UsageError
 from formation_control.orchestration.processes import NodeProcess
 
 if TYPE_CHECKING:
-    from formation_control.core.node_params import NodeSpec
+    from formation_control.formation.node_params import NodeSpec
 
 
 DISCOVERY_RANGES = ('LOCALHOST', 'SUBNET', 'SYSTEM_DEFAULT', 'OFF')

@@ -5,13 +5,13 @@ import struct
 import time
 from typing import List, Optional, Sequence, Tuple, TYPE_CHECKING
 
-from formation_control.core import node_params
+from formation_control.formation import node_params
 from formation_control.orchestration.errors import RunError
 from formation_control.core.interfaces import FORMATION_TOPICS
 
 if TYPE_CHECKING:
-    from formation_control.core.scenario import Scenario
-    from formation_control.core.node_params import NodeSpec
+    from formation_control.formation.scenario import Scenario
+    from formation_control.formation.node_params import NodeSpec
 
 
 def _stamp_ns(raw):

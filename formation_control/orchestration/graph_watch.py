@@ -26,8 +26,8 @@ from formation_control.core.interfaces import COMMAND_TOPICS, UNKNOWN_NODE_NAME
 if TYPE_CHECKING:
     from rclpy.node import Node
 
-    from formation_control.core.scenario import Scenario
-    from formation_control.core.node_params import NodeSpec
+    from formation_control.formation.scenario import Scenario
+    from formation_control.formation.node_params import NodeSpec
 
 PERIOD = 0.2          # s between two looks: a rogue publisher is reported within ~0.2 s
 MONITOR_PREFIX = 'formation_run_'

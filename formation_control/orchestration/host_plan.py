@@ -8,7 +8,7 @@ import ipaddress
 from typing import Any, Dict, Mapping, TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from formation_control.core.scenario import Scenario
+    from formation_control.formation.scenario import Scenario
 
 __all__ = ['DDS_VARIABLES', 'HostError', 'HostPlan', 'LOCAL', 'LOCAL_SERVER_PORT_BASE',
            'PROFILE_VARIABLES', 'SERVER_LABEL', 'SERVER_PORT', 'UDP_TRANSPORTS']

@@ -2,7 +2,7 @@
 
 On real robots every robot is its own computer. For tests and demos, formation-run makes the
 hosts a scenario names (``hosts:``, ``network:``, ``host:`` per robot; see
-formation_control.core.scenario) out of Linux network namespaces it creates itself::
+formation_control.formation.scenario) out of Linux network namespaces it creates itself::
 
     namespace fc<pid>-switch       bridge br0, one port p<i> per host (no address at all)
     namespace fc<pid>-<host>       lo, eth0 = <address>/<prefix>, the other end of p<i>

@@ -1,7 +1,7 @@
 """``formation-run SCENARIO --offline``: the closed loop of any scenario, without DDS.
 
-The scenario runs in the offline loop (formation_control.core.closed_loop, the same numbers as a
-lockstep run bit for bit) and the run directory is written as formation-run writes it:
+The scenario runs in the offline loop (formation_control.formation.closed_loop, the same numbers
+as a lockstep run bit for bit) and the run directory is written as formation-run writes it:
 
     DIR/<name>-offline-<YYYYmmdd-HHMMSS>/
         scenario.yaml     the effective scenario (with the command-line overrides)
@@ -20,13 +20,13 @@ from typing import Any, Dict, TextIO, TYPE_CHECKING
 
 from formation_control.analysis import runs as run_analysis
 from formation_control.analysis.offline_bag import simulate_with_final_answer, write_bag
-from formation_control.core.scenario_overrides import scenario_file_text
+from formation_control.formation.scenario_overrides import scenario_file_text
 from formation_control.orchestration import run_setup, summary
 from formation_control.orchestration.errors import (
     EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_UNSAFE)
 
 if TYPE_CHECKING:
-    from formation_control.core.scenario import Scenario
+    from formation_control.formation.scenario import Scenario
 
 MODE = 'offline'
 

@@ -51,9 +51,9 @@ import sys
 import time
 from typing import Any, Dict, List, Optional, Sequence, TextIO, Tuple, TYPE_CHECKING
 
-from formation_control.core import node_params
-from formation_control.core.scenario import ScenarioError
-from formation_control.core.scenario_overrides import effective_scenario, scenario_file_text
+from formation_control.formation import node_params
+from formation_control.formation.scenario import ScenarioError
+from formation_control.formation.scenario_overrides import effective_scenario, scenario_file_text
 from formation_control.orchestration import hosts
 from formation_control.orchestration import capacity
 from formation_control.orchestration import domains
@@ -74,7 +74,7 @@ from formation_control.orchestration.summary import (
     _indent, bag_write_failure, report, write_metrics_json)
 
 if TYPE_CHECKING:
-    from formation_control.core.scenario import Scenario
+    from formation_control.formation.scenario import Scenario
 
 DEFAULT_OUT = os.path.join('out', 'runs')
 MAX_DOMAIN_ID = domains.MAX_DOMAIN_ID

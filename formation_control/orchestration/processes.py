@@ -9,7 +9,7 @@ import time
 from typing import Iterable, Mapping, Optional, Sequence, TYPE_CHECKING, Union
 
 if TYPE_CHECKING:
-    from formation_control.core.node_params import NodeSpec
+    from formation_control.formation.node_params import NodeSpec
 
 
 STOP_TIMEOUTS = (10.0, 3.0, 2.0)          # SIGINT (nodes flush up to 5 s), SIGTERM, SIGKILL waits

@@ -21,7 +21,7 @@ from formation_control.core.interfaces import FORMATION_TOPICS
 if TYPE_CHECKING:
     from rclpy.node import Node
 
-    from formation_control.core.node_params import NodeSpec
+    from formation_control.formation.node_params import NodeSpec
     from formation_control.orchestration.processes import NodeProcess
 
 

@@ -15,7 +15,8 @@ import numpy as np
 from formation_control.analysis import offline_bag, verdict
 from formation_control.analysis.figures import run_labels
 from formation_control.analysis.runs import load_run
-from formation_control.core import closed_loop, limits
+from formation_control.core import limits
+from formation_control.formation import closed_loop
 from formation_control.ros import exit_report
 from support.analyze import cli
 from support.paths import PAPER

@@ -27,11 +27,11 @@ from mcap.reader import make_reader
 import numpy as np
 import pytest
 
-from formation_control.core import closed_loop
+from formation_control.formation import closed_loop
 from formation_control.analysis import export, offline_bag
 from formation_control.bag import BagWriter, message_definition, open_bag
 from formation_control.bench import analysis as bench_analysis
-from formation_control.core.scenario_overrides import effective_scenario
+from formation_control.formation.scenario_overrides import effective_scenario
 
 from support.metrics import assert_metrics_equal
 from support.analyze import cli, LOCKSTEP_DURATION

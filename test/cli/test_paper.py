@@ -18,10 +18,10 @@ import yaml
 
 from formation_control.cli import paper
 from formation_control.analysis import plotting
-from formation_control.core.closed_loop import simulate
+from formation_control.formation.closed_loop import simulate
 from formation_control.controllers import CONTROLLERS
 from formation_control.core.metrics import METRIC_KEYS
-from formation_control.core.scenario import load_scenario
+from formation_control.formation.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
 SOURCE_SCENARIO = ROOT / 'config' / 'scenarios' / 'paper_circle.yaml'

@@ -26,8 +26,8 @@ import pytest
 import yaml
 
 from formation_control.cli import sweep
-from formation_control.core.closed_loop import simulate
-from formation_control.core.scenario import parse_scenario
+from formation_control.formation.closed_loop import simulate
+from formation_control.formation.scenario import parse_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
 PAPER = ROOT / 'config' / 'scenarios' / 'paper_circle.yaml'

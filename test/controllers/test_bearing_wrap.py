@@ -13,12 +13,12 @@ import numpy as np
 import pytest
 import yaml
 
-from formation_control.core.closed_loop import simulate
+from formation_control.formation.closed_loop import simulate
 from formation_control.controllers import CONTROLLERS, make_controller
 from formation_control.controllers.base import ContinuousAngle
 from formation_control.core.geometry import FormationState, place_follower, RobotMeasurement, \
     wrap_angle
-from formation_control.core.scenario import parse_scenario
+from formation_control.formation.scenario import parse_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
 PAPER = ROOT / 'config' / 'scenarios' / 'paper_circle.yaml'

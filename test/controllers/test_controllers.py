@@ -9,14 +9,14 @@ import math
 import numpy as np
 import pytest
 
-from formation_control.core.closed_loop import simulate
+from formation_control.formation.closed_loop import simulate
 from formation_control.controllers import CONTROLLERS, make_controller, ParameterError
 from formation_control.controllers.base import sig
 from formation_control.controllers.dit_smc import DitSmcNdob, settling_estimate
 from formation_control.bench.numpy_reference import NumpyDitSmcNdob
 from formation_control.core.geometry import FormationState, RobotMeasurement
 from formation_control.core.observer import SampledNDOB
-from formation_control.core.scenario import load_scenario
+from formation_control.formation.scenario import load_scenario
 
 PAPER = 'config/scenarios/paper_circle.yaml'
 
@@ -47,8 +47,8 @@ def measurement_pair(rng):
 
 def test_dit_smc_ndob_matches_the_numpy_reference_along_a_run(paper):
     """Step the float law and the numpy reference on the same states of a closed-loop run."""
-    from formation_control.core.closed_loop import (build_follower, build_leader, build_robot,
-                                                    measure)
+    from formation_control.formation.closed_loop import (build_follower, build_leader,
+                                                         build_robot, measure)
     fol = build_follower(paper, 'robot2')
     ref_ctrl = NumpyDitSmcNdob(fol.controller.period, fol.controller.params)
     leader_law = build_leader(paper, 'robot1')

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from formation_control.core.geometry import FormationState, RobotMeasurement, wrap_angle
-from sim_nodes.unicycle import Disturbance, odom_fields, UnicycleRobot
+from formation_control.plants.unicycle import Disturbance, odom_fields, UnicycleRobot
 
 R = 0.05
 

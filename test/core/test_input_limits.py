@@ -20,7 +20,7 @@ import yaml
 from formation_control.orchestration import capacity
 from formation_control.core import input_limits
 from formation_control.bag import BagWriter
-from formation_control.core.scenario import load_scenario, ScenarioError
+from formation_control.formation.scenario import load_scenario, ScenarioError
 
 ROOT = Path(__file__).resolve().parents[2]
 PAPER = ROOT / 'config' / 'scenarios' / 'paper_circle.yaml'

@@ -115,7 +115,7 @@ def test_bad_arguments(kwargs):
 
 
 def test_lagged_base_follows_the_first_order_response():
-    from sim_nodes.unicycle import UnicycleRobot
+    from formation_control.plants.unicycle import UnicycleRobot
     tau, vc = 0.2, 0.5
     robot = UnicycleRobot(model='kinematic', velocity_lag=tau)
     for n in range(100):                  # 1 s in 10 ms steps of 10 RK4 substeps
@@ -133,7 +133,7 @@ def test_lagged_base_follows_the_first_order_response():
 
 
 def test_scenario_keys_are_checked(tmp_path):
-    from formation_control.core.scenario import load_scenario, ScenarioError
+    from formation_control.formation.scenario import load_scenario, ScenarioError
     text = ('robots:\n  robot1:\n    trajectory: {type: line, v: 0.5}\n'
             '    command_interface: {0}\n')
     path = tmp_path / 's.yaml'
@@ -150,7 +150,7 @@ def test_scenario_keys_are_checked(tmp_path):
 
 
 def test_plant_mujoco_keys(tmp_path):
-    from formation_control.core.scenario import load_scenario, ScenarioError
+    from formation_control.formation.scenario import load_scenario, ScenarioError
     head = 'robots:\n  robot1:\n    trajectory: {type: line, v: 0.5}\n'
     path = tmp_path / 's.yaml'
     path.write_text('plant: mujoco\nbase: {wheel_radius: 0.05}\n' + head)

@@ -32,9 +32,9 @@ from rclpy.qos import ReliabilityPolicy  # noqa: E402
 from rclpy.serialization import serialize_message  # noqa: E402
 
 from formation_control.ros import conversions, odometry, runtime  # noqa: E402
-from formation_control.core.closed_loop import build_trajectory  # noqa: E402
+from formation_control.formation.closed_loop import build_trajectory  # noqa: E402
 from formation_control.core.trajectories import LeaderController  # noqa: E402
-from sim_nodes.unicycle import odom_fields, UnicycleRobot  # noqa: E402
+from formation_control.plants.unicycle import odom_fields, UnicycleRobot  # noqa: E402
 
 from support.runs import UDP_ONLY  # noqa: E402
 from support.nodes import (check_formation, FOLLOWER, FOLLOWER_MODULE, FORMATION,  # noqa: E402

@@ -13,7 +13,7 @@ import pytest
 rclpy = pytest.importorskip('rclpy', reason='the DDS tests need rclpy')
 
 from formation_control.ros import exit_report  # noqa: E402
-from sim_nodes.unicycle import odom_fields  # noqa: E402
+from formation_control.plants.unicycle import odom_fields  # noqa: E402
 
 from support.faults import drive_phases, Recorder  # noqa: E402
 from support.nodes import LEADER, LEADER_MODULE, NS, Robot, start_pair  # noqa: E402

@@ -16,7 +16,7 @@ from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.serialization import serialize_message  # noqa: E402
 
 from formation_control.controllers import ParameterError  # noqa: E402
-from sim_nodes.unicycle import odom_fields  # noqa: E402
+from formation_control.plants.unicycle import odom_fields  # noqa: E402
 
 from support.nodes import FOLLOWER, LEADER, NS, odom_msg, start_pair  # noqa: E402
 

@@ -24,7 +24,7 @@ from nav_msgs.msg import Odometry  # noqa: E402
 from rcl_interfaces.srv import GetParameters, ListParameters  # noqa: E402
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
 
-from sim_nodes.unicycle import odom_fields  # noqa: E402
+from formation_control.plants.unicycle import odom_fields  # noqa: E402
 
 from support.nodes import (FOLLOWER, FOLLOWER_MODULE, LEADER, LEADER_MODULE, measure,  # noqa: E402
                            odom_msg, QOS, start_pair)

@@ -36,9 +36,9 @@ import numpy as np
 import pytest
 import yaml
 
-from formation_control.core import closed_loop
+from formation_control.formation import closed_loop
 from formation_control.orchestration import host_plan, hosts
-from formation_control.core.scenario import load_scenario, parse_scenario, ScenarioError
+from formation_control.formation.scenario import load_scenario, parse_scenario, ScenarioError
 
 from support.metrics import assert_metrics_equal
 from support.runs import assert_completed, Orchestrator, run_env
@@ -537,7 +537,7 @@ def test_partition_brakes_rejoins_and_reconverges(launcher, tmp_path, domain_id)
 
 _WRAPPER = """
 import sys
-from formation_control.core import node_params
+from formation_control.formation import node_params
 from formation_control.orchestration import orchestrator
 _follower_params = node_params.follower_params
 def follower_params(scenario, name, mode):

@@ -19,11 +19,11 @@ import sys
 import pytest
 import yaml
 
-from formation_control.core import closed_loop
+from formation_control.formation import closed_loop
 from formation_control.analysis import offline_bag
 from formation_control.bag import open_bag
 from formation_control.orchestration.graph import recorder_topics
-from formation_control.core.scenario import load_scenario, parse_scenario
+from formation_control.formation.scenario import load_scenario, parse_scenario
 
 from support.metrics import assert_metrics_equal
 from support.analyze import cli, LOCKSTEP_DURATION

@@ -28,14 +28,14 @@ import numpy as np
 import pytest
 import yaml
 
-from formation_control.core import closed_loop
+from formation_control.formation import closed_loop
 from formation_control.orchestration import orchestrator
 from formation_control.orchestration import summary
 from formation_control.orchestration import errors
 from formation_control.orchestration import dds_env
 from formation_control.core.metrics import METRIC_KEYS
-from formation_control.core import scenario_overrides
-from formation_control.core.scenario import load_scenario, ScenarioError
+from formation_control.formation import scenario_overrides
+from formation_control.formation.scenario import load_scenario, ScenarioError
 
 from support.runs import (assert_nothing_left, ClockWatch, Orchestrator, pid_of, run_env,
                           run_processes, UDP_ONLY)
@@ -111,7 +111,7 @@ def test_overrides_are_validated_and_written(tmp_path):
 
 def test_params_files_read_back_exactly_through_rcl(tmp_path, domain_id):
     """Check that rcl's parser (the nodes' one) reads the exact doubles of the files."""
-    from formation_control.core import node_params
+    from formation_control.formation import node_params
     sc = load_scenario(PAPER)
     files = []
     for spec in node_params.node_plan(sc, 'lockstep', tmp_path / 'bag'):
@@ -415,7 +415,7 @@ def test_bad_override_exits_2(launcher, domain_id):
 # formation-run with one thing broken on purpose, from a wrapper that patches the plan
 _WRAPPER = """
 import sys
-from formation_control.core import node_params
+from formation_control.formation import node_params
 from formation_control.orchestration import orchestrator
 {patch}
 sys.argv[0] = 'formation-run'

@@ -23,37 +23,20 @@ PACKAGES = ('formation_control', 'sim_nodes')
 # __init__.py: SOURCE_ROOT) is below every layer.
 LAYERS = {'core': set()}
 LAYERS['controllers'] = {'core'}
+LAYERS['plants'] = {'core'}
+LAYERS['formation'] = {'core', 'controllers', 'plants'}
 LAYERS['bag'] = {'core'}
 LAYERS['ros'] = {'core', 'controllers', 'bag'}
-LAYERS['nodes'] = LAYERS['ros'] | {'ros'}
-LAYERS['sim_nodes'] = LAYERS['ros'] | {'ros'}
-LAYERS['analysis'] = {'core', 'controllers', 'bag'}
+LAYERS['nodes'] = LAYERS['ros'] | {'ros', 'formation', 'plants'}
+LAYERS['sim_nodes'] = LAYERS['nodes']
+LAYERS['analysis'] = {'core', 'controllers', 'bag', 'formation', 'plants'}
 LAYERS['orchestration'] = LAYERS['nodes'] | {'analysis'}
 LAYERS['bench'] = LAYERS['nodes'] | {'analysis', 'sim_nodes'}
 LAYERS['cli'] = LAYERS['bench'] | {'bench', 'orchestration', 'nodes'}
 ROOT_LAYER = ''
 
 # (importing module, imported module): why it is still there
-KNOWN_OUTWARD = {
-    ('formation_control.core.scenario', 'formation_control.controllers'):
-        'a scenario is validated against the controller registry (types and gains)',
-    ('formation_control.core.scenario_overrides', 'formation_control.controllers'):
-        '--controller is checked against the controller registry, as the scenario is',
-    ('formation_control.core.node_params', 'formation_control.controllers'):
-        "a follower's parameters are its controller type's gains",
-    ('formation_control.core.closed_loop', 'formation_control.controllers'):
-        'the offline loop runs the controllers',
-    ('formation_control.core.closed_loop', 'sim_nodes.unicycle'):
-        "the offline loop steps the simulator's robot model",
-    ('formation_control.core.closed_loop', 'sim_nodes.base_guard'):
-        "the offline loop applies the simulator's base limits",
-    ('formation_control.core.closed_loop', 'sim_nodes.mujoco_base'):
-        'the offline loop steps the MuJoCo base model',
-    ('formation_control.core.scenario', 'sim_nodes.mujoco_base'):
-        "a scenario's MuJoCo base geometry is checked by the model that uses it",
-    ('formation_control.analysis.offline_bag', 'sim_nodes.unicycle'):
-        "offline odometry is the simulator's (odom_fields)",
-}
+KNOWN_OUTWARD = {}
 
 
 def module_name(path):
@@ -216,6 +199,6 @@ def test_imports_are_resolved_to_modules(tmp_path):
 
 @pytest.mark.parametrize('module, layer', [('formation_control', ''),
                                            ('formation_control.bag.cdr', 'bag'),
-                                           ('sim_nodes.unicycle', 'sim_nodes')])
+                                           ('sim_nodes.simulator_node', 'sim_nodes')])
 def test_layer_of(module, layer):
     assert layer_of(module) == layer

@@ -1,9 +1,9 @@
 """mujoco_sim: the MuJoCo bases against physics a reader can check, and the node's protocol.
 
-Physics (in-process, sim_nodes.mujoco_base): equal wheel speeds ω_w drive a straight line at
-v = r ω_w; opposite speeds ±ω_w turn in place at 2 r ω_w / b; a wheel torque limit τ caps the
-acceleration at a = 2 τ / (r (m + m_w)) (m the robot's mass, m_w one wheel's: the two wheels'
-spin inertia ½ m_w r² each adds m_w to the mass the torques accelerate).
+Physics (in-process, formation_control.plants.mujoco_base): equal wheel speeds ω_w drive a
+straight line at v = r ω_w; opposite speeds ±ω_w turn in place at 2 r ω_w / b; a wheel torque
+limit τ caps the acceleration at a = 2 τ / (r (m + m_w)) (m the robot's mass, m_w one wheel's:
+the two wheels' spin inertia ½ m_w r² each adds m_w to the mass the torques accelerate).
 
 Node (DDS, child process): a lockstep run with TwistStamped commands reproduces the same
 physics stepped in-process bit for bit; non-finite and wrong-frame commands are refused (the
@@ -17,7 +17,7 @@ import pytest
 
 pytest.importorskip('mujoco')
 
-from sim_nodes.mujoco_base import DEFAULTS, MujocoBase, wheel_speeds  # noqa: E402
+from formation_control.plants.mujoco_base import DEFAULTS, MujocoBase, wheel_speeds  # noqa: E402
 
 R, B = DEFAULTS['wheel_radius'], DEFAULTS['wheel_separation']
 T = 0.01
@@ -74,7 +74,7 @@ def test_torque_limit_caps_the_acceleration(tau):
 
 
 def test_disturbance_pushes_the_base_with_m_pi():
-    from sim_nodes.unicycle import Disturbance
+    from formation_control.plants.unicycle import Disturbance
     robot = MujocoBase(disturbance=Disturbance(offset=(0.0, 0.3, 0.0)))
     states = drive(robot, (0.0, 0.0), 0.5)
     # the wheels hold v = 0 along the heading (x); sideways only friction resists: it stays
@@ -97,7 +97,7 @@ rclpy = pytest.importorskip('rclpy')
 from geometry_msgs.msg import TwistStamped  # noqa: E402
 
 
-from sim_nodes.unicycle import odom_fields  # noqa: E402
+from formation_control.plants.unicycle import odom_fields  # noqa: E402
 
 from support.sim import OdomLog, QOS, start_sim, wait_matched  # noqa: E402
 

@@ -27,8 +27,8 @@ from std_msgs.msg import Float64  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
 
 from sim_nodes.sim_messages import parse_accel, SimRobot  # noqa: E402
-from sim_nodes.unicycle import (Disturbance, draw_fluctuation, odom_fields,  # noqa: E402
-                                UnicycleRobot)
+from formation_control.plants.unicycle import (  # noqa: E402
+    Disturbance, draw_fluctuation, odom_fields, UnicycleRobot)
 
 from support.sim import fields_of, NS, OdomLog, QOS, stamp_ns, wait_matched  # noqa: E402
 

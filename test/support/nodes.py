@@ -23,12 +23,12 @@ from rclpy.experimental import EventsExecutor  # noqa: E402
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile  # noqa: E402
 from rclpy.qos import ReliabilityPolicy  # noqa: E402
 
-from formation_control.core.closed_loop import build_trajectory  # noqa: E402
+from formation_control.formation.closed_loop import build_trajectory  # noqa: E402
 from formation_control.controllers import make_controller  # noqa: E402
 from formation_control.core.follower import Follower  # noqa: E402
 from formation_control.core.geometry import place_follower, RobotMeasurement  # noqa: E402
 from formation_control.core.trajectories import LeaderController  # noqa: E402
-from sim_nodes.unicycle import odom_fields, UnicycleRobot  # noqa: E402
+from formation_control.plants.unicycle import odom_fields, UnicycleRobot  # noqa: E402
 from support.paths import ROOT  # noqa: E402
 from support.runs import UDP_ONLY  # noqa: E402
 

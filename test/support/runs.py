@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from formation_control.core import closed_loop
+from formation_control.formation import closed_loop
 from formation_control.orchestration import host_plan
 
 from support.metrics import assert_metrics_equal

@@ -47,8 +47,8 @@ from rcl_interfaces.srv import GetParameters, SetParameters  # noqa: E402
 from formation_control.bench import load_test  # noqa: E402
 from formation_control.analysis import runs as run_analysis  # noqa: E402
 from formation_control.bag import open_bag  # noqa: E402
-from formation_control.core.scenario import load_scenario  # noqa: E402
-from sim_nodes.unicycle import odom_fields  # noqa: E402
+from formation_control.formation.scenario import load_scenario  # noqa: E402
+from formation_control.plants.unicycle import odom_fields  # noqa: E402
 
 from support.paths import PAPER  # noqa: E402
 from support.runs import (assert_completed, assert_nothing_left, Orchestrator,  # noqa: E402
@@ -631,7 +631,7 @@ def test_malformed_scenarios_exit_2_naming_the_key_and_start_nothing(tmp_path, d
 
 def test_limits_clip_are_recorded_and_the_paper_scenario_still_converges(launcher, tmp_path,
                                                                          domain_id):
-    from formation_control.core import closed_loop
+    from formation_control.formation import closed_loop
     a_max, beta_max = 2.0, 20.0
     limits = f'    limits: {{a_max: {a_max}, beta_max: {beta_max}}}\n'
     scenario = realtime_scenario(tmp_path, 'limits', [

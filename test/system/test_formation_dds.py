@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import yaml
 
-from formation_control.core.scenario import load_scenario
+from formation_control.formation.scenario import load_scenario
 
 from support.runs import run_and_offline
 

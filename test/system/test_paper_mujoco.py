@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 import yaml
 
-from formation_control.core import closed_loop
-from formation_control.core.scenario import load_scenario
+from formation_control.formation import closed_loop
+from formation_control.formation.scenario import load_scenario
 
 from support.runs import run_and_offline
 

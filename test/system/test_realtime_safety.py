@@ -27,9 +27,9 @@ import pytest
 
 from formation_control.core import limits
 from formation_control.core.observer import SampledNDOB
-from formation_control.core.scenario import parse_scenario, ScenarioError
-from sim_nodes.base_guard import BaseGuard
-from sim_nodes.unicycle import odom_fields, UnicycleRobot
+from formation_control.formation.scenario import parse_scenario, ScenarioError
+from formation_control.plants.base_guard import BaseGuard
+from formation_control.plants.unicycle import odom_fields, UnicycleRobot
 
 SOAK = pytest.mark.skipif(not os.environ.get('FORMATION_SOAK'),
                           reason='long soak: set FORMATION_SOAK=1')
@@ -127,7 +127,7 @@ def test_default_limits_follow_from_the_robot_and_the_paper_peaks_fit():
         assert spec.body.a_max == 2.0 / 0.1 and spec.body.beta_max == 20.0 / 0.05
         assert spec.body.omega_max == 2.0 / 0.05
     # the paper's lockstep peaks (closed_loop; all laws) stay inside the defaults
-    from formation_control.core.closed_loop import simulate
+    from formation_control.formation.closed_loop import simulate
     from formation_control.controllers import CONTROLLERS
     for kind in CONTROLLERS:
         run = simulate(sc.with_controller(kind), steps=1000)
@@ -142,7 +142,7 @@ def test_default_limits_follow_from_the_robot_and_the_paper_peaks_fit():
 def test_lateral_friction_damps_the_slip_at_the_rate_slip_damping():
     # no command, no disturbance: eq. (2) keeps v⊥ for ever, the friction decays it as
     # v⊥(t) = v⊥(0) exp(−c t); a constant sideways push π⊥ settles it at v⊥ = π⊥ / c
-    from sim_nodes.unicycle import Disturbance
+    from formation_control.plants.unicycle import Disturbance
     c, t_end = 2.0, 1.0
     free = UnicycleRobot(0.0, 0.0, 0.3, v=0.2, v_lat=0.1)
     damped = UnicycleRobot(0.0, 0.0, 0.3, v=0.2, v_lat=0.1, slip_damping=c)
@@ -168,7 +168,7 @@ def test_paper_followers_beyond_30_s_turn_round_without_lateral_friction(damping
     # friction: v⊥ integrates the paper's sideways disturbance, the followers turn round
     # and robot2's and robot3's bodies touch, offline, so with no load at all. With
     # c = 2 /s the slip is bounded by max|π⊥| / c = 0.14 m/s and neither happens.
-    from formation_control.core.closed_loop import simulate
+    from formation_control.formation.closed_loop import simulate
     data = dict(_paper_data(), duration=60.0)
     if damping:
         data['slip_damping'] = damping
@@ -204,7 +204,7 @@ def _late_slow_loop(sc, period, latency, seconds):
     dt = ``period``, and each command reaches the base ``latency`` s late (the previous one
     is applied until then), as in a realtime run whose follower steps every other tick.
     """
-    from formation_control.core import closed_loop as cl
+    from formation_control.formation import closed_loop as cl
     names = list(sc.robots)
     robots = {n: cl.build_robot(sc, n) for n in names}
     guards = {n: BaseGuard(robots[n], sc.robots[n].body) for n in names}
@@ -401,8 +401,8 @@ def _busy_cores(n=2):
 
 def _offline_contact(scenario, duration):
     """Return the offline loop's closest approach of robot centres and the bodies' sum (m)."""
-    from formation_control.core.closed_loop import min_distance, simulate
-    from formation_control.core.scenario import load_scenario
+    from formation_control.formation.closed_loop import min_distance, simulate
+    from formation_control.formation.scenario import load_scenario
     sc = load_scenario(scenario)
     sc.duration = float(duration)
     return min_distance(simulate(sc)), 2 * limits.DEFAULT_BODY_RADIUS

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from formation_control.core.scenario import load_scenario
+from formation_control.formation.scenario import load_scenario
 
 from support.runs import run_and_offline
 

@@ -10,7 +10,7 @@ import pytest
 import yaml
 
 from formation_control.core.geometry import FormationState, RobotMeasurement
-from formation_control.core.scenario import load_scenario, parse_scenario, ScenarioError
+from formation_control.formation.scenario import load_scenario, parse_scenario, ScenarioError
 
 from support.scenarios import MALFORMED, mutate
 

@@ -28,7 +28,7 @@ import math
 import mujoco
 import numpy as np
 
-from sim_nodes.unicycle import Disturbance
+from formation_control.plants.unicycle import Disturbance
 
 # A small research base (TurtleBot 3 class, stiffer motors) that drives the paper's
 # 0.5 m/s, 1 rad/s circle: wheel speeds up to (0.5 + 0.08)/0.033 ≈ 18 rad/s.

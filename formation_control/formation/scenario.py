@@ -41,7 +41,7 @@ before anything starts. Angles may be written as numbers or as simple expression
 Plants (doc/real_bases.md): ``plant: unicycle`` (default, unicycle_sim) or ``plant: mujoco``
 (mujoco_sim: every robot a MuJoCo differential-drive base taking velocity commands, its
 ``command_interface`` twist_stamped unless given) with ``base: {wheel_radius: 0.033, ...}``
-(sim_nodes.mujoco_base.DEFAULTS) and ``physics_step: 0.0005`` (s).
+(formation_control.plants.mujoco_base.DEFAULTS) and ``physics_step: 0.0005`` (s).
 
 
 Optional hosts (formation_control.orchestration.hosts, doc/hosts.md): ``host: NAME`` per
@@ -192,7 +192,7 @@ class Scenario:
         self.world_frame = 'world'
         self.velocity_lag = 0.0       # s, first-order lag of velocity-commanded bases
         self.plant = 'unicycle'       # unicycle (unicycle_sim) | mujoco (mujoco_sim)
-        self.base = {}                # mujoco: base geometry (sim_nodes.mujoco_base.DEFAULTS)
+        self.base = {}                # mujoco: base geometry (plants.mujoco_base.DEFAULTS)
         self.physics_step = 0.0005    # mujoco: MuJoCo's timestep (s)
         self.odom_frames = {}         # frame -> (x, y, theta) in world_frame (real robots)
         self.controllers = {}
@@ -570,7 +570,7 @@ def _parse_plant(sc, data):
     if sc.plant != 'mujoco':
         return
     base = _mapping(data.get('base', {}) or {}, 'base')
-    from sim_nodes.mujoco_base import check_geometry
+    from formation_control.plants.mujoco_base import check_geometry
     try:
         geometry = check_geometry(base)
     except ValueError as exc:

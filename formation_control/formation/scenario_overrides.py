@@ -7,7 +7,7 @@ from typing import Any, Dict, Optional, Tuple, Union
 import yaml
 
 from formation_control.controllers import CONTROLLERS
-from formation_control.core.scenario import load_scenario, parse_scenario, Scenario, \
+from formation_control.formation.scenario import load_scenario, parse_scenario, Scenario, \
     ScenarioError
 
 __all__ = ['effective_scenario', 'scenario_file_text']

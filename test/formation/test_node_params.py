@@ -12,9 +12,9 @@ import random
 import pytest
 import yaml
 
-from formation_control.core import node_params
+from formation_control.formation import node_params
 from formation_control.controllers import CONTROLLERS
-from formation_control.core.scenario import load_scenario, parse_scenario
+from formation_control.formation.scenario import load_scenario, parse_scenario
 from formation_control.core.trajectories import LeaderController
 
 ROOT = Path(__file__).resolve().parents[2]

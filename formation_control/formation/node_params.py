@@ -4,7 +4,7 @@
 ``leader_trajectory`` per leader, one ``follower_controller`` per follower and the recorder —
 each with its module, namespace and ROS parameters (the node contract's names). The parameter
 values are the scenario's own floats, untouched, so a lockstep run computes exactly what the
-offline loop (formation_control.core.closed_loop) computes.
+offline loop (formation_control.formation.closed_loop) computes.
 
 ``params_file_text(params)`` renders one ROS 2 parameters file keyed ``/**:`` (it applies to
 the node whatever its namespace). Floats are written with ``repr`` — the shortest text that
@@ -25,7 +25,7 @@ from formation_control.core.trajectories import LeaderController, TRAJECTORIES
 from formation_control.core.interfaces import MODES
 
 if TYPE_CHECKING:
-    from formation_control.core.scenario import Scenario
+    from formation_control.formation.scenario import Scenario
 
 Params = Dict[str, Any]     # ROS parameter name -> value (bool, int, float, str or a list)
 

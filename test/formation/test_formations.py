@@ -11,8 +11,8 @@ import os
 import numpy as np
 import pytest
 
-from formation_control.core.closed_loop import min_distance, simulate
-from formation_control.core.scenario import load_scenario
+from formation_control.formation.closed_loop import min_distance, simulate
+from formation_control.formation.scenario import load_scenario
 
 SCENARIOS = os.path.join(os.path.dirname(__file__), '..', '..', 'config', 'scenarios')
 DIAMETER = 0.1

@@ -9,7 +9,8 @@ Each control step n (t_n = n T, T the control period) does what the nodes do ove
 2. leaders compute their command from their trajectory, followers from their leader's and
    their own measurement;
 3. every robot is integrated over [t_n, t_n + T] with RK4, its command held, through its
-   base (``sim_nodes.base_guard``: the command clipped to the body's limits, the top speeds),
+   base (``formation_control.plants.base_guard``: the command clipped to the body's limits,
+   the top speeds),
    as the simulator node does.
 
 A robot with a velocity ``command_interface`` (twist_stamped, twist) is a kinematic base
@@ -33,11 +34,11 @@ from formation_control.core.geometry import RobotMeasurement
 from formation_control.core.metrics import follower_metrics
 from formation_control.core.trajectories import LeaderController, TRAJECTORIES
 from formation_control.core.velocity_command import VELOCITY_INTERFACES, VelocityIntegrator
-from sim_nodes.base_guard import BaseGuard
-from sim_nodes.unicycle import Disturbance, draw_fluctuation, UnicycleRobot
+from formation_control.plants.base_guard import BaseGuard
+from formation_control.plants.unicycle import Disturbance, draw_fluctuation, UnicycleRobot
 
 if TYPE_CHECKING:     # core.scenario imports this module's builders lazily: no import cycle
-    from formation_control.core.scenario import Scenario
+    from formation_control.formation.scenario import Scenario
 
 
 def build_robot(scenario: 'Scenario', name: str):
@@ -53,7 +54,7 @@ def build_robot(scenario: 'Scenario', name: str):
     d = spec.disturbance
     x, y, th = spec.pose
     if getattr(scenario, 'plant', 'unicycle') == 'mujoco':
-        from sim_nodes.mujoco_base import MujocoBase
+        from formation_control.plants.mujoco_base import MujocoBase
         return MujocoBase(x, y, th, v=spec.velocity[0], omega=spec.velocity[1],
                           geometry=scenario.base,
                           disturbance=Disturbance(d['amplitude'], d['frequency'], d['phase'],
@@ -326,8 +327,8 @@ def main(argv=None):
     import argparse
     import sys
 
-    from formation_control.core.scenario import load_scenario, ScenarioError
-    parser = argparse.ArgumentParser(prog='python -m formation_control.core.closed_loop',
+    from formation_control.formation.scenario import load_scenario, ScenarioError
+    parser = argparse.ArgumentParser(prog='python -m formation_control.formation.closed_loop',
                                      description='Run a scenario in the offline closed loop.')
     parser.add_argument('scenario')
     args = parser.parse_args(argv)
