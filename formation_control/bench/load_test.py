@@ -17,7 +17,8 @@ this process (what the machine's pauses alone cost), the run's CPU use and
 the formation's errors over the last third.
 
 Exit code 0 when every topic of every publisher is in the bag complete, 1 otherwise (or when
-the run failed), 2 on a bad command line.
+the run failed), 2 on a bad command line or when formation-run refused its input (one line
+naming formation-run's reason, no traceback).
 """
 
 import argparse
@@ -35,6 +36,19 @@ import yaml
 
 from formation_control import SOURCE_ROOT
 from formation_control.ros import exit_report
+
+
+class LoadTestError(Exception):
+    """formation-run refused the load scenario or ended without a run to compare."""
+
+    def __init__(self, exit_code, line):
+        super().__init__(f'formation-run exited {exit_code} without a run to compare: {line}')
+        self.exit_code = exit_code
+
+
+def _last_line(text):
+    lines = [line.strip() for line in (text or '').splitlines() if line.strip()]
+    return lines[-1] if lines else ''
 
 
 def scenario_data(followers=10, duration=60.0, period=0.01, controller='smooth_dit_smc_ndob',
@@ -143,7 +157,11 @@ def run(followers=10, duration=60.0, period=0.01, out=None, domain_id=None, quie
         stop.set()
         thread.join()
     cpu1, wall1 = _cpu_seconds(), time.monotonic()
-    runs = sorted(p for p in (work / 'runs').iterdir() if p.is_dir())
+    runs = sorted(p for p in (work / 'runs').glob('*') if p.is_dir())
+    if proc.returncode == 2 or not runs or not (runs[-1] / 'metrics.json').exists():
+        # formation-run refused its input (exit 2: one line on stderr) or wrote no run
+        raise LoadTestError(proc.returncode, _last_line(stderr) or _last_line(stdout)
+                            or 'no output')
     run_dir = runs[-1]
     published = published_counts(run_dir / 'logs')
     recorded, truncated = bag_counts(run_dir / 'bag')
@@ -234,8 +252,12 @@ def main(argv=None):
     if args.followers < 1 or not args.duration > 0 or not args.period > 0:
         parser.error('--followers, --duration and --period must be positive')
     limits = (args.a_max or math.inf, args.beta_max or math.inf)
-    result = run(args.followers, args.duration, args.period, args.out, args.domain_id,
-                 controller=args.controller, limits=limits, mode=args.mode)
+    try:
+        result = run(args.followers, args.duration, args.period, args.out, args.domain_id,
+                     controller=args.controller, limits=limits, mode=args.mode)
+    except LoadTestError as exc:
+        print(f'{parser.prog}: error: {exc}', file=sys.stderr)
+        return 2 if exc.exit_code == 2 else 1
     print(format_result(result))
     if result['exit_code'] != 0:
         print(result['stderr'], file=sys.stderr)
