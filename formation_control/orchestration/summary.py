@@ -97,7 +97,7 @@ def report(orch, summary_out=sys.stdout):
                          if p.spec.role == 'follower' and p.starts > 1}
             if None in restarted:       # the followers' shared process was restarted
                 restarted = set(sc.followers)
-            lost, gap_notes = lockstep_gaps(run, sc, restarted, published)
+            lost, gap_notes = lockstep_gaps(run, sc, restarted, published, reports)
             problems.extend(lost)
         elif orch.mode == 'realtime':
             gap_notes = [f'messages lost between the nodes and the recorder on {topic}: '
@@ -144,7 +144,45 @@ def report(orch, summary_out=sys.stdout):
 SERIES_KEYS = ('e_l', 'e_psi', 'l', 'psi', 's_l', 's_psi', 'dhat_l', 'dhat_psi', 'a', 'beta')
 
 
-def lockstep_gaps(run, sc, restarted=(), published=None):
+def steps_not_run(missing, expected, sim_steps, braked):
+    """Split a follower's ``missing`` control steps by why they did not run.
+
+    In lockstep the simulator completes a step only when every follower answered it or
+    stayed silent past its resends (formation_control.nodes: it then holds the last command),
+    and a follower answers a step with a controller step (whose formation topics are in the
+    bag) or a braking command (none). So of the ``expected`` steps:
+    interrupted = expected - sim_steps (the run ended before the simulator reached them),
+    braked = the follower's braking commands (at most what is left), stalled = the rest
+    (steps the simulator completed without this follower's answer).
+
+    Args:
+        missing: steps of ``expected`` without a complete record in the bag.
+        expected: the scenario's steps (duration / control_period).
+        sim_steps: steps the simulator completed (its exit report's ``steps``; None: unknown,
+            taken as all of them).
+        braked: the follower's ``braking_commands`` (its exit reports, summed).
+
+    Returns:
+        {'interrupted': int, 'braked': int, 'stalled': int}, summing to ``missing``.
+    """
+    left = max(0, int(missing))
+    interrupted = min(left, max(0, int(expected) - int(sim_steps))) \
+        if sim_steps is not None else 0
+    left -= interrupted
+    braked = min(left, max(0, int(braked)))
+    return {'interrupted': interrupted, 'braked': braked, 'stalled': left - braked}
+
+
+def _braking_commands(reports, name):
+    """Return the braking commands of robot ``name``'s follower over all its exit reports."""
+    total = 0
+    for r in exit_report.of_role(reports or [], 'follower'):
+        if any(t.startswith(f'/{name}/') for t in (r.get('published') or {})):
+            total += int(r.get('braking_commands') or 0)
+    return total
+
+
+def lockstep_gaps(run, sc, restarted=(), published=None, reports=None):
     """Return (problems, notes): a line per follower whose control steps are not all in the bag.
 
     In lockstep every step's command and formation topics exist (the simulator waited for
@@ -155,10 +193,13 @@ def lockstep_gaps(run, sc, restarted=(), published=None):
     formation topics missing, its cmd_accel complete, in 5 of 9 runs of
     test_respawn_keeps_the_run_going). A follower whose node's exit report (``published``:
     {topic: messages}) says every message it published is in the bag lost nothing: its steps
-    did not run (the run was interrupted, the follower braked, the simulator stalled), a note.
+    did not run, a note that counts them per cause (steps_not_run, from the simulator's and
+    the follower's exit ``reports``: interrupted, braked, stalled).
     """
     import numpy as np
     problems, notes = [], []
+    sims = exit_report.of_role(reports or [], 'simulator')
+    sim_steps = sims[-1].get('steps') if sims else None
     for name, series in run.followers.items():
         partial = np.zeros(len(series.t), dtype=bool)
         for key in SERIES_KEYS:
@@ -169,9 +210,11 @@ def lockstep_gaps(run, sc, restarted=(), published=None):
         held = {t: n for t, n in run.topic_counts.items() if t.startswith(f'/{name}/')}
         sent = {t: n for t, n in (published or {}).items() if t.startswith(f'/{name}/')}
         if name not in restarted and sent and not verdict.lost_messages(sent, held):
+            causes = steps_not_run(missing, sc.steps, sim_steps,
+                                   _braking_commands(reports, name))
+            why = ', '.join(f'{n} {cause}' for cause, n in causes.items() if n)
             notes.append(f'{name}: {missing} of the {sc.steps} control steps did not run '
-                         '(interrupted, braked or stalled); every message published is in '
-                         'the bag')
+                         f'({why}); every message published is in the bag')
         elif name in restarted:
             notes.append(f'{name}: {missing} of the {sc.steps} control steps lack data in the '
                          'bag, around its restart (the killed process\'s last step; what the '

@@ -19,6 +19,7 @@ import json
 import math
 import os
 from pathlib import Path
+import re
 import signal
 import threading
 import time
@@ -468,7 +469,13 @@ def test_ctrl_c_stops_the_run_cleanly(launcher, domain_id):
     assert 'interrupted' in err
     # the steps after Ctrl-C did not run; every message published is in the bag: no loss
     assert 'messages lost' not in out + err, out + err
-    assert 'did not run (interrupted, braked or stalled)' in out, out
+    # ... and the summary says why: most of them after the interrupt (the run stopped at ~2 s
+    # of the scenario's 30 s)
+    causes = re.search(r'robot2: (\d+) of the (\d+) control steps did not run \((\d+) '
+                       r'interrupted', out)
+    assert causes is not None, out
+    missing, steps, interrupted = map(int, causes.groups())
+    assert steps / 2 < interrupted <= missing <= steps, out
     assert_nothing_left(orch.out_dir)
     run_dir = orch.run_dir()
     with open_bag(run_dir / 'bag') as bag:
