@@ -14,6 +14,18 @@ import sys
 import pytest
 
 
+def pytest_configure(config):
+    """Give the children the default SIGINT, whatever the suite was started with.
+
+    A shell without job control starts ``cmd &`` with SIGINT ignored, and an ignored signal
+    stays ignored across exec, so formation-run and formation-sweep (which, as they should,
+    leave an inherited SIG_IGN alone) would not see the tests' Ctrl-C. A handled signal is
+    reset to the default at exec: installing Python's own handler here is enough.
+    """
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
 @pytest.fixture
 def launcher(tmp_path):
     from support.runs import Orchestrator
