@@ -609,12 +609,18 @@ def test_malformed_scenarios_exit_2_naming_the_key_and_start_nothing(tmp_path, d
     out_dir = tmp_path / 'runs'
     marker = tmp_path / 'started.txt'
     env = run_env(FAULT_MARKER=str(marker))
-    procs = [(subprocess.Popen([sys.executable, '-c', _NO_PROCESS, str(path), '--out',
-                                str(out_dir), '--domain-id', str(domain_id)], env=env, text=True,
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE), path, key)
-             for path, key in files]
-    for proc, path, key in procs:
-        out, err = proc.communicate(timeout=60)
+    # as many at once as there are CPUs to run them: started all together on one core, the
+    # last of the ~20 start-ups delayed the first one's exit past any timeout
+    batch = len(os.sched_getaffinity(0))
+    procs = []
+    for start in range(0, len(files), batch):
+        started = [(subprocess.Popen([sys.executable, '-c', _NO_PROCESS, str(path), '--out',
+                                      str(out_dir), '--domain-id', str(domain_id)], env=env,
+                                     text=True, stdout=subprocess.PIPE,
+                                     stderr=subprocess.PIPE), path, key)
+                   for path, key in files[start:start + batch]]
+        procs += [(proc, path, key, proc.communicate(timeout=60)) for proc, path, key in started]
+    for proc, path, key, (out, err) in procs:
         lines = err.strip().splitlines()
         assert proc.returncode == 2, (path.name, proc.returncode, err)
         assert len(lines) == 1 and lines[0].startswith('formation-run: error: '), (path, err)
