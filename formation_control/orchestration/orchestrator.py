@@ -2,6 +2,7 @@
 
     formation-run SCENARIO [--mode lockstep|realtime] [--duration S] [--out DIR]
                   [--domain-id N] [--controller NAME] [--quiet] [--offline]
+                  [--no-priority]
 
 (``--offline``: the closed loop in this process, no nodes nor DDS, the same run directory;
 formation_control.orchestration.offline_run.)
@@ -21,7 +22,9 @@ formation_control.orchestration.offline_run.)
    (autostart off), one leader_trajectory per leader, one follower_controller per follower and
    the recorder. The run is isolated: its own ROS_DOMAIN_ID (given, else $ROS_DOMAIN_ID, else
    the first free one from a pid-derived start; orchestration.domains: one run per domain)
-   and ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST by default.
+   and ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST by default. In realtime the simulator, leaders,
+   followers and recorder start at niceness -10 (formation_control.orchestration.priority;
+   one warning line when the OS refuses it, the run goes on; ``--no-priority``: none).
 4. Waits, from its own rclpy node, until the graph is connected (every expected publisher and
    subscription on every topic, the recorder on all of them, the start service), then calls
    ``/unicycle_sim/start`` until the simulator's writers have matched every subscription.
@@ -55,6 +58,7 @@ from formation_control.orchestration import hosts
 from formation_control.orchestration import capacity
 from formation_control.orchestration import domains
 from formation_control.orchestration import graph_watch
+from formation_control.orchestration import priority
 from formation_control.orchestration import staged_stop
 from formation_control.orchestration import stop_signals
 from formation_control.controllers import CONTROLLERS
@@ -154,6 +158,11 @@ def build_parser():
                         help='run the closed loop in this process without DDS (no nodes): '
                              'the same run directory, bag topics and metrics as a lockstep '
                              'run (orchestration.offline_run); DDS options are ignored')
+    parser.add_argument('--no-priority', action='store_true',
+                        help='start every node at the normal CPU priority (default: in '
+                             'realtime the simulator, leaders, followers and recorder run at '
+                             f'niceness {priority.REALTIME_NICENESS}, in lockstep the recorder, '
+                             'when the OS permits)')
     parser.add_argument('--followers-in-one-process', action='store_true',
                         help='host every follower_controller in one process (follower_controller '
                              '--robots: one executor, one DDS participant)')
@@ -211,12 +220,6 @@ class Progress:
         print(f'{PROG}: {text}', file=sys.stderr, flush=True)
 
 
-# The recorder must keep up with the lockstep loop (its subscriptions and the publishers hold
-# 20000 messages per topic, recorder.RECORD_DEPTH): when the CPU is short it goes first, if
-# permitted.
-RECORDER_NICENESS = -10
-
-
 class Orchestrator:
     """One formation run (see the module docstring)."""
 
@@ -241,6 +244,7 @@ class Orchestrator:
         self.network = None        # orchestration.hosts.Placement of a multi-host run
         self.failed_node = None    # {'node', 'fqn', 'role', 'exit', 'phase', 't', ...}
         self.unsafe = []           # why the run was unsafe (analysis.verdict): exit EXIT_UNSAFE
+        self.niceness = {}         # {label: niceness} each node started at (from /proc)
 
     # -- set-up ----------------------------------------------------------------------------
     def prepare(self):
@@ -274,11 +278,12 @@ class Orchestrator:
             proc = NodeProcess(spec, node_command(spec, params_path),
                                self.run_dir / 'logs' / f'{spec.label}.log', env,
                                str(self.run_dir))
-            if spec.role == 'recorder':
-                proc.niceness = RECORDER_NICENESS
             self.procs.append(proc)
         if getattr(self.args, 'followers_in_one_process', False):
             self.procs = group_followers(self.procs, self.run_dir, env)
+        raise_priority = not getattr(self.args, 'no_priority', False)
+        for proc in self.procs:
+            proc.niceness = priority.target_niceness(proc.spec.role, self.mode, raise_priority)
         try:
             self.network = hosts.place(self, NodeProcess)   # hosts: namespaces, UDP, discovery
         except hosts.HostError as exc:
@@ -474,6 +479,10 @@ class Orchestrator:
         try:
             for proc in self.procs:
                 proc.start()
+            self.niceness = priority.applied(self.procs)
+            refused = priority.shortfall(self.procs, self.niceness)
+            if refused:
+                self.progress.say(refused)
             self.monitor = Monitor(self.scenario, self.plan, self.mode, self.domain_id)
             self.graph_watch = graph_watch.GraphWatch(
                 self.monitor.node, self.plan, self.scenario,

@@ -7,6 +7,8 @@ import signal
 import subprocess
 import time
 
+from formation_control.orchestration import priority
+
 
 STOP_TIMEOUTS = (10.0, 3.0, 2.0)          # SIGINT (nodes flush up to 5 s), SIGTERM, SIGKILL waits
 
@@ -53,7 +55,7 @@ class NodeProcess:
         self.respawn_at = None     # monotonic time of a pending respawn
         self.stop_code = None      # exit code of the final stop
         self.stop_signal = None    # strongest signal the final stop needed
-        self.niceness = 0          # added to the orchestrator's niceness (os.nice)
+        self.niceness = None       # niceness to start at (priority.apply), None: the parent's
 
     @property
     def label(self):
@@ -122,7 +124,7 @@ def _child_setup(niceness):
 
     PR_SET_PDEATHSIG (Linux, best effort): the child gets SIGTERM if the orchestrator dies,
     so even a SIGKILLed orchestrator leaves no node behind (SIGTERM stops a node cleanly).
-    A niceness the user may not set (a negative one without privileges) is skipped.
+    A niceness the user may not set is skipped (priority.apply: as near as permitted).
     """
     def setup():
         try:
@@ -130,11 +132,7 @@ def _child_setup(niceness):
             ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM))
         except (OSError, AttributeError):
             pass
-        if niceness:
-            try:
-                os.nice(niceness)
-            except OSError:
-                pass
+        priority.apply(niceness)
     return setup
 
 

@@ -8,6 +8,7 @@ import sys
 from formation_control.ros import exit_report
 from formation_control.analysis import verdict
 from formation_control.orchestration import host_report
+from formation_control.orchestration import priority
 from formation_control.orchestration.processes import log_tail
 
 
@@ -126,6 +127,9 @@ def report(orch, summary_out=sys.stdout):
             missed = sim.get('missed_steps')
             lines.append('missed lockstep steps: '
                          + (str(missed) if missed is not None else 'not reported'))
+        niceness = priority.describe(getattr(orch, 'niceness', {}))
+        if niceness:
+            lines.append(niceness)
         lines.extend(gap_notes)
         print('\n'.join(lines), file=summary_out)
     host_report.report(orch, run, result, summary_out)
@@ -185,7 +189,7 @@ def lockstep_gaps(run, sc, restarted=(), published=None):
 def write_metrics_json(orch, result):
     """Write the run's metrics.json (non-finite numbers as null)."""
     base = {'scenario': orch.scenario.name, 'mode': orch.mode, 'run_dir': str(orch.run_dir),
-            'bag': str(orch.bag_dir)}
+            'bag': str(orch.bag_dir), 'niceness': getattr(orch, 'niceness', {})}
     base.update(result)
     path = orch.run_dir / 'metrics.json'
     tmp = path.with_name(path.name + '.tmp')
