@@ -481,7 +481,8 @@ class Orchestrator:
                 proc.start()
             self.niceness = priority.applied(self.procs)
             refused = priority.shortfall(self.procs, self.niceness)
-            if refused:
+            # lockstep: as before, silent (only its recorder is raised; metrics.json says it)
+            if refused and self.mode == 'realtime':
                 self.progress.say(refused)
             self.monitor = Monitor(self.scenario, self.plan, self.mode, self.domain_id)
             self.graph_watch = graph_watch.GraphWatch(

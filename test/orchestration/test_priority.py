@@ -6,6 +6,7 @@
 * Without CAP_SYS_NICE (``setpriv`` drops it, as on a user's machine) the run goes on at the
   normal priority and says so in exactly one line; under RLIMIT_NICE 25 a node gets the −5
   the limit allows (where the test may set that limit).
+* Lockstep raises only the recorder, and a refusal there is silent (as before).
 * Which roles are raised in which mode, and ``--no-priority``.
 """
 
@@ -141,3 +142,19 @@ def test_refused_priority_is_one_line_and_the_run_goes_on(launcher, domain_id):
     metrics = json.loads((orch.run_dir() / 'metrics.json').read_text())
     assert metrics['niceness'] == {label: normal for label in PAPER_NODES}
     assert_nothing_left(orch.out_dir)
+
+
+@pytest.mark.skipif(not _can_drop_sys_nice() or not _may_raise_priority(),
+                    reason='needs root and setpriv')
+@pytest.mark.parametrize('refused', [False, True])
+def test_lockstep_raises_only_the_recorder_and_a_refusal_stays_silent(launcher, domain_id,
+                                                                      refused):
+    normal = os.getpriority(os.PRIO_PROCESS, 0)
+    orch = launcher([PAPER, '--duration', 1, '--domain-id', domain_id, '--quiet'],
+                    wrapper=SETPRIV_WRAPPER if refused else None)
+    code, out, err = orch.wait(timeout=120)
+    assert code == 0, f'{out}\n{err}'
+    assert 'CPU priority' not in err, err
+    metrics = json.loads((orch.run_dir() / 'metrics.json').read_text())
+    assert metrics['niceness'] == dict({label: normal for label in PAPER_NODES},
+                                       recorder=normal if refused else -10)
