@@ -71,23 +71,27 @@ class GraphWatch:
         if now < self.next_check:
             return None
         self.next_check = now + PERIOD
-        return self.command_problem(tolerated) or self.node_problem(tolerated)
+        return self.command_problem(tolerated, now) or self.node_problem(tolerated)
 
-    def command_problem(self, tolerated: Collection[str] = ()) -> Optional[str]:
+    def command_problem(self, tolerated: Collection[str] = (), now: Optional[float] = None
+                        ) -> Optional[str]:
         """Return the first foreign or duplicate publisher on a robot's command topic."""
+        now = time.monotonic() if now is None else now
         for topic, robot in self.command_topics.items():
             infos = self.node.get_publishers_info_by_topic(topic)
-            if not infos:
-                continue
             names = [_fqn(i.node_name, i.node_namespace) for i in infos]
             own = self.controller.get(robot)
             foreign = [n for n in names if n != own]
             if foreign and all(UNKNOWN_NODE_NAME in n for n in foreign):
-                # the endpoint is discovered before its node's name: wait a little for the
-                # name, which the message should give
-                first = self.unnamed.setdefault(topic, time.monotonic())
-                if time.monotonic() - first < NAME_WAIT:
+                # the endpoint is discovered before its node's name (at the start, and again
+                # when a controller is respawned): wait a little for the name
+                first = self.unnamed.setdefault(topic, now)
+                if now - first < NAME_WAIT:
                     continue
+            else:
+                self.unnamed.pop(topic, None)   # named: the next unnamed one waits afresh
+            if not infos:
+                continue
             if foreign:
                 who = ('a node whose name is not known' if UNKNOWN_NODE_NAME in foreign[0]
                        else foreign[0])

@@ -219,3 +219,45 @@ def test_graph_watch_names_the_run_topics():
     assert not watch.run_topic('/robot22/odom') and not watch.run_topic('/chatter')
     assert set(watch.command_topics) == {'/robot1/cmd_accel', '/robot1/cmd_vel',
                                          '/robot2/cmd_accel', '/robot2/cmd_vel'}
+
+
+class _Graph:
+    """The monitor node's graph view, as GraphWatch reads it: publishers per topic."""
+
+    def __init__(self):
+        self.publishers = {}
+
+    def get_name(self):
+        return 'formation_run_1'
+
+    def get_namespace(self):
+        return '/'
+
+    def get_publishers_info_by_topic(self, topic):
+        from types import SimpleNamespace
+        return [SimpleNamespace(node_name=n.rpartition('/')[2], node_namespace=n.rpartition('/')[0]
+                                or '/') for n in self.publishers.get(topic, [])]
+
+
+def test_a_respawned_controller_discovered_before_its_name_gets_the_same_wait_as_at_start():
+    # an endpoint is discovered before its node's name; the wait for the name (NAME_WAIT)
+    # starts afresh each time, so a controller respawned long after the start is not an
+    # intruder for being unnamed for its first moments, while one that stays unnamed is
+    from types import SimpleNamespace
+    from formation_control.core.interfaces import UNKNOWN_NODE_NAME
+    from formation_control.formation.scenario import load_scenario
+    graph = _Graph()
+    spec = SimpleNamespace(fqn='/robot3/follower_controller', robot='robot3')
+    watch = graph_watch.GraphWatch(graph, [spec], load_scenario(PAPER))
+    topic, unnamed = '/robot3/cmd_accel', f'/{UNKNOWN_NODE_NAME}'
+    graph.publishers[topic] = [unnamed]
+    assert watch.command_problem(now=0.0) is None             # the start: waiting for a name
+    graph.publishers[topic] = [spec.fqn]
+    assert watch.command_problem(now=0.5) is None             # named: the controller
+    graph.publishers[topic] = []                              # killed at 7 s ...
+    assert watch.command_problem(now=7.0) is None
+    graph.publishers[topic] = [unnamed]                       # ... respawned, unnamed at 10 s
+    assert watch.command_problem(now=10.0) is None
+    assert watch.command_problem(now=10.0 + 0.5 * graph_watch.NAME_WAIT) is None
+    problem = watch.command_problem(now=10.0 + graph_watch.NAME_WAIT)
+    assert problem and 'a node whose name is not known' in problem, problem
