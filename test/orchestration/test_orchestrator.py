@@ -374,9 +374,14 @@ def test_realtime_run_holds_its_period_and_converges(launcher, tmp_path, domain_
     assert len(log_times) >= 0.9 * duration / period
     run = run_analysis.load_run(run_dir / 'bag')
     for f, series in run.followers.items():
-        tail = series.t >= series.t[-1] - 2.0
-        assert np.nanmax(np.abs(series.e_l[tail])) < 0.02, f
-        assert np.nanmax(np.abs(series.e_psi[tail])) < 0.1, f
+        # converged at the end (the paper's law holds < 1 mm once settled, at 3.5 s); a load
+        # kick in the last seconds (tens of mm, decaying within ~1 s) is allowed, a follower
+        # that is still off at the end, or ever further than its leader (l_d), is not
+        desired_l = sc.robots[f].desired[0]
+        late, end = series.t >= 4.0, series.t >= series.t[-1] - 0.5
+        assert np.nanmax(np.abs(series.e_l[late])) < desired_l, f
+        assert np.nanmax(np.abs(series.e_l[end])) < 5e-3, f
+        assert np.nanmax(np.abs(series.e_psi[end])) < 0.05, f
     metrics = json.loads((run_dir / 'metrics.json').read_text())
     assert 0.9 < metrics['real_time_factor'] < 1.1
 
