@@ -15,10 +15,15 @@ Time modes (parameter ``mode``):
   its leader's odometry with that stamp (t = stamp_ns / 1e9). A repeated stamp re-publishes
   the cached command; an older stamp, a wrong frame_id or missing leader odometry gives a
   braking command for that stamp (the controller is not stepped).
-* ``realtime``: a timer at ``control_period`` steps the controller with the latest odometry
-  (at most once per own-odometry stamp; otherwise the last command is re-sent). Odometry older
-  than ``odom_timeout``, non-finite, with a stamp going backwards or a wrong frame_id gives
-  ``Follower.brake`` and a throttled warning.
+* ``realtime``: the controller steps when its measurements arrive. A new own stamp that has
+  earned a step (rate limit below) steps at once if the leader's odometry with the same stamp
+  is held (one simulator stamps all robots alike), else when that arrives, else half a period
+  later with the newest leader sample (another source's stamps never match). Rate limit: each
+  own stamp adds its advance over the previous one to a credit capped at 1.5 T; a step needs
+  and spends T, so a flood steps at most once per T on average and never twice on one stamp.
+  A watchdog timer at ``control_period`` brakes (``Follower.brake``, a throttled warning) on
+  odometry older than ``odom_timeout``, non-finite, with a stamp going backwards or a wrong
+  frame_id, and re-sends the last command when a tick passed without a step.
 
 Parameters: doc/follower_controller.md. Bad parameters at start: one
 error line naming the parameter, exit code 2.
@@ -50,6 +55,12 @@ MAX_WAIT_REPEATS = 2
 # realtime: histogram of the control timer's periods, 0.1 ms bins up to 1 s (exit log p50/p99)
 PERIOD_BIN_NS = 100_000
 PERIOD_BINS = 10_000
+# realtime: the step credit (stamp time) is capped at this many control periods: bursts of
+# odometry give at most one extra step, and a stamp jitter of up to half a period costs none
+CREDIT_PERIODS = 1.5
+# realtime: the watchdog re-sends the last command when no step came for 3/2 control periods
+# (the timer and the odometry are two free-running clocks: a later step is no missed one)
+RESEND_PERIODS_X2 = 3
 
 
 def _weighted_percentiles(pairs, fractions):
@@ -166,6 +177,10 @@ class FollowerNode(RobotNode):
         self._lead_behind = None  # lockstep: newest leader odometry behind the last step
         self._own_raw = None      # realtime: newest own odometry bytes, parsed at the next tick
         self._lead_raw = None     # realtime: newest leader odometry bytes, likewise
+        self._own_seen_ns = None  # realtime: newest own stamp the step gate has seen
+        self._credit_ns = 0       # realtime: stamp time earned towards the next step
+        self._pending_ns = None   # realtime: own stamp due a step, waiting for the leader's
+        self._stepped_ns = None   # realtime: monotonic time of the last controller step
         self.saturated = 0        # saturation messages published (= clipped controller steps)
         self._sat_seen = 0        # the controller's saturation_count at the last step
         self._lead_cmd_ns = None  # realtime: monotonic time of the leader's last command
@@ -196,6 +211,9 @@ class FollowerNode(RobotNode):
         self._lead_cmd_sub = None
         if mode == 'realtime':
             self._timer = self.create_timer(self.period_ns / 1e9, self._on_timer)
+            # armed by an own stamp that waits for its leader's: then step without it
+            self._deadline = self.create_timer(self.period_ns / 2e9, self._on_deadline)
+            self._deadline.cancel()
             # the leader's commands tell whether its controller is alive: a robot whose
             # controller has died is not followed (see _on_timer)
             self._lead_cmd_sub = self.create_subscription(
@@ -409,14 +427,49 @@ class FollowerNode(RobotNode):
         self._lead_problem = None if sample.frame_ok else \
             f'leader odometry frame_id {sample.frame_id!r} is not {self.world_frame!r}'
 
-    # A flood costs only these two stores: the bytes are parsed once per control step, the
-    # newest only, so surplus odometry cannot starve the timer (the EventsExecutor runs events
-    # in arrival order; a callback slower than the arrival interval delays the timer unboundedly).
+    # A flood costs a store and a stamp peek per message: the bytes are parsed once per
+    # control step, the newest only, so surplus odometry cannot starve the timer (the
+    # EventsExecutor runs events in arrival order; a callback slower than the arrival
+    # interval delays the timer unboundedly).
     def _keep_own_raw(self, data):
         self._own_raw = data
+        stamp = odometry.peek_stamp(data)
+        seen = self._own_seen_ns
+        if stamp is None or (seen is not None and stamp <= seen) or \
+                limits.stamp_problem(stamp, self.get_clock().now().nanoseconds) is not None:
+            return          # unreadable, repeated, backwards or from the future: the timer's
+        period = self.period_ns
+        self._credit_ns = period if seen is None else \
+            min(self._credit_ns + stamp - seen, int(CREDIT_PERIODS * period))
+        self._own_seen_ns = stamp
+        if self._credit_ns < period:
+            return
+        first = self._pending_ns is None
+        self._pending_ns = stamp
+        lead = self._lead_raw
+        lead_stamp = odometry.peek_stamp(lead) if lead is not None else \
+            (None if self._lead is None else self._lead.stamp_ns)
+        if lead_stamp == stamp:
+            self._step_now()
+        elif first:
+            self._deadline.reset()
 
     def _keep_leader_raw(self, data):
         self._lead_raw = data
+        if self._pending_ns is not None and odometry.peek_stamp(data) == self._pending_ns:
+            self._step_now()
+
+    def _on_deadline(self):
+        self._deadline.cancel()
+        if self._pending_ns is not None:
+            self._step_now()
+
+    def _step_now(self):
+        """Step on the newest odometry now (the pending own stamp's time has come)."""
+        self._deadline.cancel()
+        self._pending_ns = None
+        self._parse_newest()
+        self._control(time.monotonic_ns(), event=True)
 
     def _parse_newest(self):
         own, lead = self._own_raw, self._lead_raw
@@ -434,12 +487,24 @@ class FollowerNode(RobotNode):
         else:
             self._first_tick_ns = tick
         self._tick_ns = tick
+        self._control(tick, event=False)
+
+    def _control(self, tick, event):
+        """Step the controller on the held odometry if it is usable and new, else (timer) brake.
+
+        ``event``: called for a measurement (step or nothing: braking is the watchdog's, so a
+        flood of bad odometry cannot flood the commands); else by the watchdog timer.
+        """
         own = self._own
         if own is None:
+            if event:
+                return
             if self._throttle('wait'):
                 self.get_logger().info(f'waiting for odometry on {self._own_sub.topic_name}')
             return
         now = self.get_clock().now().nanoseconds
+        if event and self._unusable(now, tick, own):
+            return
         if self._brake_if_stale(now, own.stamp_ns, self._own_meas, 'own odometry',
                                 self._own_sub.topic_name):
             return
@@ -464,8 +529,16 @@ class FollowerNode(RobotNode):
         if self._lead_problem is not None:
             self._brake(own.stamp_ns, self._own_meas, self._lead_problem)
             return
+        if not event and (self._pending_ns is not None or own.stamp_ns == self._done_ns or
+                          own.stamp_ns <= (self._own_seen_ns or -1)):
+            # a step is due on the leader's odometry or the deadline, or there is nothing
+            # new the gate has not judged (only stamps it could not peek step on a tick)
+            # no step for 1.5 T (a step missed, not a step late): the last command again
+            if self._pending_ns is None and (self._stepped_ns is None or 2 * (
+                    tick - self._stepped_ns) > RESEND_PERIODS_X2 * self.period_ns):
+                self._republish()
+            return
         if own.stamp_ns == self._done_ns:
-            self._republish()          # no new odometry since the last step
             return
         previous = self._done_ns
         self._done_ns = own.stamp_ns
@@ -477,9 +550,20 @@ class FollowerNode(RobotNode):
             if 0.0 < elapsed <= self._odom_timeout_ns / 1e9:
                 dt = elapsed
         self._step(own.stamp_ns, dt)
+        if event:
+            self._credit_ns -= self.period_ns
+        self._stepped_ns = time.monotonic_ns()
         # odometry stamp (the simulator's system time) to this command, on the system clock
         self._latency[min(max(0, time.time_ns() - own.stamp_ns) // PERIOD_BIN_NS,
                           PERIOD_BINS)] += 1
+
+    def _unusable(self, now, tick, own):
+        """Return True if the watchdog would brake on the held odometry now (no command)."""
+        timeout = self._odom_timeout_ns
+        lead, lead_cmd = self._lead, self._lead_cmd_ns
+        return (now - own.stamp_ns > timeout or self._own_problem is not None or
+                (lead_cmd is not None and tick - lead_cmd > timeout) or lead is None or
+                now - lead.stamp_ns > timeout or self._lead_problem is not None)
 
     # --- parameters --------------------------------------------------------------------------
     def _check_parameter(self, name, value, out):

@@ -23,6 +23,7 @@ from formation_control.ros.qos import (BEST_EFFORT_ODOM_QOS, INPUT_QOS, ODOM_REL
 
 _U32 = {'<': struct.Struct('<I'), '>': struct.Struct('>I')}
 _HEAD = {'<': struct.Struct('<iII'), '>': struct.Struct('>iII')}
+_STAMP = {'<': struct.Struct('<iI'), '>': struct.Struct('>iI')}
 # From pose.pose.position.x: x, y, (z, q_x, q_y), q_z, q_w, (pose covariance 36 d),
 # twist.linear.x, .y, (.z, angular.x, .y), angular.z.
 _ODOM_FIELDS = {'<': struct.Struct('<2d24x2d288x2d24xd'),
@@ -81,6 +82,19 @@ class OdometryReader:
         except Exception as exc:  # noqa: B902 - rclpy raises plain exceptions here
             raise ValueError(f'cannot deserialize Odometry ({exc})') from None
         return sample_from_odometry(msg, self.world_frame)
+
+
+def peek_stamp(data):
+    """Return header.stamp (ns) of serialized Odometry bytes; None if not plain CDR or short.
+
+    One ``struct`` call: cheap enough for every message of a flood (the realtime follower
+    decides on it whether a message is worth parsing).
+    """
+    endian = _ENDIAN.get(bytes(data[0:2]))
+    if endian is None or len(data) < 12:
+        return None
+    sec, nsec = _STAMP[endian].unpack_from(data, 4)
+    return sec * NS_PER_S + nsec
 
 
 def declare_odom_frames(node, world_frame):
