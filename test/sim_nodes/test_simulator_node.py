@@ -228,7 +228,7 @@ def test_lockstep_resends_then_holds_and_rejects_non_finite(tmp_path, sims, ros_
     assert 'non-finite' in out and 'Traceback' not in out
 
 
-def test_lockstep_real_time_factor_three_robots(tmp_path, sims, ros_factory, domain_id):
+def test_lockstep_three_robots_report_their_real_time_factor(tmp_path, sims, ros_factory, domain_id):
     """Three robots at 10 ms with an instant responder (raw odometry, stamp read from CDR)."""
     robots = ['robot1', 'robot2', 'robot3']
     duration, period = 5.0, 0.01
@@ -273,8 +273,10 @@ def test_lockstep_real_time_factor_three_robots(tmp_path, sims, ros_factory, dom
           f'= {rate:.0f} steps/s, real-time factor {rate * period:.1f} (the node reports '
           f'{reported.group(1) if reported else "?"})')
     assert reported, out
-    # The target is >= 20 on an idle machine; this shared machine only guarantees much less.
-    assert rate * period > 2.0
+    # Speed is formation-bench's (its lockstep rows); here the node's own report must agree
+    # with the rate this test measured over the same steps (both time the same run; the node
+    # also counts the first 10 steps and its start-up, hence the factor 2)
+    assert 0.5 < float(reported.group(1)) / (rate * period) < 2.0, (reported.group(1), rate)
 
 
 # --- realtime ---------------------------------------------------------------------------------
