@@ -23,7 +23,7 @@ Time modes (parameter ``mode``):
   and spends T, so a flood steps at most once per T on average and never twice on one stamp.
   A watchdog timer at ``control_period`` brakes (``Follower.brake``, a throttled warning) on
   odometry older than ``odom_timeout``, non-finite, with a stamp going backwards or a wrong
-  frame_id, and re-sends the last command when a tick passed without a step.
+  frame_id, and re-sends the last command when no step came for 1.5 control periods.
 
 Parameters: doc/follower_controller.md. Bad parameters at start: one
 error line naming the parameter, exit code 2.
