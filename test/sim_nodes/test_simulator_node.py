@@ -228,7 +228,8 @@ def test_lockstep_resends_then_holds_and_rejects_non_finite(tmp_path, sims, ros_
     assert 'non-finite' in out and 'Traceback' not in out
 
 
-def test_lockstep_three_robots_report_their_real_time_factor(tmp_path, sims, ros_factory, domain_id):
+def test_lockstep_three_robots_report_their_real_time_factor(tmp_path, sims, ros_factory,
+                                                             domain_id):
     """Three robots at 10 ms with an instant responder (raw odometry, stamp read from CDR)."""
     robots = ['robot1', 'robot2', 'robot3']
     duration, period = 5.0, 0.01
