@@ -62,16 +62,14 @@ def apply(target):
         current = os.getpriority(os.PRIO_PROCESS, 0)
         if target >= current:
             return
-        os.setpriority(os.PRIO_PROCESS, 0, target)
-    except PermissionError:
         try:
-            floor = lowest_permitted()
-            if floor < current:
-                os.setpriority(os.PRIO_PROCESS, 0, max(floor, target))
-        except OSError:
-            pass
-    except OSError:
-        pass
+            os.setpriority(os.PRIO_PROCESS, 0, target)
+        except PermissionError:       # no CAP_SYS_NICE: as low as RLIMIT_NICE allows
+            nearest = max(lowest_permitted(), target)
+            if nearest < current:
+                os.setpriority(os.PRIO_PROCESS, 0, nearest)
+    except OSError:                   # refused: the niceness stays what it was
+        return
 
 
 def niceness_of(pid):

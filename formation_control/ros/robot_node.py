@@ -78,6 +78,7 @@ class RobotNode(Node):
         runtime.configure(self, self._configure)
 
     def _configure(self):
+        """Declare and check the node's parameters and create its interfaces (the subclass's)."""
         raise NotImplementedError
 
     # --- set-up ----------------------------------------------------------------------------

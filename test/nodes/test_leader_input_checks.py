@@ -15,8 +15,8 @@ rclpy = pytest.importorskip('rclpy', reason='the DDS tests need rclpy')
 from formation_control.ros import exit_report  # noqa: E402
 from formation_control.plants.unicycle import odom_fields  # noqa: E402
 
-from support.faults import drive_phases, Recorder  # noqa: E402
-from support.nodes import LEADER, LEADER_MODULE, NS, Robot, start_pair  # noqa: E402
+from support.faults import drive_phases, start_realtime_leader  # noqa: E402
+from support.nodes import LEADER, NS, start_pair  # noqa: E402
 
 FORGED = 5          # messages stamped 10^6 s ahead, each after a real one
 
@@ -26,13 +26,7 @@ def test_leader_refuses_forged_stamps_and_absurd_odometry(nodes, ros_factory, do
     reports = tmp_path / 'exit_reports.jsonl'
     monkeypatch.setenv(exit_report.ENV_VAR, str(reports))
     ros = ros_factory(domain_id)
-    params = dict(LEADER, use_sim_time=False, mode='realtime', odom_timeout=0.3)
-    proc = nodes.start(LEADER_MODULE, '/robot1', params, domain_id, 'l')
-    ros.watch.append(proc)
-    lead = Robot(ros, 'robot1')
-    seen = Recorder(ros, 'robot1')
-    ros.spin_until(lambda: lead.odom.get_subscription_count() >= 1
-                   and lead.cmd_sub.get_publisher_count() >= 1, 30.0, 'discovery')
+    proc, lead, seen = start_realtime_leader(nodes, ros, domain_id)
     leader, _, _ = start_pair()
     ok = odom_fields(leader.state)            # driving forward: v = 0.2 m/s, omega = 0.1 rad/s
     assert ok[4] > 0.0
@@ -52,7 +46,7 @@ def test_leader_refuses_forged_stamps_and_absurd_odometry(nodes, ros_factory, do
               ('absurd', 0.8, 100, 'absurd'), ('good again', 1.0, 100, 'good')]
     spans = drive_phases(ros, phases, send)
     assert len(forged) == FORGED
-    period = params['control_period']
+    period = LEADER['control_period']
     for name, start, end, _ in spans:
         commands = seen.between(start + 0.15, end)[0]     # 0.15 s: messages in flight
         steps = [c for c in commands if (c[1], c[2]) != trusted_brake]

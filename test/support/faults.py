@@ -7,7 +7,7 @@ import rclpy
 
 from geometry_msgs.msg import AccelStamped, Vector3Stamped
 
-from support.nodes import FOLLOWER, QOS
+from support.nodes import FOLLOWER, LEADER, LEADER_MODULE, QOS, Robot
 
 REALTIME_FOLLOWER = dict(FOLLOWER, use_sim_time=False, mode='realtime', odom_timeout=0.3,
                          a_max=2.0, beta_max=20.0)
@@ -100,3 +100,19 @@ class TopicWatch:
         self.executor.shutdown()
         self.node.destroy_node()
         rclpy.shutdown(context=self.context)
+
+
+def start_realtime_leader(nodes, ros, domain_id):
+    """Start a realtime leader node of /robot1 (odom_timeout 0.3 s) and wait for discovery.
+
+    Returns:
+        (its NodeProcess, the test's Robot for /robot1, a Recorder of its commands).
+    """
+    params = dict(LEADER, use_sim_time=False, mode='realtime', odom_timeout=0.3)
+    proc = nodes.start(LEADER_MODULE, '/robot1', params, domain_id, 'l')
+    ros.watch.append(proc)
+    lead = Robot(ros, 'robot1')
+    seen = Recorder(ros, 'robot1')
+    ros.spin_until(lambda: lead.odom.get_subscription_count() >= 1
+                   and lead.cmd_sub.get_publisher_count() >= 1, 30.0, 'discovery')
+    return proc, lead, seen

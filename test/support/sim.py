@@ -7,6 +7,7 @@ rclpy = pytest.importorskip('rclpy')
 from nav_msgs.msg import Odometry  # noqa: E402
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
 
+from formation_control.ros.conversions import stamp_ns  # noqa: E402, F401 (re-used by tests)
 from support.nodes import NodeProcess  # noqa: E402
 
 NS = 1_000_000_000
@@ -20,10 +21,6 @@ SIM_ENV = {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}   # and the default tra
 def start_sim(tmp_path, params, domain, key='/**', name='sim', module='sim_nodes.simulator_node'):
     """Start simulator node ``module`` with ``params`` under ``key``; return its NodeProcess."""
     return NodeProcess(tmp_path, module, None, {key: params}, domain, name, env=SIM_ENV)
-
-
-def stamp_ns(stamp):
-    return stamp.sec * NS + stamp.nanosec
 
 
 def fields_of(msg):

@@ -55,9 +55,9 @@ from support.runs import (assert_completed, assert_nothing_left, Orchestrator,  
                           pid_of, run_env, UDP_ONLY)
 from support.scenarios import DELETE, MALFORMED, mutate  # noqa: E402
 from support.faults import (braking_warnings, drive_phases, Recorder,  # noqa: E402
-                            REALTIME_FOLLOWER, TopicWatch)
+                            REALTIME_FOLLOWER, start_realtime_leader, TopicWatch)
 from support.nodes import (FOLLOWER, FOLLOWER_MODULE, get_params, LEADER,  # noqa: E402
-                           LEADER_MODULE, Robot, set_params, start_pair, wait_matched)
+                           Robot, set_params, start_pair, wait_matched)
 
 UDP = UDP_ONLY
 NS = 1_000_000_000
@@ -481,13 +481,7 @@ def test_leader_rejects_bad_input_and_absorbs_a_flood(nodes, ros_factory, domain
     """
     domain = domain_id
     ros = ros_factory(domain)
-    params = dict(LEADER, use_sim_time=False, mode='realtime', odom_timeout=0.3)
-    proc = nodes.start(LEADER_MODULE, '/robot1', params, domain, 'l')
-    ros.watch.append(proc)
-    lead = Robot(ros, 'robot1')
-    seen = Recorder(ros, 'robot1')
-    ros.spin_until(lambda: lead.odom.get_subscription_count() >= 1
-                   and lead.cmd_sub.get_publisher_count() >= 1, 30.0, 'discovery')
+    proc, lead, seen = start_realtime_leader(nodes, ros, domain)
     leader, _, _ = start_pair()
     ok = odom_fields(leader.state)
     # braking: a = -2 v, beta = -2 omega, each 0 where its speed is not finite (v = inf here)
@@ -503,7 +497,7 @@ def test_leader_rejects_bad_input_and_absorbs_a_flood(nodes, ros_factory, domain
               ('good at the end', 0.6, 100, ok, 'world', -0.25)]
     spans = drive_phases(ros, phases, lambda now, fields, frame, offset: lead.publish(
         now + int(offset * NS), fields=fields, frame=frame))
-    period = params['control_period']
+    period = LEADER['control_period']
 
     def between(start, end):
         commands = seen.between(start, end)[0]
