@@ -309,7 +309,7 @@ class FollowerNode(RobotNode):
         a, b, problem = fol.command(self._lead_meas, self._own_meas, stamp / 1e9, dt)
         self._publish_command(stamp, a, b, self._own_meas, problem is not None)
         if problem is not None:
-            self.brakes += 1
+            self._count_brake()
             self._warn('cmd-' + problem.split()[0], f'braking: {problem}')
             return
         self._stepped(own)

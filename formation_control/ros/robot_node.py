@@ -131,6 +131,7 @@ class RobotNode(Node):
         self._backwards = 0       # lockstep: consecutive own stamps behind the last step
         self.steps = 0            # controller steps taken
         self.brakes = 0           # braking commands sent
+        self.waiting_brakes = 0   # of them, before the first controller step (start-up)
         self.refused = 0          # odometry messages refused (stamp ahead, implausible)
         self._out = CommandOutput(self, interface, f'{robot}/base_link' if robot else
                                   'base_link', self.period_ns / 1e9, v_max, omega_max,
@@ -264,9 +265,15 @@ class RobotNode(Node):
 
     def _brake(self, stamp, meas, reason, cache=True):
         a, b = (0.0, 0.0) if meas is None else self._brake_command(meas)
-        self.brakes += 1
+        self._count_brake()
         self._publish_command(stamp, a, b, meas, True, cache)
         self._warn(warning_key(reason), f'braking: {reason}')
+
+    def _count_brake(self):
+        """Count one braking command; before the first step it is the start-up wait."""
+        self.brakes += 1
+        if not self.steps:
+            self.waiting_brakes += 1
 
     def _stepped(self, meas):
         """Count one controller step taken with own measurement ``meas`` (now trusted)."""
@@ -327,6 +334,7 @@ class RobotNode(Node):
         """Return this node's exit figures (see formation_control.ros.exit_report for the keys)."""
         report = {'node': self.get_fully_qualified_name(), 'role': self.ROLE,
                   'steps': self.steps, 'braking_commands': self.brakes,
+                  'braking_before_first_step': self.waiting_brakes,
                   'odometry_refused': self.refused}
         if self._cpu0 is not None and self.steps > 1:
             report['cpu_per_step_us'] = (time.process_time() - self._cpu0) / (self.steps - 1) * 1e6

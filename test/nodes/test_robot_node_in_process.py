@@ -86,6 +86,26 @@ def test_stale_braking_after_an_absurd_message_brakes_from_the_trusted_one(make_
     assert node.sent[-1][1:] == pytest.approx(trusted_brake)
 
 
+def test_braking_before_the_first_step_is_reported_as_the_start_up_wait(make_node):
+    # the verdict leaves these out of a follower's braking share (analysis/verdict): a robot
+    # at rest waiting for usable odometry is not a controller in trouble
+    node = make_node(leader_cls(), dict(LEADER, use_sim_time=False, mode='realtime',
+                                        odom_timeout=0.3))
+    leader, _, _ = start_pair()
+    ok = odom_fields(leader.state)
+    absurd = (1e300,) + ok[1:]
+    now = node.get_clock().now().nanoseconds
+    node._on_odom_realtime(raw(now - 3 * NS // 100, absurd))
+    node._on_timer()                                  # refused before any step: waiting
+    node._on_odom_realtime(raw(now - 2 * NS // 100, ok))
+    node._on_timer()                                  # the first step
+    node._on_odom_realtime(raw(now - NS // 100, absurd))
+    node._on_timer()                                  # refused after it: braking proper
+    report = node.exit_report()
+    assert (report['steps'], report['braking_commands'],
+            report['braking_before_first_step']) == (1, 2, 1), report
+
+
 @pytest.mark.parametrize('role', ['leader', 'follower'])
 def test_lockstep_node_recovers_from_a_future_stamp_on_its_first_message(make_node, role):
     from formation_control.ros.robot_node import MAX_BACKWARDS
