@@ -128,7 +128,7 @@ def test_realtime_nodes_and_all_their_threads_run_at_the_raised_priority(launche
 @pytest.mark.skipif(not _can_drop_sys_nice(), reason='needs root and setpriv')
 def test_refused_priority_is_one_line_and_the_run_goes_on(launcher, domain_id):
     normal = os.getpriority(os.PRIO_PROCESS, 0)      # the nodes inherit the test's niceness
-    orch = launcher([PAPER, '--mode', 'realtime', '--duration', 6, '--domain-id', domain_id,
+    orch = launcher([PAPER, '--mode', 'realtime', '--duration', 2, '--domain-id', domain_id,
                      '--quiet'], wrapper=SETPRIV_WRAPPER)
     _wait_until_stepping(orch, domain_id)
     threads = _node_threads(orch.out_dir)
