@@ -58,9 +58,6 @@ PERIOD_BINS = 10_000
 # realtime: the step credit (stamp time) is capped at this many control periods: bursts of
 # odometry give at most one extra step, and a stamp jitter of up to half a period costs none
 CREDIT_PERIODS = 1.5
-# realtime: the watchdog re-sends the last command when no step came for 3/2 control periods
-# (the timer and the odometry are two free-running clocks: a later step is no missed one)
-RESEND_PERIODS_X2 = 3
 
 
 def _weighted_percentiles(pairs, fractions):
@@ -180,7 +177,6 @@ class FollowerNode(RobotNode):
         self._own_seen_ns = None  # realtime: newest own stamp the step gate has seen
         self._credit_ns = 0       # realtime: stamp time earned towards the next step
         self._pending_ns = None   # realtime: own stamp due a step, waiting for the leader's
-        self._stepped_ns = None   # realtime: monotonic time of the last controller step
         self.saturated = 0        # saturation messages published (= clipped controller steps)
         self._sat_seen = 0        # the controller's saturation_count at the last step
         self._lead_cmd_ns = None  # realtime: monotonic time of the leader's last command
@@ -533,10 +529,8 @@ class FollowerNode(RobotNode):
                           own.stamp_ns <= (self._own_seen_ns or -1)):
             # a step is due on the leader's odometry or the deadline, or there is nothing
             # new the gate has not judged (only stamps it could not peek step on a tick)
-            # no step for 1.5 T (a step missed, not a step late): the last command again
-            if self._pending_ns is None and (self._stepped_ns is None or 2 * (
-                    tick - self._stepped_ns) > RESEND_PERIODS_X2 * self.period_ns):
-                self._republish()
+            if self._pending_ns is None:
+                self._coast_if_missed(tick)
             return
         if own.stamp_ns == self._done_ns:
             return
@@ -552,7 +546,6 @@ class FollowerNode(RobotNode):
         self._step(own.stamp_ns, dt)
         if event:
             self._credit_ns -= self.period_ns
-        self._stepped_ns = time.monotonic_ns()
         # odometry stamp (the simulator's system time) to this command, on the system clock
         self._latency[min(max(0, time.time_ns() - own.stamp_ns) // PERIOD_BIN_NS,
                           PERIOD_BINS)] += 1

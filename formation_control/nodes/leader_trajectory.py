@@ -21,6 +21,7 @@ Parameters: doc/leader_trajectory.md.
 
 import math
 import sys
+import time
 
 from rcl_interfaces.msg import ParameterType
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -222,8 +223,8 @@ class LeaderNode(RobotNode):
             self._brake(sample.stamp_ns, meas, self._problem)
             return
         stamp = sample.stamp_ns
-        if stamp == self._done_ns:
-            self._republish()
+        if stamp == self._done_ns:       # no new odometry since the last step
+            self._coast_if_missed(time.monotonic_ns())
             return
         self._done_ns = stamp
         if self._t0_ns is None:

@@ -114,8 +114,17 @@ class CommandOutput:
         self._publish(stamp, a, b, v, w)
 
     def resend(self):
-        """Publish the cached command again (a repeated stamp, no new odometry)."""
+        """Publish the cached command again (lockstep: the simulator re-sent the step)."""
         self._publish(*self._cached)
+
+    def coast(self):
+        """Publish a = β = 0 at the cached stamp: the base holds its velocity.
+
+        The velocity modes send the integrated (v, ω) of the last command again, which is the
+        same thing for a velocity base.
+        """
+        stamp, _, _, v, w = self._cached
+        self._publish(stamp, 0.0, 0.0, v, w)
 
     def _publish(self, stamp, a, b, v, w):
         self.accel_sent += 1

@@ -36,6 +36,11 @@ from formation_control.ros.parameters import (coerce_parameters, declare, declar
                                               INF, limit, ranged, refuse_clock_change)
 
 LIMIT_PARAMETERS = ('a_max', 'beta_max', 'v_max', 'omega_max')
+# realtime: with no fresh command (a step or a brake) for 3/2 control periods the watchdog
+# commands a = β = 0 (coast): a step was missed, and the last acceleration, held on, would
+# integrate into the velocity long after the measurement it answered (a 100 ms gap after a
+# corrective β of 400 rad/s² turned a follower of column10 at 35 rad/s)
+COAST_AFTER_PERIODS_X2 = 3
 # lockstep: this many consecutive own stamps behind the last step (the follower: each matched
 # by its leader's) mean the last step's stamp was forged: forget it (the node recovers)
 MAX_BACKWARDS = 10
@@ -132,6 +137,8 @@ class RobotNode(Node):
         self.steps = 0            # controller steps taken
         self.brakes = 0           # braking commands sent
         self.waiting_brakes = 0   # of them, before the first controller step (start-up)
+        self.coasts = 0           # realtime: coasting commands (a step missed)
+        self._commanded_ns = None  # realtime: monotonic time of the last step or brake
         self.refused = 0          # odometry messages refused (stamp ahead, implausible)
         self._out = CommandOutput(self, interface, f'{robot}/base_link' if robot else
                                   'base_link', self.period_ns / 1e9, v_max, omega_max,
@@ -259,9 +266,23 @@ class RobotNode(Node):
     def _publish_command(self, stamp, a, b, meas, braking=False, cache=True):
         v, w = (None, None) if meas is None else (meas.v, meas.omega)
         self._out.send(stamp, a, b, v, w, braking, cache)
+        self._commanded_ns = time.monotonic_ns()
 
     def _republish(self):
+        """Lockstep: the step's command again (the simulator re-sent the step)."""
         self._out.resend()
+
+    def _coast_if_missed(self, tick):
+        """Realtime watchdog at monotonic ``tick`` (ns): coast when a step was missed.
+
+        No step or brake for 3/2 T: publish a = β = 0 (``CommandOutput.coast``), so the base
+        holds its velocity instead of integrating an old acceleration (and its command timeout
+        is refreshed while the node is only waiting).
+        """
+        last = self._commanded_ns
+        if last is None or 2 * (tick - last) > COAST_AFTER_PERIODS_X2 * self.period_ns:
+            self._out.coast()
+            self.coasts += 1
 
     def _brake(self, stamp, meas, reason, cache=True):
         a, b = (0.0, 0.0) if meas is None else self._brake_command(meas)
@@ -335,6 +356,7 @@ class RobotNode(Node):
         report = {'node': self.get_fully_qualified_name(), 'role': self.ROLE,
                   'steps': self.steps, 'braking_commands': self.brakes,
                   'braking_before_first_step': self.waiting_brakes,
+                  'coasting_commands': self.coasts,
                   'odometry_refused': self.refused}
         if self._cpu0 is not None and self.steps > 1:
             report['cpu_per_step_us'] = (time.process_time() - self._cpu0) / (self.steps - 1) * 1e6
@@ -344,6 +366,7 @@ class RobotNode(Node):
 
     def _summary_text(self, r):
         return (f'{r["steps"]} controller steps, {r["braking_commands"]} braking commands, '
+                f'{r.get("coasting_commands", 0)} coasting commands, '
                 f'{r["odometry_refused"]} odometry messages refused')
 
     def summary(self, report=None):

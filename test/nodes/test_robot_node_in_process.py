@@ -25,7 +25,7 @@ from support.nodes import FOLLOWER, LEADER, NS, odom_msg, start_pair  # noqa: E4
 def make_node(domain_id):
     """Build a node class with parameters in a context of its own; destroyed at teardown.
 
-    A RobotNode's commands are recorded as ``node.sent`` [(stamp, a, β)] (and still sent).
+    A RobotNode's commands are recorded as ``node.sent`` [(stamp, a, β)] as published.
     """
     made = []
     ctx = rclpy.Context()
@@ -39,10 +39,10 @@ def make_node(domain_id):
         if out is not None:
             sent = node.sent = []
 
-            def record(stamp, a, b, *args, send=out.send):
+            def record(stamp, a, b, v, w, publish=out._publish):
                 sent.append((stamp, a, b))
-                send(stamp, a, b, *args)
-            out.send = record
+                publish(stamp, a, b, v, w)
+            out._publish = record
         return node
     yield make
     for node in made:
@@ -104,6 +104,29 @@ def test_braking_before_the_first_step_is_reported_as_the_start_up_wait(make_nod
     report = node.exit_report()
     assert (report['steps'], report['braking_commands'],
             report['braking_before_first_step']) == (1, 2, 1), report
+
+
+def test_realtime_watchdog_coasts_when_a_step_is_missed(make_node):
+    # with no new odometry the last acceleration is not sent again: held on by the base it
+    # would integrate into the velocity long after the measurement it answered
+    from formation_control.ros.robot_node import COAST_AFTER_PERIODS_X2
+    node = make_node(leader_cls(), dict(LEADER, use_sim_time=False, mode='realtime',
+                                        odom_timeout=0.5))
+    leader, _, _ = start_pair()
+    ok = odom_fields(leader.state)
+    stamp = node.get_clock().now().nanoseconds
+    node._on_odom_realtime(raw(stamp, ok))
+    node._on_timer()
+    assert node.steps == 1 and len(node.sent) == 1
+    law = node.sent[-1]
+    assert law[1:] != (0.0, 0.0), law
+    node._on_timer()                      # within 3/2 T of the step: nothing to send
+    assert len(node.sent) == 1, node.sent
+    time.sleep(COAST_AFTER_PERIODS_X2 / 2 * 0.01 + 0.005)
+    node._on_timer()                      # a step missed: coast at the last stamp
+    assert node.sent[1:] == [(stamp, 0.0, 0.0)], node.sent
+    assert node.exit_report()['coasting_commands'] == 1
+    assert node.steps == 1 and node.brakes == 0
 
 
 @pytest.mark.parametrize('role', ['leader', 'follower'])
