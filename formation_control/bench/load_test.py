@@ -90,6 +90,26 @@ def control_periods(log_dir):
     return out
 
 
+def cpu_per_period(log_dir, duration, period):
+    """Return {role: µs of CPU per control period} of the run's nodes, from their exit reports.
+
+    A node's ``cpu_per_step_us`` (after its first step) times its steps, or the recorder's
+    ``cpu_per_message_us`` times the messages it recorded, over the run's duration / period
+    control periods. orchestration/capacity.py's realtime line is fitted to the total.
+    """
+    periods = duration / period
+    out = {}
+    for r in exit_report.read(log_dir):
+        if r.get('cpu_per_step_us') and r.get('steps'):
+            cpu = r['cpu_per_step_us'] * r['steps']
+        elif r.get('cpu_per_message_us'):
+            cpu = r['cpu_per_message_us'] * sum((r.get('recorded') or {}).values())
+        else:
+            continue
+        out[r['role']] = out.get(r['role'], 0.0) + cpu / periods
+    return out
+
+
 def bag_counts(bag_dir):
     """Return {topic: messages} of the run's bag."""
     from formation_control.bag import open_bag
@@ -193,6 +213,7 @@ def run(followers=10, duration=60.0, period=0.01, out=None, domain_id=None, quie
         'bare_loop': {'p50': _percentile(base, 0.5), 'p99': _percentile(base, 0.99),
                       'max': max(base, default=math.nan), 'periods': len(base)},
         'machine_cpu_busy': (1.0 - idle / total) if total > 0 else None,
+        'cpu_per_period_us': cpu_per_period(run_dir / 'logs', duration, period),
         'wall_time': wall1 - wall0,
         'real_time_factor': metrics.get('real_time_factor'),
         'errors_last_third': errors,
@@ -228,6 +249,11 @@ def format_result(r):
     if r['machine_cpu_busy'] is not None:
         lines.append(f'machine CPU busy during the test: {r["machine_cpu_busy"] * 100:.0f} % '
                      f'of {os.cpu_count()} cores; wall time {r["wall_time"]:.1f} s')
+    cpu = r.get('cpu_per_period_us') or {}
+    if cpu:
+        lines.append(f'CPU of the run\'s nodes per control period (exit reports): '
+                     f'{sum(cpu.values()):.0f} µs (' + ', '.join(
+                         f'{role} {us:.0f}' for role, us in sorted(cpu.items())) + ')')
     for name, e in r['errors_last_third'].items():
         lines.append(f'  {name}: max |e_l| {e["max_l"] * 1e3:.2f} mm, max |e_psi| '
                      f'{e["max_psi"] * 1e3:.2f} mrad over the last third')

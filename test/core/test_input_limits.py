@@ -154,10 +154,22 @@ def test_the_step_cost_line_matches_the_bench():
     for n, measured in bench.items():
         fitted = capacity.STEP_CPU_BASE + capacity.STEP_CPU_PER_FOLLOWER * n
         assert abs(fitted - measured) / measured < 0.2, (n, fitted, measured)
-    # 2 CPUs at 10 ms: 70 % of 20 ms of CPU per step, and at least 1/4 real time in lockstep
-    assert capacity.max_followers('realtime', 0.01, 2) == math.floor(
-        (0.014 - capacity.STEP_CPU_BASE) / capacity.STEP_CPU_PER_FOLLOWER) == 16
+    # 2 CPUs at 10 ms: at least 1/4 real time in lockstep
     assert capacity.max_followers('lockstep', 0.01, 2) == 95
+
+
+def test_the_realtime_cost_line_matches_the_load_tests():
+    """The realtime line against the nodes' CPU per period in 20 s load tests (capacity.py)."""
+    measured = {2: 6140e-6, 5: 10180e-6, 9: 15805e-6, 3: 7256e-6, 4: 8551e-6}
+    for n, cpu in measured.items():
+        fitted = capacity.REALTIME_CPU_BASE + capacity.REALTIME_CPU_PER_FOLLOWER * n
+        assert abs(fitted - cpu) / cpu < 0.05, (n, fitted, cpu)
+    # 90 % of the CPUs in each 10 ms period: 18 ms of CPU on 2, 9 ms on one
+    assert capacity.max_followers('realtime', 0.01, 2) == math.floor(
+        (0.018 - capacity.REALTIME_CPU_BASE) / capacity.REALTIME_CPU_PER_FOLLOWER) == 10
+    assert capacity.max_followers('realtime', 0.01, 1) == 4
+    # the one-CPU run of 7 followers that went wrong needs 130 % of that CPU by the line
+    assert capacity.REALTIME_CPU_BASE + 7 * capacity.REALTIME_CPU_PER_FOLLOWER > 0.0125
 
 
 def _formation(followers, mode):
@@ -172,7 +184,7 @@ def _formation(followers, mode):
     return data
 
 
-@pytest.mark.parametrize('followers, mode, most', [(100, 'lockstep', 95), (20, 'realtime', 16)])
+@pytest.mark.parametrize('followers, mode, most', [(100, 'lockstep', 95), (20, 'realtime', 10)])
 def test_formation_larger_than_the_machine(tmp_path, followers, mode, most):
     cores = capacity.cpu_count()
     expected = capacity.max_followers(mode, 0.01, cores)
@@ -190,7 +202,7 @@ def test_the_ten_robot_column_in_realtime_is_not_refused():
     sc = load_scenario(ROOT / 'config' / 'scenarios' / 'column10.yaml')
     assert len(sc.followers) == 9
     assert capacity.check(sc, 'realtime', cores=2) is None
-    assert 'at most 7' in capacity.check(sc, 'realtime', cores=1)   # 7 ms of CPU per step
+    assert 'at most 4' in capacity.check(sc, 'realtime', cores=1)   # 9 ms of CPU per period
 
 
 def test_memory_limit_names_the_numbers():

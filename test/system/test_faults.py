@@ -692,7 +692,7 @@ def saturation_stamps(bag_dir, robot):
 
 def test_ten_followers_realtime_with_recording_lose_nothing(tmp_path, domain_id):
     from formation_control.orchestration import capacity
-    # as many as formation-run admits on the CPUs this test may use (10 on 2, 7 on one core)
+    # as many as formation-run admits on the CPUs this test may use (10 on 2, 4 on one core)
     followers = min(10, capacity.max_followers('realtime', 0.01, capacity.cpu_count()))
     result = load_test.run(followers=followers, duration=60.0, period=0.01, out=tmp_path,
                            domain_id=domain_id, timeout=400)
