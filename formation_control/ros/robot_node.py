@@ -139,6 +139,7 @@ class RobotNode(Node):
         self.waiting_brakes = 0   # of them, before the first controller step (start-up)
         self.coasts = 0           # realtime: coasting commands (a step missed)
         self._commanded_ns = None  # realtime: monotonic time of the last step or brake
+        self._braking = False     # the cached command is a brake
         self.refused = 0          # odometry messages refused (stamp ahead, implausible)
         self._out = CommandOutput(self, interface, f'{robot}/base_link' if robot else
                                   'base_link', self.period_ns / 1e9, v_max, omega_max,
@@ -267,6 +268,8 @@ class RobotNode(Node):
         v, w = (None, None) if meas is None else (meas.v, meas.omega)
         self._out.send(stamp, a, b, v, w, braking, cache)
         self._commanded_ns = time.monotonic_ns()
+        if cache:
+            self._braking = braking
 
     def _republish(self):
         """Lockstep: the step's command again (the simulator re-sent the step)."""
@@ -277,12 +280,16 @@ class RobotNode(Node):
 
         No step or brake for 3/2 T: publish a = β = 0 (``CommandOutput.coast``), so the base
         holds its velocity instead of integrating an old acceleration (and its command timeout
-        is refreshed while the node is only waiting).
+        is refreshed while the node is only waiting). A brake is sent again instead: it
+        decelerates from a measured velocity and must not give way to coasting.
         """
         last = self._commanded_ns
         if last is None or 2 * (tick - last) > COAST_AFTER_PERIODS_X2 * self.period_ns:
-            self._out.coast()
-            self.coasts += 1
+            if self._braking:
+                self._out.resend()
+            else:
+                self._out.coast()
+                self.coasts += 1
 
     def _brake(self, stamp, meas, reason, cache=True):
         a, b = (0.0, 0.0) if meas is None else self._brake_command(meas)

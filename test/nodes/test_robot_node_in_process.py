@@ -6,6 +6,7 @@ sends is recorded on its way out. This reaches the cases a DDS peer cannot time 
 message order at a control tick and the state the node keeps between messages.
 """
 
+import math
 import time
 
 import pytest
@@ -127,6 +128,15 @@ def test_realtime_watchdog_coasts_when_a_step_is_missed(make_node):
     assert node.sent[1:] == [(stamp, 0.0, 0.0)], node.sent
     assert node.exit_report()['coasting_commands'] == 1
     assert node.steps == 1 and node.brakes == 0
+    # a brake, though, is sent again: it decelerates from the trusted velocity
+    node._on_odom_realtime(raw(stamp + NS // 100, (math.nan,) + ok[1:]))
+    node._on_timer()
+    assert node.brakes == 1
+    brake = node.sent[-1]
+    assert brake[1:] == pytest.approx((-2.0 * ok[4], -2.0 * ok[6])), brake
+    time.sleep(COAST_AFTER_PERIODS_X2 / 2 * 0.01 + 0.005)
+    node._on_timer()
+    assert node.sent[-1] == brake and node.exit_report()['coasting_commands'] == 1
 
 
 @pytest.mark.parametrize('role', ['leader', 'follower'])
