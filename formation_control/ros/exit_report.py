@@ -9,6 +9,7 @@ of parsing the human exit log line, whose wording is free to change.
 Keys every report has: ``node`` (fully qualified name), ``role`` (``simulator``,
 ``leader``, ``follower``, ``recorder``), ``pid``. Then, as the role has them: ``steps``,
 ``braking_commands`` (with ``braking_before_first_step``, the start-up wait for odometry),
+``coasting_commands`` (realtime: a = β = 0 sent on a missed step),
 ``odometry_refused`` (leader, follower: stamps ahead, implausible
 odometry), ``saturated_steps``, the simulator's ``mode``, ``missed_steps``, ``resends``,
 ``stalls``, ``min_distance_m``, ``clipped_commands``, ``speed_clips`` and ``robot_faults``
