@@ -7,9 +7,10 @@ A run is unsafe (``formation-run`` and ``formation-analyze`` exit 3, doc/exit_co
   reported a robot fault (it stopped that robot);
 * two robots came closer than their bodies allow: centre distance < r_i + r_j, the scenario's
   ``body.radius`` (not ``robot_radius``, the reference-point offset);
-* a follower braked for more than BRAKE_SHARE of its commands once it had started (the
-  braking while it waits for its first odometry pair, the robot at rest, does not count:
-  otherwise a short run or a slow start-up would be unsafe for waiting).
+* a follower braked for more than BRAKE_SHARE of its commands while it was controlling: the
+  braking while it waits for its first odometry pair (the robot at rest) and the braking
+  after its own odometry stopped for good (the end of the run) do not count, or a short run
+  would be unsafe for waiting.
 
 ``lost_messages`` compares what the nodes say they published with what the bag holds:
 messages are lost only when published > recorded.
@@ -90,8 +91,9 @@ def report_problems(reports: Iterable[Dict[str, Any]]) -> List[str]:
     """Return unsafe-run lines from the nodes' exit reports (formation_control.ros.exit_report).
 
     A robot fault the simulator reported (it stopped that robot), a follower that braked for
-    more than BRAKE_SHARE of its commands after its first step (over all of its processes,
-    when it was respawned; each process's ``braking_before_first_step`` is left out).
+    more than BRAKE_SHARE of its commands while controlling (over all of its processes, when
+    it was respawned; each process's ``braking_before_first_step`` and
+    ``braking_after_odometry_ended`` are left out).
 
     Args:
         reports: the run's exit reports (exit_report.read).
@@ -108,12 +110,13 @@ def report_problems(reports: Iterable[Dict[str, Any]]) -> List[str]:
             steps, brakes = totals.get(name, (0, 0))
             totals[name] = (steps + int(r.get('steps', 0)),
                             brakes + int(r.get('braking_commands', 0))
-                            - int(r.get('braking_before_first_step', 0)))
+                            - int(r.get('braking_before_first_step', 0))
+                            - int(r.get('braking_after_odometry_ended', 0)))
     for name, (steps, brakes) in totals.items():
         total = steps + brakes
         if total and brakes > BRAKE_SHARE * total:
             problems.append(f'{name}: the follower braked for {brakes} of its {total} commands '
-                            f'after its first step ({100.0 * brakes / total:.0f} % > '
+                            f'while controlling ({100.0 * brakes / total:.0f} % > '
                             f'{100 * BRAKE_SHARE:.0f} %)')
     return problems
 

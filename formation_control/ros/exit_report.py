@@ -8,7 +8,8 @@ of parsing the human exit log line, whose wording is free to change.
 
 Keys every report has: ``node`` (fully qualified name), ``role`` (``simulator``,
 ``leader``, ``follower``, ``recorder``), ``pid``. Then, as the role has them: ``steps``,
-``braking_commands`` (with ``braking_before_first_step``, the start-up wait for odometry),
+``braking_commands`` (with ``braking_before_first_step``, the start-up wait for odometry,
+and ``braking_after_odometry_ended``, the stale-odometry brakes after the last step),
 ``coasting_commands`` (realtime: a = β = 0 sent on a missed step),
 ``odometry_refused`` (leader, follower: stamps ahead, implausible
 odometry), ``saturated_steps``, the simulator's ``mode``, ``missed_steps``, ``resends``,

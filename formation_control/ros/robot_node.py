@@ -137,6 +137,7 @@ class RobotNode(Node):
         self.steps = 0            # controller steps taken
         self.brakes = 0           # braking commands sent
         self.waiting_brakes = 0   # of them, before the first controller step (start-up)
+        self._stale_tail = 0      # of them, since the last step, on own odometry gone stale
         self.coasts = 0           # realtime: coasting commands (a step missed)
         self._commanded_ns = None  # realtime: monotonic time of the last step or brake
         self._braking = False     # the cached command is a brake
@@ -252,11 +253,11 @@ class RobotNode(Node):
         if age <= timeout + NS_PER_S / limits.BRAKE_GAIN:
             if meas is not None and limits.measurement_problem(meas, self._limits) is not None:
                 meas = self._trusted
-            self._brake(now, meas, f'{what} is {age / 1e9:.3f} s old')
+            self._brake(now, meas, f'{what} is {age / 1e9:.3f} s old', stale=True)
         elif not self._silent:
             self._silent = True
             self._brake(now, None, f'no odometry for {age / 1e9:.3f} s: stopped commanding '
-                                   f'until {topic} comes back')
+                                   f'until {topic} comes back', stale=True)
         return True
 
     # --- command output --------------------------------------------------------------------
@@ -291,15 +292,21 @@ class RobotNode(Node):
                 self._out.coast()
                 self.coasts += 1
 
-    def _brake(self, stamp, meas, reason, cache=True):
+    def _brake(self, stamp, meas, reason, cache=True, stale=False):
         a, b = (0.0, 0.0) if meas is None else self._brake_command(meas)
-        self._count_brake()
+        self._count_brake(stale)
         self._publish_command(stamp, a, b, meas, True, cache)
         self._warn(warning_key(reason), f'braking: {reason}')
 
-    def _count_brake(self):
-        """Count one braking command; before the first step it is the start-up wait."""
+    def _count_brake(self, stale=False):
+        """Count one braking command (``stale``: on own odometry gone stale).
+
+        Before the first step a brake is the start-up wait; stale ones after the last step
+        are the end of the input (the simulator or robot driver stopped). Neither is a
+        controller in trouble (analysis/verdict leaves both out of the braking share).
+        """
         self.brakes += 1
+        self._stale_tail = self._stale_tail + 1 if stale else 0
         if not self.steps:
             self.waiting_brakes += 1
 
@@ -309,6 +316,7 @@ class RobotNode(Node):
             self._cpu0 = time.process_time()
         self._trusted = meas
         self.steps += 1
+        self._stale_tail = 0
 
     # --- parameters ------------------------------------------------------------------------
     def _check_parameters(self, params):
@@ -363,6 +371,7 @@ class RobotNode(Node):
         report = {'node': self.get_fully_qualified_name(), 'role': self.ROLE,
                   'steps': self.steps, 'braking_commands': self.brakes,
                   'braking_before_first_step': self.waiting_brakes,
+                  'braking_after_odometry_ended': self._stale_tail if self.steps else 0,
                   'coasting_commands': self.coasts,
                   'odometry_refused': self.refused}
         if self._cpu0 is not None and self.steps > 1:

@@ -58,18 +58,18 @@ def test_robots_closer_than_their_bodies_make_formation_analyze_exit_3(tmp_path)
 def test_a_follower_braking_for_more_than_a_fifth_of_its_commands_is_unsafe(tmp_path):
     path = tmp_path / exit_report.FILE_NAME
     # robot2: 79 steps + 21 braking commands (21 % > 20 %); robot3: 80 + 20 (exactly 20 %)
-    # after 50 braking commands of start-up wait (before its first step: left out);
+    # besides 50 of start-up wait and 30 after its odometry ended (both left out);
     # robot4 respawned: 90 + 5 and 10 + 20 + 7 of start-up, 25 of 125 = 20 %, not more
-    for node, steps, brakes, waiting in [('/robot2/follower_controller', 79, 21, 0),
-                                         ('/robot3/follower_controller', 80, 70, 50),
-                                         ('/robot4/follower_controller', 90, 5, 0),
-                                         ('/robot4/follower_controller', 10, 27, 7)]:
+    for node, steps, brakes, waiting, ended in [('/robot2/follower_controller', 79, 21, 0, 0),
+                                                ('/robot3/follower_controller', 80, 100, 50, 30),
+                                                ('/robot4/follower_controller', 90, 5, 0, 0),
+                                                ('/robot4/follower_controller', 10, 27, 7, 0)]:
         exit_report.write({'node': node, 'role': 'follower', 'pid': 1, 'steps': steps,
-                           'braking_commands': brakes, 'braking_before_first_step': waiting},
-                          path)
+                           'braking_commands': brakes, 'braking_before_first_step': waiting,
+                           'braking_after_odometry_ended': ended}, path)
     problems = verdict.report_problems(exit_report.read(path))
-    assert problems == ['robot2: the follower braked for 21 of its 100 commands after its first '
-                        'step (21 % > 20 %)']
+    assert problems == ['robot2: the follower braked for 21 of its 100 commands while '
+                        'controlling (21 % > 20 %)']
     assert all(verdict.is_unsafe_line(p) for p in problems)
     # a third process of robot4 with 1 step and 2 braking commands after it tips it over
     # (27 of 128 = 21 %)

@@ -107,6 +107,28 @@ def test_braking_before_the_first_step_is_reported_as_the_start_up_wait(make_nod
             report['braking_before_first_step']) == (1, 2, 1), report
 
 
+def test_stale_braking_after_the_last_step_is_reported_as_the_end_of_the_input(make_node):
+    # the simulator finished: the node brakes on its stale odometry until it is stopped, which
+    # the verdict leaves out of the braking share; braking that a step follows stays in it
+    node = make_node(leader_cls(), dict(LEADER, use_sim_time=False, mode='realtime',
+                                        odom_timeout=0.05))
+    leader, _, _ = start_pair()
+    ok = odom_fields(leader.state)
+
+    def stale_brakes(n):
+        stamp = node.get_clock().now().nanoseconds
+        node._on_odom_realtime(raw(stamp, ok))
+        node._on_timer()                              # a step
+        time.sleep(0.06)
+        for _ in range(n):
+            node._on_timer()                          # own odometry older than 0.05 s
+    stale_brakes(3)
+    stale_brakes(2)
+    report = node.exit_report()
+    assert (report['steps'], report['braking_commands'],
+            report['braking_after_odometry_ended']) == (2, 5, 2), report
+
+
 def test_realtime_watchdog_coasts_when_a_step_is_missed(make_node):
     # with no new odometry the last acceleration is not sent again: held on by the base it
     # would integrate into the velocity long after the measurement it answered
