@@ -30,7 +30,8 @@ from sim_nodes.sim_messages import parse_accel, SimRobot  # noqa: E402
 from formation_control.plants.unicycle import (  # noqa: E402
     Disturbance, draw_fluctuation, odom_fields, UnicycleRobot)
 
-from support.sim import fields_of, NS, OdomLog, QOS, stamp_ns, wait_matched  # noqa: E402
+from formation_control.ros.conversions import stamp_ns  # noqa: E402
+from support.sim import fields_of, NS, OdomLog, QOS, wait_matched  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -7,7 +7,7 @@ rclpy = pytest.importorskip('rclpy')
 from nav_msgs.msg import Odometry  # noqa: E402
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
 
-from formation_control.ros.conversions import stamp_ns  # noqa: E402, F401 (re-used by tests)
+from formation_control.ros.conversions import stamp_ns  # noqa: E402
 from support.nodes import NodeProcess  # noqa: E402
 
 NS = 1_000_000_000
@@ -58,6 +58,16 @@ class OdomLog:
 
 
 def wait_matched(ros, sim, pubs=(), subs=(), timeout=30.0):
-    ros.spin_until(lambda: all(p.get_subscription_count() > 0 for p in pubs)
-                   and all(s.get_publisher_count() > 0 for s in subs),
-                   timeout, 'discovery of the simulator', sim)
+    """Spin until each of ``pubs`` has a subscriber and each of ``subs`` a publisher.
+
+    Fails the test when ``sim`` exits or discovery times out, naming the unmatched topics.
+    """
+    def unmatched():
+        return ([p.topic_name for p in pubs if p.get_subscription_count() == 0]
+                + [s.topic_name for s in subs if s.get_publisher_count() == 0])
+    try:
+        ros.spin_until(lambda: not unmatched(), timeout, 'discovery of the simulator', sim)
+    except AssertionError as exc:
+        missing = unmatched()
+        assert not missing, f'{exc}\nnot matched: {", ".join(missing)}'
+        raise
